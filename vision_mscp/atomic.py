@@ -1,0 +1,108 @@
+"""Atomic file and directory writes: write to a temporary path in the same folder, then rename.
+
+A reader never sees a half-written file, and a process killed mid-write leaves the previous
+version in place (plus, at worst, a hidden temporary that the next write cleans up).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import ctypes.util
+import json
+import os
+import shutil
+import tempfile
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+_TMP_PREFIX = ".tmp-"
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
+    """Write ``data`` to ``path`` atomically (fsync, then rename over the old file)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=_TMP_PREFIX + path.name + ".", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+
+
+def atomic_write_text(path: str | os.PathLike, text: str) -> None:
+    """Write UTF-8 ``text`` to ``path`` atomically."""
+    atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def atomic_write_json(path: str | os.PathLike, obj: Any) -> None:
+    """Write ``obj`` as indented JSON to ``path`` atomically."""
+    atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=False) + "\n")
+
+
+@contextlib.contextmanager
+def atomic_output_file(path: str | os.PathLike) -> Iterator[Path]:
+    """Yield a temporary path beside ``path``; on success rename it onto ``path``.
+
+    For writers that need a filename (``np.savez``, ``cv2.VideoWriter``, ``torch.save``).
+    On any exception the temporary is removed and ``path`` is untouched.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.parent / f"{_TMP_PREFIX}{os.getpid()}-{path.name}"
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+
+
+def make_temp_dir_beside(path: str | os.PathLike) -> Path:
+    """A fresh hidden directory in the same parent as ``path`` (same filesystem, so renames are atomic)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return Path(tempfile.mkdtemp(prefix=f"{_TMP_PREFIX}{path.name}.", dir=path.parent))
+
+
+_RENAME_EXCHANGE = 2
+
+
+def _renameat2_exchange(a: Path, b: Path) -> bool:
+    """Atomically swap two paths with Linux renameat2(RENAME_EXCHANGE). False where unsupported."""
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+        fn = libc.renameat2
+    except (OSError, AttributeError):
+        return False
+    at_fdcwd = -100
+    res = fn(at_fdcwd, os.fsencode(str(a)), at_fdcwd, os.fsencode(str(b)), _RENAME_EXCHANGE)
+    return res == 0
+
+
+def replace_dir(new_dir: str | os.PathLike, target: str | os.PathLike) -> None:
+    """Move the finished directory ``new_dir`` to ``target``, replacing any existing ``target``.
+
+    Where the kernel supports it the swap is a single atomic exchange; otherwise the old
+    directory is first renamed aside, then the new one into place, then the old one removed.
+    """
+    new_dir, target = Path(new_dir), Path(target)
+    if not target.exists():
+        os.rename(new_dir, target)
+        return
+    if _renameat2_exchange(new_dir, target):
+        shutil.rmtree(new_dir)  # new_dir now holds the old contents
+        return
+    aside = Path(tempfile.mkdtemp(prefix=f"{_TMP_PREFIX}old-{target.name}.", dir=target.parent))
+    os.rmdir(aside)
+    os.rename(target, aside)
+    os.rename(new_dir, target)
+    shutil.rmtree(aside)

@@ -1,0 +1,37 @@
+"""Environments that render 64x64x3 uint8 frames and exact goal frames.
+
+Importing this package registers the gymnasium ids below (entry points are lazy strings, so
+MuJoCo is only imported when a MuJoCo maze is made).
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+
+PROCGEN_MAZE_ID = "vision_mscp/ProcgenMaze-v0"
+MUJOCO_MAZE_LAYOUTS = ("UMaze", "Medium", "Large")
+POINT_MAZE_IDS = tuple(f"vision_mscp/PointMaze-{name}-v0" for name in MUJOCO_MAZE_LAYOUTS)
+ANT_MAZE_IDS = tuple(f"vision_mscp/AntMaze-{name}-v0" for name in MUJOCO_MAZE_LAYOUTS)
+ALL_ENV_IDS = (PROCGEN_MAZE_ID, *POINT_MAZE_IDS, *ANT_MAZE_IDS)
+
+
+def _register() -> None:
+    registry = gym.envs.registration.registry
+    if PROCGEN_MAZE_ID not in registry:
+        gym.register(
+            id=PROCGEN_MAZE_ID,
+            entry_point="vision_mscp.envs.procgen_maze:ProcgenMazeEnv",
+            vector_entry_point="vision_mscp.envs.procgen_maze:ProcgenMazeVectorEnv",
+        )
+    for name in MUJOCO_MAZE_LAYOUTS:
+        for robot, ids in (("point", POINT_MAZE_IDS), ("ant", ANT_MAZE_IDS)):
+            env_id = next(i for i in ids if f"-{name}-" in i)
+            if env_id not in registry:
+                gym.register(
+                    id=env_id,
+                    entry_point="vision_mscp.envs.mujoco_maze:MujocoMazeEnv",
+                    kwargs={"robot": robot, "layout": name.lower()},
+                )
+
+
+_register()
