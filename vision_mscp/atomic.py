@@ -95,6 +95,9 @@ def replace_dir(new_dir: str | os.PathLike, target: str | os.PathLike) -> None:
     directory is first renamed aside, then the new one into place, then the old one removed.
     """
     new_dir, target = Path(new_dir), Path(target)
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(new_dir, 0o777 & ~umask)  # mkdtemp makes 0700 folders; give the final one normal permissions
     if not target.exists():
         os.rename(new_dir, target)
         return

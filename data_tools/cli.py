@@ -1,0 +1,195 @@
+"""The ``data-tools`` command line: ingest, check, inspect, export, preview (and collect)."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import sys
+
+from vision_mscp import __version__
+from vision_mscp.errors import UserError
+
+EPILOG = """\
+examples:
+  data-tools ingest recordings/ --out data/maze            # videos and image folders, recursively
+  data-tools ingest run.mp4 --out data/maze --append       # add a recording to a dataset
+  data-tools inspect data/maze --json
+  data-tools check data/maze                               # sizes and sha256 of every file
+  data-tools export data/maze --format npz --out maze.npz  # OGBench-style observations/terminals
+  data-tools preview data/maze --out sheet.png
+"""
+
+# Modules adding more sub-commands with register(subparsers); skipped while not built yet.
+EXTRA_COMMAND_MODULES = ["data_tools.collect"]
+
+
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def _positive_float(text: str) -> float:
+    value = float(text)
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {value}")
+    return value
+
+
+def cmd_ingest(args: argparse.Namespace) -> int:
+    from data_tools.ingest import ingest
+    from data_tools.readers import DecodeOptions
+
+    if args.stride != 1 and args.fps is not None:
+        raise UserError("--stride and --fps both subsample in time; give one of them")
+    options = DecodeOptions(size=args.size, fit=args.fit, stride=args.stride, fps=args.fps,
+                            source_fps=args.source_fps, max_episode_len=args.max_episode_len)
+    summary = ingest(args.sources, args.out, options, workers=args.workers, overwrite=args.overwrite,
+                     append=args.append, skip_bad=args.skip_bad, progress=not args.quiet)
+    if args.json:
+        print(json.dumps(summary.as_dict(), indent=2))
+    else:
+        print("\n".join(summary.lines()))
+    return 0
+
+
+def cmd_check(args: argparse.Namespace) -> int:
+    from data_tools.inspect import check
+
+    problems = check(args.dir)
+    if problems:
+        print(f"{args.dir}: CORRUPT, {len(problems)} problem(s):")
+        for p in problems:
+            print(f"  {p}")
+        return 1
+    print(f"{args.dir}: OK (every file present, sizes and sha256 match)")
+    return 0
+
+
+def cmd_inspect(args: argparse.Namespace) -> int:
+    from data_tools.inspect import describe, format_description
+
+    d = describe(args.dir)
+    print(json.dumps(d, indent=2) if args.json else format_description(d))
+    return 0
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    from data_tools.export import export_npz
+
+    out = export_npz(args.dir, args.out, compress=args.compress, with_sidecar=args.with_sidecar)
+    print(f"wrote {out}")
+    return 0
+
+
+def cmd_preview(args: argparse.Namespace) -> int:
+    from data_tools.preview import write_preview
+
+    out = write_preview(args.dir, args.out, episodes=args.episodes, per_row=args.per_row, max_frames=args.max_frames)
+    print(f"wrote {out}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="data-tools",
+        description="Turn frame-only recordings into passive datasets for vision-mscp, and look at them.",
+        epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("--version", action="version", version=f"data-tools (vision-mscp) {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    p = sub.add_parser(
+        "ingest", help="recordings (videos, image folders, .npy/.npz) -> a passive dataset",
+        description=(
+            "Decode recordings into a passive dataset: frames only, one episode per video file or "
+            "image folder (OGBench .npz files split on 'terminals'). Folders are searched "
+            "recursively; images of one folder are taken in natural order (frame_2 before frame_10). "
+            "Frames are centre-cropped (or padded) to a square and resized with area interpolation. "
+            "Actions or other ground truth in .npz files go to the sidecar, never into the passive "
+            "frames. The dataset is written atomically: a failure leaves nothing behind and never "
+            "touches an existing dataset."
+        ),
+    )
+    p.add_argument("sources", nargs="+", metavar="SRC", help="video files, image folders, .npy/.npz files, or folders of them")
+    p.add_argument("--out", required=True, metavar="DIR", help="dataset directory to create")
+    p.add_argument("--size", type=_positive_int, default=64, metavar="S", help="output frames are SxS (default 64)")
+    p.add_argument("--fit", choices=["crop", "pad"], default="crop",
+                   help="non-square frames: centre-crop (default) or pad with black")
+    p.add_argument("--stride", type=_positive_int, default=1, metavar="K", help="keep every K-th frame (default 1)")
+    p.add_argument("--fps", type=_positive_float, default=None, metavar="F", help="subsample in time to F frames per second")
+    p.add_argument("--source-fps", type=_positive_float, default=None, metavar="F",
+                   help="frame rate of image folders and arrays (videos carry their own)")
+    p.add_argument("--max-episode-len", type=_positive_int, default=None, metavar="L",
+                   help="split episodes longer than L frames")
+    p.add_argument("--workers", type=_positive_int, default=1, metavar="N", help="decode N files in parallel (default 1)")
+    p.add_argument("--append", action="store_true", help="add the recordings to the existing dataset DIR (atomically)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing dataset DIR")
+    p.add_argument("--skip-bad", action="store_true",
+                   help="skip unreadable recordings and list them, instead of aborting on the first")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_ingest)
+
+    p = sub.add_parser("check", help="verify a dataset's files, sizes and sha256 checksums",
+                       description="Verify every file of a dataset (presence, size, sha256). Exit 1 on any problem.")
+    p.add_argument("dir", metavar="DIR")
+    p.set_defaults(func=cmd_check)
+
+    p = sub.add_parser("inspect", help="counts, frame size, episode lengths and provenance",
+                       description="Describe a dataset: counts, frame size, episode-length distribution, provenance.")
+    p.add_argument("dir", metavar="DIR")
+    p.add_argument("--json", action="store_true", help="machine-readable output (keys frames, episodes, height, width, ...)")
+    p.set_defaults(func=cmd_inspect)
+
+    p = sub.add_parser("export", help="write the dataset in another format (OGBench-style .npz)",
+                       description="Export to an OGBench-compatible .npz: observations uint8 (N,H,W,3) and "
+                                   "terminals (N,) set to 1 on each episode's last frame.")
+    p.add_argument("dir", metavar="DIR")
+    p.add_argument("--format", choices=["npz"], default="npz", help="output format (npz)")
+    p.add_argument("--out", required=True, metavar="F", help="output file (.npz)")
+    p.add_argument("--compress", action="store_true", help="zip-compress the arrays (smaller, slower)")
+    p.add_argument("--with-sidecar", action="store_true", help="also export the ground-truth sidecar arrays")
+    p.set_defaults(func=cmd_export)
+
+    p = sub.add_parser("preview", help="a contact sheet (.png) or a video (.mp4) of the dataset",
+                       description="Write a contact sheet (.png: one row per episode) or a video (.mp4).")
+    p.add_argument("dir", metavar="DIR")
+    p.add_argument("--out", required=True, metavar="F.png|F.mp4")
+    p.add_argument("--episodes", type=_positive_int, default=8, metavar="E", help="episodes shown (spread evenly)")
+    p.add_argument("--per-row", type=_positive_int, default=10, metavar="K", help="frames per episode in the sheet")
+    p.add_argument("--max-frames", type=_positive_int, default=2000, metavar="T", help="frames in the video at most")
+    p.set_defaults(func=cmd_preview)
+
+    for name in EXTRA_COMMAND_MODULES:
+        try:
+            module = importlib.import_module(name)
+        except ModuleNotFoundError as exc:
+            if exc.name == name:
+                continue
+            raise
+        module.register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 2
+    try:
+        return int(args.func(args) or 0)
+    except UserError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("interrupted: nothing was written", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,112 @@
+"""Frame processing shared by every reader: colour conversion, bit depth, square fit, resize."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+FIT_MODES = ("crop", "pad")
+
+
+class FrameFormatError(ValueError):
+    """A frame of a shape or dtype that cannot be turned into RGB uint8."""
+
+
+def to_uint8(frame: np.ndarray) -> np.ndarray:
+    """Bring any supported bit depth to uint8: 16-bit is shifted down, floats in [0, 1] scaled."""
+    if frame.dtype == np.uint8:
+        return frame
+    if frame.dtype == np.uint16:
+        return (frame >> 8).astype(np.uint8)
+    if frame.dtype == np.bool_:
+        return frame.astype(np.uint8) * 255
+    if np.issubdtype(frame.dtype, np.floating):
+        peak = float(np.nanmax(frame)) if frame.size else 0.0
+        scale = 255.0 if peak <= 1.0 else 1.0
+        return np.clip(np.nan_to_num(frame) * scale + 0.5, 0, 255).astype(np.uint8)
+    if np.issubdtype(frame.dtype, np.integer):
+        return np.clip(frame, 0, 255).astype(np.uint8)
+    raise FrameFormatError(f"unsupported pixel type {frame.dtype}")
+
+
+def to_rgb(frame: np.ndarray, bgr: bool = False) -> np.ndarray:
+    """(H, W), (H, W, 1), (H, W, 3) or (H, W, 4) -> (H, W, 3) RGB uint8.
+
+    Grayscale becomes 3 equal channels; RGBA drops alpha. ``bgr`` marks OpenCV channel order.
+    """
+    frame = to_uint8(np.asarray(frame))
+    if frame.ndim == 2:
+        frame = frame[:, :, None]
+    if frame.ndim != 3:
+        raise FrameFormatError(f"a frame must be (H, W) or (H, W, C), got shape {frame.shape}")
+    c = frame.shape[2]
+    if c == 1:
+        return np.repeat(frame, 3, axis=2)
+    if c == 3:
+        return frame[:, :, ::-1] if bgr else frame
+    if c == 4:
+        return frame[:, :, 2::-1] if bgr else frame[:, :, :3]
+    raise FrameFormatError(f"a frame needs 1, 3 or 4 channels, got {c}")
+
+
+def fit_square(frame: np.ndarray, size: int, fit: str = "crop") -> np.ndarray:
+    """Centre-crop (or pad with black) to a square, then resize to ``size`` with area interpolation."""
+    h, w = frame.shape[:2]
+    if h != w:
+        if fit == "crop":
+            s = min(h, w)
+            y0, x0 = (h - s) // 2, (w - s) // 2
+            frame = frame[y0 : y0 + s, x0 : x0 + s]
+        elif fit == "pad":
+            s = max(h, w)
+            out = np.zeros((s, s, frame.shape[2]), dtype=frame.dtype)
+            y0, x0 = (s - h) // 2, (s - w) // 2
+            out[y0 : y0 + h, x0 : x0 + w] = frame
+            frame = out
+        else:
+            raise ValueError(f"fit must be one of {FIT_MODES}, got {fit!r}")
+    if frame.shape[0] != size:
+        frame = cv2.resize(frame, (size, size), interpolation=cv2.INTER_AREA)
+    return np.ascontiguousarray(frame)
+
+
+def process_frame(frame: np.ndarray, size: int, fit: str = "crop", bgr: bool = False) -> np.ndarray:
+    """Any supported frame -> (size, size, 3) RGB uint8."""
+    return fit_square(to_rgb(frame, bgr=bgr), size, fit)
+
+
+def select_times(num_frames: int, stride: int = 1, fps: float | None = None, source_fps: float | None = None) -> np.ndarray:
+    """Indices kept when subsampling ``num_frames`` by ``stride``, or to ``fps`` from ``source_fps``."""
+    if fps is not None:
+        if not source_fps or source_fps <= 0:
+            raise ValueError("--fps needs the source frame rate, which is unknown here; give --source-fps or use --stride")
+        if fps >= source_fps:
+            return np.arange(num_frames)
+        n_out = int(np.floor((num_frames - 1) * fps / source_fps)) + 1
+        idx = np.round(np.arange(n_out) * source_fps / fps).astype(np.int64)
+        return np.unique(idx[idx < num_frames])
+    return np.arange(0, num_frames, max(1, int(stride)))
+
+
+class TimeSelector:
+    """Streaming version of :func:`select_times` for decoders that do not know the frame count."""
+
+    def __init__(self, stride: int = 1, fps: float | None = None, source_fps: float | None = None):
+        if fps is not None and (not source_fps or source_fps <= 0):
+            raise ValueError("--fps needs the source frame rate, which is unknown here; give --source-fps or use --stride")
+        self.stride = max(1, int(stride))
+        self.ratio = None if fps is None or fps >= (source_fps or 0) else source_fps / fps
+        self._next = 0.0
+
+    def keep(self, i: int) -> bool:
+        if self.ratio is None:
+            return i % self.stride == 0
+        if i >= round(self._next):
+            self._next += self.ratio
+            return True
+        return False
+
+    def output_fps(self, source_fps: float | None) -> float | None:
+        if source_fps is None:
+            return None
+        return source_fps / self.ratio if self.ratio else source_fps / self.stride

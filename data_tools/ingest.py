@@ -1,0 +1,234 @@
+"""``data-tools ingest``: recordings in, one passive dataset out, atomically.
+
+Sources are decoded (in parallel with ``workers > 1``) into part files in a hidden temporary
+folder beside the output; the parts are then streamed, in source order, into a
+:class:`~vision_mscp.data.DatasetWriter`, which moves the finished dataset into place. Any
+failure removes the temporaries and leaves an existing dataset untouched.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import errno
+import multiprocessing as mp
+import os
+import shutil
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from data_tools.readers import (
+    BadSourceError,
+    DecodeOptions,
+    Source,
+    SourceResult,
+    decode_source,
+    discover_sources,
+)
+from vision_mscp.atomic import make_temp_dir_beside
+from vision_mscp.data.dataset import DatasetWriter, PassiveDataset, open_dataset
+from vision_mscp.errors import UserError
+
+
+@dataclass
+class IngestSummary:
+    """What an ingest did, for the printed summary and ``--json``."""
+
+    out: str
+    files: int = 0
+    frames: int = 0
+    episodes: int = 0
+    total_frames: int = 0
+    total_episodes: int = 0
+    skipped: list[tuple[str, str]] = field(default_factory=list)
+    ignored: list[tuple[str, str]] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
+    seconds: float = 0.0
+
+    @property
+    def frames_per_second(self) -> float:
+        return self.frames / self.seconds if self.seconds > 0 else 0.0
+
+    def lines(self) -> list[str]:
+        out = [
+            f"ingested {self.files} file(s): {self.frames} frames in {self.episodes} episode(s) "
+            f"in {self.seconds:.2f} s ({self.frames_per_second:,.0f} frames/s)",
+            f"dataset {self.out}: {self.total_frames} frames, {self.total_episodes} episode(s)",
+        ]
+        if self.skipped:
+            out.append(f"skipped {len(self.skipped)} bad file(s):")
+            out += [f"  {p}: {why}" for p, why in self.skipped]
+        if self.ignored:
+            out.append(f"ignored {len(self.ignored)} unsupported file(s) (first 5):")
+            out += [f"  {p}: {why}" for p, why in self.ignored[:5]]
+        out += [f"note: {n}" for n in self.notes]
+        return out
+
+    def as_dict(self) -> dict:
+        return {
+            "out": self.out,
+            "files": self.files,
+            "frames": self.frames,
+            "episodes": self.episodes,
+            "total_frames": self.total_frames,
+            "total_episodes": self.total_episodes,
+            "skipped": [{"path": p, "reason": r} for p, r in self.skipped],
+            "ignored": [{"path": p, "reason": r} for p, r in self.ignored],
+            "notes": self.notes,
+            "seconds": round(self.seconds, 3),
+            "frames_per_second": round(self.frames_per_second, 1),
+        }
+
+
+def _decode_job(args: tuple[Source, DecodeOptions, Path]) -> SourceResult:
+    import cv2
+
+    cv2.setNumThreads(1)  # one decoder per process; the pool provides the parallelism
+    return decode_source(*args)
+
+
+def _strip_message(exc: BaseException) -> str:
+    msg = str(exc)
+    return msg.split(": ", 1)[1] if ": " in msg else msg
+
+
+def ingest(
+    sources: Sequence[str | os.PathLike],
+    out: str | os.PathLike,
+    options: DecodeOptions | None = None,
+    workers: int = 1,
+    overwrite: bool = False,
+    append: bool = False,
+    skip_bad: bool = False,
+    progress: bool = True,
+    on_result: Callable[[SourceResult], None] | None = None,
+) -> IngestSummary:
+    """Ingest recordings into the dataset directory ``out``; returns a summary.
+
+    Raises :class:`UserError` (one line naming the file) on bad input unless ``skip_bad``.
+    """
+    t0 = time.perf_counter()
+    options = options or DecodeOptions()
+    out = Path(out)
+    if options.size < 4:
+        raise UserError(f"--size {options.size}: frames must be at least 4 pixels wide")
+    if append and overwrite:
+        raise UserError("--append and --overwrite contradict each other; choose one")
+    base: PassiveDataset | None = None
+    if out.exists():
+        if append:
+            base = open_dataset(out)
+            if base.frame_shape[0] != options.size:
+                raise UserError(
+                    f"{out}: existing frames are {base.frame_shape[0]}x{base.frame_shape[0]}; "
+                    f"append with --size {base.frame_shape[0]}"
+                )
+        elif not overwrite:
+            raise UserError(f"{out}: already exists; pass --overwrite to replace it or --append to add to it")
+    elif append:
+        raise UserError(f"{out}: no dataset to append to; drop --append to create it")
+
+    found, ignored = discover_sources(sources)
+    summary = IngestSummary(out=str(out), ignored=[(str(p), r) for p, r in ignored])
+    parts_dir = make_temp_dir_beside(out.parent / f"{out.name}-parts")
+    try:
+        jobs = [(s, options, parts_dir / f"{i:06d}.npy") for i, s in enumerate(found)]
+        results: list[SourceResult | None] = [None] * len(jobs)
+        bar = tqdm(total=len(jobs), unit="file", desc="ingest", disable=None if progress else True, dynamic_ncols=True)  # None: only on a terminal
+        frames_done = 0
+
+        def handle(i: int, fn: Callable[[], SourceResult]) -> None:
+            nonlocal frames_done
+            try:
+                res = fn()
+            except BadSourceError as exc:
+                if not skip_bad:
+                    raise
+                summary.skipped.append((str(jobs[i][0].path), _strip_message(exc)))
+            else:
+                results[i] = res
+                frames_done += res.num_frames
+                if on_result:
+                    on_result(res)
+            bar.update(1)
+            bar.set_postfix(frames=frames_done, skipped=len(summary.skipped))
+
+        try:
+            if workers <= 1 or len(jobs) <= 1:
+                for i, job in enumerate(jobs):
+                    handle(i, lambda job=job: decode_source(*job))
+            else:
+                ctx = mp.get_context("forkserver")
+                with cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+                    futures = {pool.submit(_decode_job, job): i for i, job in enumerate(jobs)}
+                    try:
+                        for fut in cf.as_completed(futures):
+                            handle(futures[fut], fut.result)
+                    except BaseException:
+                        for f in futures:
+                            f.cancel()
+                        raise
+        finally:
+            bar.close()
+
+        good = [r for r in results if r is not None]
+        if not good:
+            raise UserError(f"{out}: every source was bad ({len(summary.skipped)} skipped); nothing was written")
+        _write(out, good, base, overwrite, summary)
+    except OSError as exc:
+        if exc.errno == errno.ENOSPC:
+            raise UserError(f"{out}: no space left on the device; free some space and run again (nothing was written)") from None
+        raise
+    finally:
+        shutil.rmtree(parts_dir, ignore_errors=True)
+    summary.files = len([r for r in results if r is not None])
+    summary.seconds = time.perf_counter() - t0
+    return summary
+
+
+def _write(out: Path, results: list[SourceResult], base: PassiveDataset | None, overwrite: bool,
+           summary: IngestSummary) -> None:
+    # Sidecars survive only where every episode has them (the dataset's sidecars are per frame).
+    keys = [set(np.load(r.sidecar_path).files) if r.sidecar_path else set() for r in results]
+    if base is not None:
+        keys.append(set(base.sidecar_names))
+    common = set.intersection(*keys) if keys else set()
+    dropped = set.union(*keys) - common if keys else set()
+    if dropped:
+        summary.notes.append(f"sidecar {', '.join(sorted(dropped))} dropped: not present in every source")
+    if common:
+        summary.notes.append(f"sidecar {', '.join(sorted(common))} kept as ground truth, apart from the passive frames")
+    fps_values = {r.fps for r in results} | ({base.fps} if base is not None else set())
+    fps = next(iter(fps_values)) if len(fps_values) == 1 else None
+    if len(fps_values) > 1:
+        summary.notes.append("sources differ in frame rate: fps is recorded per source, not for the dataset")
+    size = int(np.load(results[0].part_path, mmap_mode="r").shape[1])
+    with DatasetWriter(out, size, size, overwrite=overwrite or base is not None, base=base, fps=fps,
+                       base_sidecars=sorted(common) if base is not None else None) as writer:
+        start_frames, start_eps = writer.num_frames, writer.num_episodes
+        for r in results:
+            frames = np.load(r.part_path, mmap_mode="r")
+            side = dict(np.load(r.sidecar_path)) if r.sidecar_path else {}
+            side = {k: v for k, v in side.items() if k in common}
+            provenance = {
+                "path": str(r.source.path.resolve()),
+                "kind": r.source.kind,
+                "sha256": r.sha256,
+                "original_size": list(r.original_size) if r.original_size else None,
+                "source_fps": r.source_fps,
+                "fps": r.fps,
+                "decoded_frames": r.decoded_frames,
+            }
+            pos = 0
+            for n in r.episode_lengths:
+                writer.add_episode(frames[pos : pos + n], source=provenance,
+                                   sidecar={k: v[pos : pos + n] for k, v in side.items()} or None)
+                pos += n
+        summary.frames = writer.num_frames - start_frames
+        summary.episodes = writer.num_episodes - start_eps
+        summary.total_frames = writer.num_frames
+        summary.total_episodes = writer.num_episodes

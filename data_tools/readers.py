@@ -1,0 +1,370 @@
+"""Readers, one per kind of recording: video files, image folders, .npy/.npz arrays.
+
+:func:`discover_sources` turns the paths a user gives into a list of :class:`Source` s (one
+episode-producing recording each); :func:`decode_source` decodes one of them, processes every
+frame (:mod:`data_tools.frames`) and streams the result into a part file, so that no reader ever
+holds a whole long video in memory.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import re
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from data_tools.frames import FrameFormatError, TimeSelector, process_frame, to_rgb
+from vision_mscp.data.dataset import NpyAppender, sha256_file
+from vision_mscp.errors import UserError
+
+VIDEO_EXTS = {".mp4", ".webm", ".avi", ".mkv", ".mov", ".gif"}
+IMAGE_EXTS = {".png", ".jpg", ".jpeg", ".bmp", ".webp"}
+ARRAY_EXTS = {".npy", ".npz"}
+# Containers whose frame count is stored in the file, so a short decode means truncation.
+_COUNTED_CONTAINERS = {".mp4", ".mov", ".avi"}
+# npz keys read as frames, in order of preference, when there is no OGBench 'observations'.
+_FRAME_KEYS = ("observations", "frames", "images", "obs", "pixels")
+# npz keys that never become sidecars.
+_NOT_SIDECAR = {"observations", "next_observations", "terminals", "frames", "images", "obs", "pixels"}
+
+
+class BadSourceError(UserError):
+    """One recording cannot be read; the message names the file and the problem."""
+
+
+@dataclass(frozen=True)
+class Source:
+    """One recording: a video file, an image folder or an array file."""
+
+    kind: str  # "video", "images" or "array"
+    path: Path
+    files: tuple[Path, ...] = ()  # the frames of an image folder, in natural order
+
+
+@dataclass(frozen=True)
+class DecodeOptions:
+    """How frames are processed (see ``data-tools ingest --help``)."""
+
+    size: int = 64
+    fit: str = "crop"
+    stride: int = 1
+    fps: float | None = None
+    source_fps: float | None = None
+    max_episode_len: int | None = None
+
+
+@dataclass
+class SourceResult:
+    """What decoding one source produced (frames are in ``part_path``)."""
+
+    source: Source
+    part_path: Path
+    num_frames: int
+    episode_lengths: list[int]
+    sha256: str
+    original_size: tuple[int, int] | None  # (height, width) before processing
+    source_fps: float | None
+    fps: float | None
+    decoded_frames: int
+    sidecar_path: Path | None = None
+
+
+def natural_key(path: Path | str) -> list:
+    """Sort key that puts frame_2 before frame_10."""
+    name = Path(path).name.lower()
+    return [int(tok) if tok.isdigit() else tok for tok in re.split(r"(\d+)", name)]
+
+
+def discover_sources(paths: Sequence[str | os.PathLike]) -> tuple[list[Source], list[tuple[Path, str]]]:
+    """Sources under the given paths (folders searched recursively), and files ignored, with reasons.
+
+    Raises :class:`UserError` for a path that does not exist, a folder with nothing to ingest,
+    and a non-image file inside a folder of images.
+    """
+    sources: list[Source] = []
+    ignored: list[tuple[Path, str]] = []
+    for raw in paths:
+        p = Path(raw)
+        if not p.exists():
+            raise UserError(f"{p}: no such file or folder; check the path")
+        if p.is_file():
+            kind = _file_kind(p)
+            if kind is None:
+                if p.suffix.lower() in IMAGE_EXTS:
+                    raise UserError(f"{p}: a single image is not a recording; give the folder that holds the frames")
+                raise UserError(
+                    f"{p}: unsupported file type {p.suffix or '(none)'}; give videos "
+                    f"({', '.join(sorted(VIDEO_EXTS))}), image folders, or .npy/.npz arrays"
+                )
+            sources.append(Source(kind, p))
+            continue
+        found_before = len(sources)
+        for dirpath, dirnames, filenames in os.walk(p):
+            dirnames[:] = sorted((d for d in dirnames if not d.startswith(".")), key=natural_key)
+            d = Path(dirpath)
+            files = sorted((d / f for f in filenames if not f.startswith(".")), key=natural_key)
+            images = [f for f in files if f.suffix.lower() in IMAGE_EXTS]
+            others = [f for f in files if f.suffix.lower() not in IMAGE_EXTS]
+            for f in others:
+                kind = _file_kind(f)
+                if kind is not None:
+                    sources.append(Source(kind, f))
+                elif images:
+                    raise BadSourceError(
+                        f"{f}: not an image, in the image folder {d}; move it out of the folder or delete it"
+                    )
+                else:
+                    ignored.append((f, f"unsupported file type {f.suffix or '(none)'}"))
+            if images:
+                sources.append(Source("images", d, tuple(images)))
+        if len(sources) == found_before:
+            what = "is empty" if not any(p.iterdir()) else "holds no videos, image folders or .npy/.npz arrays"
+            raise UserError(f"{p}: the folder {what}; nothing to ingest")
+    return sources, ignored
+
+
+def _file_kind(p: Path) -> str | None:
+    ext = p.suffix.lower()
+    if ext in VIDEO_EXTS:
+        return "video"
+    if ext in ARRAY_EXTS:
+        return "array"
+    return None
+
+
+# ---------------------------------------------------------------------------------------------
+# Frame iterators: each yields raw frames (any supported layout) and reports metadata.
+
+
+class _Meta:
+    def __init__(self) -> None:
+        self.source_fps: float | None = None
+        self.reported_frames: int | None = None
+        self.terminals: np.ndarray | None = None
+        self.sidecar: dict[str, np.ndarray] = {}
+        self.bgr = False
+
+
+def _iter_video(path: Path, meta: _Meta) -> Iterator[np.ndarray]:
+    if path.suffix.lower() == ".gif":
+        yield from _iter_gif(path, meta)
+        return
+    if path.stat().st_size == 0:
+        raise BadSourceError(f"{path}: the file is empty (zero frames); remove it")
+    cap = cv2.VideoCapture(str(path), cv2.CAP_FFMPEG)
+    try:
+        if not cap.isOpened():
+            raise BadSourceError(f"{path}: cannot open the video (unreadable, corrupt or truncated); re-encode or remove it")
+        fps = cap.get(cv2.CAP_PROP_FPS)
+        meta.source_fps = float(fps) if fps and np.isfinite(fps) and 0 < fps < 1000 else None
+        count = int(cap.get(cv2.CAP_PROP_FRAME_COUNT) or 0)
+        meta.reported_frames = count if count > 0 else None
+        meta.bgr = True
+        while True:
+            ok, frame = cap.read()
+            if not ok:
+                break
+            yield frame
+    finally:
+        cap.release()
+
+
+def _iter_gif(path: Path, meta: _Meta) -> Iterator[np.ndarray]:
+    from PIL import Image, ImageSequence, UnidentifiedImageError
+
+    try:
+        img = Image.open(path)
+    except (UnidentifiedImageError, OSError) as exc:
+        raise BadSourceError(f"{path}: cannot open the GIF ({exc}); re-encode or remove it") from None
+    with img:
+        durations = []
+        try:
+            for frame in ImageSequence.Iterator(img):
+                durations.append(frame.info.get("duration", 0) or 0)
+                yield np.asarray(frame.convert("RGB"))
+        except (OSError, ValueError, EOFError) as exc:
+            raise BadSourceError(f"{path}: the GIF is corrupt or truncated ({exc}); re-encode or remove it") from None
+        mean_ms = float(np.mean(durations)) if durations else 0.0
+        meta.source_fps = 1000.0 / mean_ms if mean_ms > 0 else None
+
+
+def _iter_images(source: Source, meta: _Meta) -> Iterator[np.ndarray]:
+    meta.bgr = True
+    first_shape: tuple[int, int] | None = None
+    first_file: Path | None = None
+    for f in source.files:
+        frame = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
+        if frame is None:
+            raise BadSourceError(f"{f}: not a readable image (corrupt, truncated or not an image); replace or remove it")
+        h, w = frame.shape[:2]
+        if first_shape is None:
+            first_shape, first_file = (h, w), f
+        elif (h, w) != first_shape and h * first_shape[1] != w * first_shape[0]:
+            raise BadSourceError(
+                f"{f}: frame is {w}x{h} but {first_file.name} is {first_shape[1]}x{first_shape[0]}; "
+                "frames of one folder must share a size (or an aspect ratio); split the folder"
+            )
+        yield frame
+
+
+def _iter_array(path: Path, meta: _Meta) -> Iterator[np.ndarray]:
+    try:
+        if path.suffix.lower() == ".npy":
+            arr = np.load(path, mmap_mode="r", allow_pickle=False)
+        else:
+            with np.load(path, allow_pickle=False) as z:
+                keys = list(z.keys())
+                key = next((k for k in _FRAME_KEYS if k in keys), None)
+                if key is None and len(keys) == 1:
+                    key = keys[0]
+                if key is None:
+                    raise BadSourceError(
+                        f"{path}: no frame array found (keys: {', '.join(keys) or 'none'}); "
+                        f"name it one of {', '.join(_FRAME_KEYS)}"
+                    )
+                arr = z[key]
+                n = len(arr)
+                if "terminals" in keys:
+                    meta.terminals = np.asarray(z["terminals"]).reshape(-1)
+                    if len(meta.terminals) != n:
+                        raise BadSourceError(f"{path}: 'terminals' has {len(meta.terminals)} entries for {n} frames")
+                for k in keys:
+                    if k in _NOT_SIDECAR or k == key:
+                        continue
+                    v = z[k]
+                    if v.ndim >= 1 and len(v) == n and v.dtype.kind in "biuf" and int(np.prod(v.shape[1:])) <= 256:
+                        meta.sidecar[k] = np.asarray(v)
+    except BadSourceError:
+        raise
+    except (ValueError, OSError, EOFError) as exc:
+        raise BadSourceError(f"{path}: cannot read the array file ({exc}); re-save it with numpy") from None
+    except Exception as exc:  # zipfile.BadZipFile and friends
+        raise BadSourceError(f"{path}: cannot read the array file ({type(exc).__name__}: {exc}); re-save it with numpy") from None
+    if arr.ndim not in (3, 4) or (arr.ndim == 4 and arr.shape[3] not in (1, 3, 4)):
+        raise BadSourceError(f"{path}: array shape {arr.shape} is not (N,H,W), (N,H,W,1), (N,H,W,3) or (N,H,W,4)")
+    for i in range(len(arr)):
+        yield arr[i]
+
+
+# ---------------------------------------------------------------------------------------------
+
+
+def source_sha256(source: Source) -> str:
+    """sha256 of the file, or for an image folder the sha256 of its (name, sha256) manifest."""
+    if source.kind != "images":
+        return sha256_file(source.path)
+    h = hashlib.sha256()
+    for f in source.files:
+        h.update(f"{f.name}\0{sha256_file(f)}\n".encode())
+    return h.hexdigest()
+
+
+def _split_lengths(total: int, boundaries: Sequence[int], max_len: int | None) -> list[int]:
+    """Episode lengths from cut points (stops), each further split into chunks of at most max_len."""
+    lengths: list[int] = []
+    start = 0
+    for stop in [*boundaries, total]:
+        if stop <= start:
+            continue
+        n = stop - start
+        if max_len:
+            lengths.extend([max_len] * (n // max_len) + ([n % max_len] if n % max_len else []))
+        else:
+            lengths.append(n)
+        start = stop
+    return lengths
+
+
+def decode_source(source: Source, options: DecodeOptions, part_path: Path) -> SourceResult:
+    """Decode and process one source into ``part_path`` (a .npy of uint8 (T, S, S, 3))."""
+    meta = _Meta()
+    if source.kind == "video":
+        frames = _iter_video(source.path, meta)
+    elif source.kind == "images":
+        frames = _iter_images(source, meta)
+    else:
+        frames = _iter_array(source.path, meta)
+    where = source.path
+    out = NpyAppender(part_path, (options.size, options.size, 3), np.uint8)
+    kept: list[int] = []
+    selector: TimeSelector | None = None
+    original_size = None
+    decoded = 0
+    try:
+        batch: list[np.ndarray] = []
+        for i, raw in enumerate(frames):
+            if selector is None:
+                src_fps = meta.source_fps or options.source_fps
+                try:
+                    selector = TimeSelector(options.stride, options.fps, src_fps)
+                except ValueError as exc:
+                    raise BadSourceError(f"{where}: {exc}") from None
+                original_size = tuple(int(v) for v in np.shape(raw)[:2])
+            decoded += 1
+            if not selector.keep(i):
+                continue
+            try:
+                batch.append(process_frame(raw, options.size, options.fit, bgr=meta.bgr))
+            except FrameFormatError as exc:
+                raise BadSourceError(f"{where}: frame {i}: {exc}") from None
+            kept.append(i)
+            if len(batch) >= 256:
+                out.append(np.stack(batch))
+                batch.clear()
+        if batch:
+            out.append(np.stack(batch))
+        out.close()
+    except BaseException:
+        out.abort()
+        part_path.unlink(missing_ok=True)
+        raise
+    if decoded == 0:
+        part_path.unlink(missing_ok=True)
+        raise BadSourceError(f"{where}: the recording has zero frames; remove it")
+    if (
+        meta.reported_frames
+        and source.path.suffix.lower() in _COUNTED_CONTAINERS
+        and decoded < 0.9 * meta.reported_frames - 1
+    ):
+        part_path.unlink(missing_ok=True)
+        raise BadSourceError(
+            f"{where}: truncated or corrupt video (decoded {decoded} of {meta.reported_frames} frames); re-encode or remove it"
+        )
+    kept_arr = np.asarray(kept, dtype=np.int64)
+    cuts: list[int] = []
+    if meta.terminals is not None:
+        # an episode ends on each frame with terminals == 1; map to positions among kept frames
+        ends = np.flatnonzero(meta.terminals[: decoded] > 0)
+        cuts = sorted({int(np.searchsorted(kept_arr, e, side="right")) for e in ends})
+    lengths = _split_lengths(len(kept), cuts, options.max_episode_len)
+    sidecar_path = None
+    if meta.sidecar:
+        sidecar_path = part_path.with_suffix(".sidecar.npz")
+        np.savez(sidecar_path, **{k: v[kept_arr] for k, v in meta.sidecar.items()})
+    src_fps = meta.source_fps or options.source_fps
+    return SourceResult(
+        source=source,
+        part_path=part_path,
+        num_frames=len(kept),
+        episode_lengths=lengths,
+        sha256=source_sha256(source),
+        original_size=original_size,
+        source_fps=src_fps,
+        fps=selector.output_fps(src_fps) if selector else None,
+        decoded_frames=decoded,
+        sidecar_path=sidecar_path,
+    )
+
+
+def read_frames_rgb(path: str | os.PathLike) -> np.ndarray:
+    """Every frame of one video file, RGB uint8 at native size (for tests and tools)."""
+    meta = _Meta()
+    frames = [to_rgb(f, bgr=meta.bgr) for f in _iter_video(Path(path), meta)]
+    if not frames:
+        raise BadSourceError(f"{path}: the recording has zero frames")
+    return np.stack(frames)

@@ -1,0 +1,118 @@
+"""The on-disk dataset: round trip, validation errors, checksums, atomic writes."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from synthetic import index_frames, tree_bytes
+
+from data_tools.cli import main as data_tools_main
+from vision_mscp.data import DatasetWriter, open_dataset, verify_dataset, write_dataset
+from vision_mscp.data.dataset import NpyAppender
+from vision_mscp.errors import DatasetError, UserError
+
+
+def make(tmp_path, lengths=(5, 1, 7), name="ds", sidecar=True):
+    eps, start = [], 0
+    for n in lengths:
+        eps.append(index_frames(n, start=start))
+        start += n
+    sides = [{"agent_xy": np.arange(n * 2, dtype=np.float32).reshape(n, 2)} for n in lengths] if sidecar else None
+    return write_dataset(tmp_path / name, eps, sidecars=sides, fps=10.0)
+
+
+def test_round_trip_frames_episodes_sidecar_and_info(tmp_path):
+    ds = make(tmp_path)
+    assert ds.num_frames == 13 and ds.num_episodes == 3
+    assert isinstance(ds.frames, np.memmap)  # memory-mapped, not loaded
+    assert ds.episodes.starts.tolist() == [0, 5, 6] and ds.episodes.stops.tolist() == [5, 6, 13]
+    np.testing.assert_array_equal(ds.frames[[12, 0, 7]], np.concatenate([index_frames(13)[[12]], index_frames(13)[[0, 7]]]))
+    assert ds.sidecar("agent_xy").shape == (13, 2)
+    info = json.loads((ds.root / "meta/info.json").read_text())
+    assert info["schema_version"] == 1 and info["fps"] == 10.0
+    assert info["num_frames"] == 13 and info["height"] == 8 and info["writer"]["version"]
+    assert set(info["files"]) == {"frames.npy", "episodes.npy", "sidecar/agent_xy.npy"}
+    assert verify_dataset(ds.root) == []
+
+
+def test_npy_appender_writes_a_standard_npy(tmp_path):
+    rows = np.random.default_rng(0).integers(0, 255, (11, 3, 4, 2), dtype=np.uint8)
+    w = NpyAppender(tmp_path / "a.npy", (3, 4, 2), np.uint8)
+    w.append(rows[:4])
+    w.append(rows[4:])
+    w.close()
+    np.testing.assert_array_equal(np.load(tmp_path / "a.npy"), rows)
+
+
+def test_unknown_schema_version_is_a_clear_error(tmp_path):
+    ds = make(tmp_path)
+    info_path = ds.root / "meta/info.json"
+    info = json.loads(info_path.read_text())
+    info["schema_version"] = 99
+    info_path.write_text(json.dumps(info))
+    with pytest.raises(DatasetError, match="unknown schema version 99"):
+        open_dataset(ds.root)
+
+
+def test_missing_and_truncated_files_are_clear_errors(tmp_path):
+    ds = make(tmp_path)
+    frames = ds.root / "frames.npy"
+    data = frames.read_bytes()
+    frames.write_bytes(data[:-100])
+    with pytest.raises(DatasetError, match=r"frames\.npy: truncated"):
+        open_dataset(ds.root)
+    frames.unlink()
+    with pytest.raises(DatasetError, match=r"frames\.npy: file is missing"):
+        open_dataset(ds.root)
+    (ds.root / "meta/info.json").write_text("{not json")
+    with pytest.raises(DatasetError, match="not valid JSON"):
+        open_dataset(ds.root)
+    with pytest.raises(DatasetError, match="no such dataset"):
+        open_dataset(tmp_path / "nope")
+
+
+def test_check_reports_a_flipped_byte(tmp_path, capsys):
+    ds = make(tmp_path)
+    assert data_tools_main(["check", str(ds.root)]) == 0
+    frames = ds.root / "frames.npy"
+    raw = bytearray(frames.read_bytes())
+    raw[-5] ^= 0xFF
+    frames.write_bytes(bytes(raw))
+    assert open_dataset(ds.root).num_frames == 13  # opening checks sizes only
+    assert data_tools_main(["check", str(ds.root)]) == 1
+    out = capsys.readouterr().out
+    assert "CORRUPT" in out and "frames.npy: sha256 mismatch" in out
+
+
+def test_writer_failure_leaves_nothing_and_existing_dataset_identical(tmp_path):
+    ds = make(tmp_path)
+    before = tree_bytes(ds.root)
+    with pytest.raises(RuntimeError), DatasetWriter(ds.root, 8, 8, overwrite=True) as w:
+        w.add_episode(index_frames(4))
+        raise RuntimeError("boom mid-write")
+    assert tree_bytes(ds.root) == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ds"]  # no temporaries left
+
+
+def test_writer_refuses_existing_output_without_overwrite(tmp_path):
+    make(tmp_path)
+    with pytest.raises(UserError, match="already exists"):
+        DatasetWriter(tmp_path / "ds", 8, 8)
+
+
+def test_writer_append_via_base_copies_and_extends(tmp_path):
+    ds = make(tmp_path)
+    with DatasetWriter(ds.root, 8, 8, base=ds) as w:
+        w.add_episode(index_frames(3, start=13), sidecar={"agent_xy": np.zeros((3, 2), np.float32)})
+    new = open_dataset(ds.root)
+    assert new.num_frames == 16 and new.num_episodes == 4
+    np.testing.assert_array_equal(new.frames[:], index_frames(16))
+
+
+def test_episode_boundaries_must_tile_frames(tmp_path):
+    ds = make(tmp_path, sidecar=False)
+    np.save(ds.root / "episodes.npy", np.array([[0, 5], [6, 13]], np.int64))
+    with pytest.raises(DatasetError, match="do not tile"):
+        open_dataset(ds.root)

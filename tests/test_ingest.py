@@ -1,0 +1,340 @@
+"""data-tools ingest: every source type, frame processing, bad input, atomicity, the other commands."""
+
+from __future__ import annotations
+
+import errno
+import json
+
+import cv2
+import numpy as np
+import pytest
+from synthetic import (
+    frame_index,
+    index_frames,
+    psnr,
+    smooth_frames,
+    tree_bytes,
+    write_image_folder,
+    write_video,
+)
+
+from data_tools import ingest as ingest_mod
+from data_tools.cli import main
+from data_tools.ingest import ingest
+from data_tools.readers import DecodeOptions, natural_key
+from vision_mscp.data import open_dataset
+from vision_mscp.data.dataset import NpyAppender
+from vision_mscp.errors import UserError
+
+
+def run_cli(*args: str) -> int:
+    return main([str(a) for a in args])
+
+
+# ---------------------------------------------------------------- round trips, per source type
+
+
+def test_png_folder_round_trip_is_exact(tmp_path):
+    frames = np.random.default_rng(0).integers(0, 255, (12, 64, 64, 3), dtype=np.uint8)
+    write_image_folder(tmp_path / "rec" / "ep0", frames)
+    assert run_cli("ingest", tmp_path / "rec", "--out", tmp_path / "ds", "-q") == 0
+    ds = open_dataset(tmp_path / "ds")
+    np.testing.assert_array_equal(ds.frames[:], frames)
+    assert ds.num_episodes == 1
+
+
+@pytest.mark.parametrize("ext", ["bmp", "webp", "jpg"])
+def test_other_image_formats(tmp_path, ext):
+    frames = smooth_frames(5)
+    write_image_folder(tmp_path / "rec", frames, ext=ext)
+    ds = open_dataset(ingest([tmp_path / "rec"], tmp_path / "ds", progress=False).out)
+    assert psnr(ds.frames[:], frames) >= (30 if ext == "jpg" else 60)
+
+
+def test_natural_order(tmp_path):
+    folder = tmp_path / "rec"
+    folder.mkdir()
+    order = [0, 1, 2, 10, 11, 20, 100]
+    frames = index_frames(len(order), size=16)
+    for rank, i in enumerate(order):  # written in lexical-unfriendly names
+        cv2.imwrite(str(folder / f"frame_{i}.png"), frames[rank][..., ::-1])
+    assert sorted(["frame_10.png", "frame_2.png", "frame_1.png"], key=natural_key) == [
+        "frame_1.png", "frame_2.png", "frame_10.png"]
+    ds = open_dataset(ingest([folder], tmp_path / "ds", DecodeOptions(size=16), progress=False).out)
+    np.testing.assert_array_equal(frame_index(ds.frames[:]), np.arange(len(order)))
+
+
+@pytest.mark.parametrize(
+    "ext,fourcc", [("mp4", "mp4v"), ("avi", "MJPG"), ("webm", "VP80"), ("mkv", "mp4v"), ("mov", "mp4v"), ("gif", None)]
+)
+def test_video_round_trip_within_codec_loss(tmp_path, ext, fourcc):
+    frames = smooth_frames(24)
+    path = write_video(tmp_path / f"clip.{ext}", frames, fps=12, fourcc=fourcc or "")
+    ds = open_dataset(ingest([path], tmp_path / "ds", progress=False).out)
+    assert ds.num_frames == 24 and ds.num_episodes == 1
+    assert psnr(ds.frames[:], frames) >= 30.0
+    assert ds.fps == pytest.approx(12, rel=0.05)
+    src = ds.info["sources"][0]
+    assert src["kind"] == "video" and src["frames"] == [0, 24] and len(src["sha256"]) == 64
+
+
+@pytest.mark.parametrize("shape_kind", ["rgb", "gray1", "gray", "rgba", "uint16"])
+def test_npy_layouts(tmp_path, shape_kind):
+    rgb = smooth_frames(6, 32, 32)
+    gray = rgb[..., 0]
+    arr = {
+        "rgb": rgb,
+        "gray1": gray[..., None],
+        "gray": gray,
+        "rgba": np.concatenate([rgb, np.full(rgb.shape[:3] + (1,), 7, np.uint8)], axis=3),
+        "uint16": rgb.astype(np.uint16) * 257,
+    }[shape_kind]
+    np.save(tmp_path / "a.npy", arr)
+    ds = open_dataset(ingest([tmp_path / "a.npy"], tmp_path / "ds", DecodeOptions(size=32), progress=False).out)
+    expected = np.repeat(gray[..., None], 3, axis=3) if shape_kind.startswith("gray") else rgb
+    np.testing.assert_array_equal(ds.frames[:], expected)
+
+
+def test_ogbench_npz_splits_on_terminals_and_keeps_actions_out_of_frames(tmp_path):
+    obs = index_frames(25, size=8)
+    terminals = np.zeros(25, np.float32)
+    terminals[[9, 19]] = 1
+    actions = np.arange(50, dtype=np.float32).reshape(25, 2)
+    np.savez(tmp_path / "og.npz", observations=obs, terminals=terminals, actions=actions)
+    ds = open_dataset(ingest([tmp_path / "og.npz"], tmp_path / "ds", DecodeOptions(size=8), progress=False).out)
+    assert ds.episodes.lengths.tolist() == [10, 10, 5]
+    np.testing.assert_array_equal(ds.frames[:], obs)
+    np.testing.assert_array_equal(ds.sidecar("actions"), actions)
+    assert not (ds.root / "frames.npy").read_bytes().count(actions.tobytes())  # not in the passive part
+
+    # export back: OGBench keys, terminals on each episode's last frame
+    assert run_cli("export", ds.root, "--format", "npz", "--out", tmp_path / "out.npz") == 0
+    with np.load(tmp_path / "out.npz") as z:
+        assert set(z.files) == {"observations", "terminals"}
+        np.testing.assert_array_equal(z["observations"], obs)
+        np.testing.assert_array_equal(np.flatnonzero(z["terminals"]), [9, 19, 24])
+
+
+# ---------------------------------------------------------------- frame processing
+
+
+def test_non_square_crop_and_pad(tmp_path):
+    frame = np.zeros((1, 32, 64, 3), np.uint8)
+    frame[:, :, :16] = 200  # left quarter bright: cropped away, kept when padding
+    frame[:, :, 16:48] = 100
+    np.save(tmp_path / "wide.npy", np.repeat(frame, 2, axis=0))
+    crop = open_dataset(ingest([tmp_path / "wide.npy"], tmp_path / "c", DecodeOptions(size=32), progress=False).out)
+    assert np.all(crop.frames[:] == 100)
+    pad = open_dataset(ingest([tmp_path / "wide.npy"], tmp_path / "p", DecodeOptions(size=32, fit="pad"),
+                              progress=False).out)
+    f = pad.frames[0]
+    assert f[:8].max() == 0 and f[-8:].max() == 0  # black bars top and bottom
+    assert f[16, 2, 0] == 200 and f[16, 16, 0] == 100
+
+
+def test_resize_uses_area_interpolation(tmp_path):
+    big = np.random.default_rng(1).integers(0, 255, (2, 128, 128, 3), dtype=np.uint8)
+    np.save(tmp_path / "big.npy", big)
+    ds = open_dataset(ingest([tmp_path / "big.npy"], tmp_path / "ds", progress=False).out)
+    np.testing.assert_array_equal(ds.frames[0], cv2.resize(big[0], (64, 64), interpolation=cv2.INTER_AREA))
+
+
+def test_stride_fps_and_max_episode_len(tmp_path):
+    np.save(tmp_path / "a.npy", index_frames(30, size=8))
+    by_stride = open_dataset(ingest([tmp_path / "a.npy"], tmp_path / "s", DecodeOptions(size=8, stride=4),
+                                    progress=False).out)
+    np.testing.assert_array_equal(frame_index(by_stride.frames[:]), np.arange(0, 30, 4))
+    by_fps = open_dataset(ingest([tmp_path / "a.npy"], tmp_path / "f",
+                                 DecodeOptions(size=8, fps=10, source_fps=30), progress=False).out)
+    np.testing.assert_array_equal(frame_index(by_fps.frames[:]), np.arange(0, 30, 3))
+    assert by_fps.fps == pytest.approx(10)
+    split = open_dataset(ingest([tmp_path / "a.npy"], tmp_path / "m", DecodeOptions(size=8, max_episode_len=8),
+                                progress=False).out)
+    assert split.episodes.lengths.tolist() == [8, 8, 8, 6]
+    assert split.info["sources"][0]["frames"] == [0, 30] and split.info["sources"][0]["episodes"] == [0, 4]
+
+
+def test_fps_without_source_rate_is_an_error(tmp_path):
+    np.save(tmp_path / "a.npy", index_frames(5))
+    with pytest.raises(UserError, match=r"a\.npy: --fps needs the source frame rate"):
+        ingest([tmp_path / "a.npy"], tmp_path / "ds", DecodeOptions(size=8, fps=5), progress=False)
+
+
+def test_workers_give_the_same_dataset(tmp_path):
+    (tmp_path / "rec").mkdir()
+    for i in range(4):
+        write_video(tmp_path / "rec" / f"v{i}.avi", smooth_frames(10, seed=i), fourcc="MJPG")
+    one = open_dataset(ingest([tmp_path / "rec"], tmp_path / "one", workers=1, progress=False).out)
+    two = open_dataset(ingest([tmp_path / "rec"], tmp_path / "two", workers=2, progress=False).out)
+    np.testing.assert_array_equal(one.frames[:], two.frames[:])
+    assert [s["path"] for s in one.info["sources"]] == [s["path"] for s in two.info["sources"]]
+
+
+# ---------------------------------------------------------------- bad input: one line, non-zero exit, nothing written
+
+
+def expect_cli_error(capsys, args, *needles):
+    rc = run_cli(*args)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc != 0
+    assert len(err) == 1 and err[0].startswith("error: "), err
+    for n in needles:
+        assert n in err[0], err[0]
+    return err[0]
+
+
+def test_bad_inputs_each_give_one_line(tmp_path, capsys):
+    out = tmp_path / "ds"
+    corrupt = tmp_path / "corrupt.mp4"
+    corrupt.write_bytes(np.random.default_rng(0).integers(0, 255, 4000, dtype=np.uint8).tobytes())
+    expect_cli_error(capsys, ["ingest", corrupt, "--out", out], "corrupt.mp4", "cannot open")
+
+    empty_video = tmp_path / "empty.mp4"
+    empty_video.write_bytes(b"")
+    expect_cli_error(capsys, ["ingest", empty_video, "--out", out], "empty.mp4", "zero frames")
+    np.save(tmp_path / "zero.npy", np.zeros((0, 8, 8, 3), np.uint8))
+    expect_cli_error(capsys, ["ingest", tmp_path / "zero.npy", "--out", out], "zero.npy", "zero frames")
+
+    full = write_video(tmp_path / "full.avi", smooth_frames(60), fourcc="MJPG")
+    truncated = tmp_path / "truncated.avi"
+    truncated.write_bytes(full.read_bytes()[: full.stat().st_size // 2])
+    expect_cli_error(capsys, ["ingest", truncated, "--out", out], "truncated.avi", "truncated")
+
+    folder = write_image_folder(tmp_path / "imgs", smooth_frames(3))
+    (folder / "notes.txt").write_text("not a frame")
+    expect_cli_error(capsys, ["ingest", folder, "--out", out], "notes.txt", "not an image")
+
+    bad_png = write_image_folder(tmp_path / "imgs2", smooth_frames(3))
+    (bad_png / "frame_1.png").write_bytes(b"\x89PNG garbage")
+    expect_cli_error(capsys, ["ingest", bad_png, "--out", out], "frame_1.png", "not a readable image")
+
+    (tmp_path / "nothing").mkdir()
+    expect_cli_error(capsys, ["ingest", tmp_path / "nothing", "--out", out], "nothing", "empty")
+
+    sizes = write_image_folder(tmp_path / "sizes", smooth_frames(2, 32, 32))
+    cv2.imwrite(str(sizes / "frame_9.png"), smooth_frames(1, 32, 48)[0])
+    expect_cli_error(capsys, ["ingest", sizes, "--out", out], "frame_9.png", "share a size")
+
+    assert not out.exists()
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".tmp-")]
+
+
+def test_same_aspect_different_sizes_are_resized_equal(tmp_path):
+    folder = write_image_folder(tmp_path / "mixed", smooth_frames(2, 64, 64))
+    cv2.imwrite(str(folder / "frame_2.png"), smooth_frames(1, 128, 128)[0])
+    ds = open_dataset(ingest([folder], tmp_path / "ds", progress=False).out)
+    assert ds.num_frames == 3
+
+
+def test_existing_output_refused_unless_overwrite(tmp_path, capsys):
+    np.save(tmp_path / "a.npy", index_frames(4))
+    np.save(tmp_path / "b.npy", index_frames(6))
+    assert run_cli("ingest", tmp_path / "a.npy", "--out", tmp_path / "ds", "--size", 8, "-q") == 0
+    expect_cli_error(capsys, ["ingest", tmp_path / "b.npy", "--out", tmp_path / "ds", "--size", 8], "already exists",
+                     "--overwrite")
+    assert run_cli("ingest", tmp_path / "b.npy", "--out", tmp_path / "ds", "--size", 8, "--overwrite", "-q") == 0
+    assert open_dataset(tmp_path / "ds").num_frames == 6
+
+
+def test_full_disk_is_a_clean_error(tmp_path, monkeypatch, capsys):
+    np.save(tmp_path / "a.npy", index_frames(4))
+    existing = ingest([tmp_path / "a.npy"], tmp_path / "ds", DecodeOptions(size=8), progress=False)
+    before = tree_bytes(tmp_path / existing.out)
+    real_append = NpyAppender.append
+
+    def append_until_full(self, rows):
+        if self.rows >= 4:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        real_append(self, rows)
+
+    monkeypatch.setattr(NpyAppender, "append", append_until_full)
+    expect_cli_error(capsys, ["ingest", tmp_path / "a.npy", "--out", tmp_path / "ds", "--size", 8, "--append"],
+                     "no space left", "ds")
+    assert tree_bytes(tmp_path / "ds") == before
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".tmp-")]
+
+
+# ---------------------------------------------------------------- atomicity, skip-bad, append
+
+
+def test_failure_mid_ingest_leaves_no_output_and_existing_dataset_identical(tmp_path, monkeypatch):
+    rec = tmp_path / "rec"
+    rec.mkdir()
+    for i in range(3):
+        np.save(rec / f"a{i}.npy", index_frames(5, start=5 * i))
+    (rec / "a3.npy").write_bytes(b"corrupt")  # the last source fails after the others decoded
+    with pytest.raises(UserError, match="a3.npy"):
+        ingest([rec], tmp_path / "new", DecodeOptions(size=8), progress=False)
+    assert not (tmp_path / "new").exists()
+
+    (rec / "a3.npy").unlink()
+    ingest([rec], tmp_path / "ds", DecodeOptions(size=8), progress=False)
+    before = tree_bytes(tmp_path / "ds")
+    (rec / "z.npy").write_bytes(b"corrupt")
+    for flags in ({"append": True}, {"overwrite": True}):
+        with pytest.raises(UserError, match="z.npy"):
+            ingest([rec], tmp_path / "ds", DecodeOptions(size=8), progress=False, **flags)
+        assert tree_bytes(tmp_path / "ds") == before
+
+    # a crash while the dataset itself is being assembled (after decoding)
+    def explode(*a, **k):
+        raise RuntimeError("killed while writing")
+
+    (rec / "z.npy").unlink()
+    monkeypatch.setattr(ingest_mod.DatasetWriter, "add_episode", explode)
+    with pytest.raises(RuntimeError):
+        ingest([rec], tmp_path / "ds", DecodeOptions(size=8), progress=False, append=True)
+    assert tree_bytes(tmp_path / "ds") == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ds", "rec"]
+
+
+def test_skip_bad_goes_on_and_lists_what_it_skipped(tmp_path, capsys):
+    rec = tmp_path / "rec"
+    rec.mkdir()
+    np.save(rec / "good.npy", index_frames(5))
+    (rec / "bad.npy").write_bytes(b"corrupt")
+    assert run_cli("ingest", rec, "--out", tmp_path / "ds", "--size", 8, "--skip-bad", "--json", "-q") == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["frames"] == 5 and summary["files"] == 1
+    assert [s["path"].endswith("bad.npy") for s in summary["skipped"]] == [True]
+    assert open_dataset(tmp_path / "ds").num_frames == 5
+
+
+def test_append_adds_episodes_and_provenance(tmp_path):
+    np.save(tmp_path / "a.npy", index_frames(4))
+    np.save(tmp_path / "b.npy", index_frames(6, start=4))
+    ingest([tmp_path / "a.npy"], tmp_path / "ds", DecodeOptions(size=8), progress=False)
+    s = ingest([tmp_path / "b.npy"], tmp_path / "ds", DecodeOptions(size=8), progress=False, append=True)
+    assert (s.frames, s.total_frames, s.total_episodes) == (6, 10, 2)
+    ds = open_dataset(tmp_path / "ds")
+    np.testing.assert_array_equal(frame_index(ds.frames[:]), np.arange(10))
+    assert [src["frames"] for src in ds.info["sources"]] == [[0, 4], [4, 10]]
+    assert run_cli("check", ds.root) == 0
+
+
+# ---------------------------------------------------------------- inspect and preview
+
+
+def test_inspect_json_and_text(tmp_path, capsys):
+    np.save(tmp_path / "a.npy", index_frames(7))
+    ingest([tmp_path / "a.npy"], tmp_path / "ds", DecodeOptions(size=8, max_episode_len=3), progress=False)
+    assert run_cli("inspect", tmp_path / "ds", "--json") == 0
+    d = json.loads(capsys.readouterr().out)
+    assert (d["frames"], d["episodes"], d["height"], d["width"]) == (7, 3, 8, 8)
+    assert d["episode_length"]["max"] == 3 and d["episode_length"]["min"] == 1
+    assert run_cli("inspect", tmp_path / "ds") == 0
+    assert "episodes  3" in capsys.readouterr().out
+
+
+def test_preview_png_and_mp4(tmp_path):
+    frames = smooth_frames(20)
+    write_image_folder(tmp_path / "rec" / "e0", frames)
+    write_image_folder(tmp_path / "rec" / "e1", frames[::-1])
+    ingest([tmp_path / "rec"], tmp_path / "ds", progress=False)
+    assert run_cli("preview", tmp_path / "ds", "--out", tmp_path / "sheet.png", "--per-row", 5) == 0
+    sheet = cv2.imread(str(tmp_path / "sheet.png"))
+    assert sheet.shape[0] > 2 * 128 and sheet.shape[1] > 5 * 128  # 2 rows, 5 tiles of 2x-scaled frames
+    assert sheet.std() > 10
+    assert run_cli("preview", tmp_path / "ds", "--out", tmp_path / "v.mp4") == 0
+    cap = cv2.VideoCapture(str(tmp_path / "v.mp4"))
+    assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 40

@@ -1,0 +1,104 @@
+"""The goal-relabelling sampler's invariants, on datasets built here."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from synthetic import frame_index, index_frames
+
+from vision_mscp.data import EpisodeIndex, GoalSampler, write_dataset
+
+LENGTHS = (40, 1, 3, 120, 2, 60)
+
+
+@pytest.fixture
+def dataset(tmp_path):
+    eps, start = [], 0
+    for n in LENGTHS:
+        eps.append(index_frames(n, start=start))
+        start += n
+    return write_dataset(tmp_path / "ds", eps)
+
+
+def episode_of(ds, idx):
+    return np.searchsorted(ds.episodes.stops, idx, side="right")
+
+
+def test_indices_stay_in_episode_and_follow_the_scheme(dataset):
+    s = GoalSampler.from_dataset(dataset, gamma=0.9, seed=0)
+    b = s.sample_indices(20000, ks=(1, 3, 25))
+    ep = episode_of(dataset, b.idx)
+    last = dataset.episodes.stops[ep] - 1
+    assert np.all(b.idx < last), "t must have a successor in its episode"
+    assert np.all(episode_of(dataset, b.next_idx) == ep) and np.all(b.next_idx == b.idx + 1)
+    # episodes of length 1 can never provide a transition
+    one = dataset.episodes.starts[np.asarray(LENGTHS) == 1]
+    assert not np.isin(b.idx, one).any()
+    # planner goals: uniform over the future (t, last] of the same episode
+    assert np.all(b.planner_goal_idx > b.idx) and np.all(b.planner_goal_idx <= last)
+    for k, tgt in b.target_idx.items():
+        np.testing.assert_array_equal(tgt, np.minimum(b.idx + k, b.planner_goal_idx))
+        assert np.all(episode_of(dataset, tgt) == ep)
+    # reward 0 iff goal index == current index, mask 0 there
+    success = b.value_goal_idx == b.idx
+    np.testing.assert_array_equal(b.rewards, np.where(success, 0.0, -1.0).astype(np.float32))
+    np.testing.assert_array_equal(b.masks, np.where(success, 0.0, 1.0).astype(np.float32))
+
+
+def test_value_goal_mixture_proportions(dataset):
+    s = GoalSampler.from_dataset(dataset, gamma=0.9, seed=1)
+    b = s.sample_indices(40000)
+    ep = episode_of(dataset, b.idx)
+    same_ep_future = (episode_of(dataset, b.value_goal_idx) == ep) & (b.value_goal_idx > b.idx)
+    current = b.value_goal_idx == b.idx
+    assert abs(current.mean() - 0.2) < 0.02  # 0.2 current (+ a tiny chance from random goals)
+    # future goals w.p. 0.5, plus random goals that happen to land in the same future
+    assert 0.5 <= same_ep_future.mean() < 0.5 + 0.3 * 0.25
+    elsewhere = ~current & ~same_ep_future
+    assert abs(elsewhere.mean() - 0.3) < 0.08
+    assert (episode_of(dataset, b.value_goal_idx[elsewhere]) != ep[elsewhere]).mean() > 0.5
+
+
+def test_future_offsets_are_geometric(tmp_path):
+    ds = write_dataset(tmp_path / "long", [index_frames(5000)])
+    s = GoalSampler.from_dataset(ds, gamma=0.9, p_current=0.0, p_future=1.0, p_random=0.0, seed=2)
+    b = s.sample_indices(20000)
+    offsets = b.value_goal_idx - b.idx
+    unclipped = b.idx < 4000  # far from the episode end, the geometric offset is not clipped
+    assert offsets.min() >= 1
+    assert abs(offsets[unclipped].mean() - 1 / (1 - 0.9)) < 0.5  # mean of Geometric(p = 1 - gamma)
+
+
+def test_frames_match_indices(dataset):
+    s = GoalSampler.from_dataset(dataset, seed=3)
+    b = s.sample(256, ks=(1, 3))
+    np.testing.assert_array_equal(frame_index(b.observations), b.idx)
+    np.testing.assert_array_equal(frame_index(b.next_observations), b.next_idx)
+    np.testing.assert_array_equal(frame_index(b.value_goals), b.value_goal_idx)
+    np.testing.assert_array_equal(frame_index(b.planner_goals), b.planner_goal_idx)
+    for k in (1, 3):
+        np.testing.assert_array_equal(frame_index(b.targets[k]), b.target_idx[k])
+    assert b.observations.dtype == np.uint8 and b.rewards.dtype == np.float32
+
+
+def test_reproducible_from_seed(dataset):
+    a = GoalSampler.from_dataset(dataset, seed=7).sample(64, ks=(3,))
+    b = GoalSampler.from_dataset(dataset, seed=7).sample(64, ks=(3,))
+    c = GoalSampler.from_dataset(dataset, seed=8).sample(64, ks=(3,))
+    np.testing.assert_array_equal(a.observations, b.observations)
+    np.testing.assert_array_equal(a.target_idx[3], b.target_idx[3])
+    assert not np.array_equal(a.idx, c.idx)
+
+
+def test_works_on_in_memory_arrays_of_states_for_replay():
+    states = np.arange(30, dtype=np.float32)[:, None].repeat(4, axis=1)
+    eps = EpisodeIndex(np.array([0, 10]), np.array([10, 30]))
+    b = GoalSampler(states, eps, seed=0).sample(500, ks=(2,))
+    np.testing.assert_array_equal(b.observations[:, 0], b.idx)
+    assert np.all((b.idx < 10) == (b.targets[2][:, 0] < 10))
+
+
+def test_rejects_data_without_transitions(tmp_path):
+    ds = write_dataset(tmp_path / "singletons", [index_frames(1), index_frames(1, start=1)])
+    with pytest.raises(ValueError, match="two or more frames"):
+        GoalSampler.from_dataset(ds)

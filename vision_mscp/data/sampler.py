@@ -1,0 +1,146 @@
+"""Goal-relabelled batches from frame sequences: the one sampler for offline data and replay.
+
+The scheme (ALGORITHM.md, "Notation"; paper Sec. 4 and Appendix C):
+
+* ``t`` is uniform over frames that have a successor in their episode (so s_{t+1} exists);
+* **value goals** (for V, Eq. 5): the current state w.p. 0.2, a future state of the same
+  episode w.p. 0.5 with a geometric offset (p = 1 - gamma, clipped to the episode's last
+  frame), a uniformly random dataset state w.p. 0.3;
+* reward is 0 iff the value-goal index equals ``t``, else -1; the mask is 0 at the goal;
+* **planner goals** (for the SCPs, Eq. 6): uniform over the episode's future ``(t, last]``;
+* the k-step target index is ``min(t + k, planner_goal_index)``, for every requested k.
+
+Everything is vectorised over the batch (no Python loop per sample), reproducible from a seed,
+and never crosses an episode boundary (except the random value goals, by design).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from vision_mscp.data.dataset import EpisodeIndex, PassiveDataset
+
+
+@dataclass
+class GoalBatch:
+    """One goal-relabelled batch. Frame fields are uint8 (B, H, W, 3) (or (B, D) for states)."""
+
+    idx: np.ndarray
+    next_idx: np.ndarray
+    value_goal_idx: np.ndarray
+    planner_goal_idx: np.ndarray
+    target_idx: dict[int, np.ndarray]
+    rewards: np.ndarray
+    masks: np.ndarray
+    observations: np.ndarray | None = None
+    next_observations: np.ndarray | None = None
+    value_goals: np.ndarray | None = None
+    planner_goals: np.ndarray | None = None
+    targets: dict[int, np.ndarray] = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return len(self.idx)
+
+
+class GoalSampler:
+    """Samples :class:`GoalBatch` es from ``frames`` split into episodes.
+
+    Args:
+        frames: array-like of N frames supporting fancy indexing (a memmap, an ndarray, or a
+            replay buffer's storage).
+        episodes: boundaries tiling [0, N).
+        gamma: discount; the future-goal offset is Geometric(1 - gamma).
+        p_current, p_future, p_random: value-goal mixture (must sum to 1).
+        seed: seed of the sampler's own generator (reproducible batches).
+    """
+
+    def __init__(
+        self,
+        frames,
+        episodes: EpisodeIndex,
+        gamma: float = 0.99,
+        p_current: float = 0.2,
+        p_future: float = 0.5,
+        p_random: float = 0.3,
+        seed: int | None = 0,
+    ):
+        if not np.isclose(p_current + p_future + p_random, 1.0):
+            raise ValueError(f"value-goal probabilities must sum to 1, got {p_current} + {p_future} + {p_random}")
+        if not 0.0 <= gamma < 1.0:
+            raise ValueError(f"gamma must be in [0, 1), got {gamma}")
+        self.frames = frames
+        self.gamma = float(gamma)
+        self.p_current, self.p_future, self.p_random = float(p_current), float(p_future), float(p_random)
+        self.rng = np.random.default_rng(seed)
+        self.set_episodes(episodes, num_frames=len(frames))
+
+    @classmethod
+    def from_dataset(cls, dataset: PassiveDataset, **kwargs) -> GoalSampler:
+        """A sampler over an opened :class:`PassiveDataset`."""
+        return cls(dataset.frames, dataset.episodes, **kwargs)
+
+    def set_episodes(self, episodes: EpisodeIndex, num_frames: int) -> None:
+        """(Re)index the episodes, e.g. after a replay buffer has grown."""
+        self.num_frames = int(num_frames)
+        self.episodes = episodes
+        _, self.last_of = episodes.per_frame(self.num_frames)
+        # frames with a successor in their episode: t < last frame of the episode
+        self.valid_idx = np.flatnonzero(np.arange(self.num_frames) < self.last_of)
+        if len(self.valid_idx) == 0:
+            raise ValueError("no episode has two or more frames: nothing to sample transitions from")
+
+    def sample_indices(self, batch_size: int, ks: Sequence[int] = (1,)) -> GoalBatch:
+        """Indices, rewards and masks only (no frames gathered)."""
+        rng = self.rng
+        idx = self.valid_idx[rng.integers(0, len(self.valid_idx), size=batch_size)]
+        last = self.last_of[idx]
+        next_idx = idx + 1
+
+        # Value goals: current w.p. p_current, geometric future w.p. p_future, random otherwise.
+        u = rng.random(batch_size)
+        offset = rng.geometric(1.0 - self.gamma, size=batch_size) if self.gamma > 0 else np.ones(batch_size, np.int64)
+        future_goal = np.minimum(idx + offset, last)
+        random_goal = rng.integers(0, self.num_frames, size=batch_size)
+        value_goal = np.where(
+            u < self.p_current, idx, np.where(u < self.p_current + self.p_future, future_goal, random_goal)
+        )
+        success = value_goal == idx  # index equality, not pixel equality
+        rewards = success.astype(np.float32) - 1.0  # 0 at the goal, else -1
+        masks = 1.0 - success.astype(np.float32)  # no bootstrap at the goal
+
+        # Planner goals: uniform over the future (t, last].
+        w = rng.random(batch_size)
+        planner_goal = np.round(next_idx * (1.0 - w) + last * w).astype(np.int64)
+        target_idx = {int(k): np.minimum(idx + int(k), planner_goal) for k in ks}
+        for k in target_idx:
+            if k < 1:
+                raise ValueError(f"target offsets must be >= 1, got {k}")
+        return GoalBatch(
+            idx=idx,
+            next_idx=next_idx,
+            value_goal_idx=value_goal,
+            planner_goal_idx=planner_goal,
+            target_idx=target_idx,
+            rewards=rewards,
+            masks=masks,
+        )
+
+    def gather(self, idx: np.ndarray) -> np.ndarray:
+        """Frames at ``idx``: one fancy-indexing gather (a memmap reads only those pages)."""
+        return self.frames[idx]
+
+    def sample(self, batch_size: int, ks: Sequence[int] = (1,)) -> GoalBatch:
+        """A batch with s_t, s_{t+1}, g (value and planner) and s_{min(t+k, g)} for each k."""
+        b = self.sample_indices(batch_size, ks)
+        ks_sorted = sorted(b.target_idx)
+        all_idx = np.concatenate(
+            [b.idx, b.next_idx, b.value_goal_idx, b.planner_goal_idx] + [b.target_idx[k] for k in ks_sorted]
+        )
+        frames = self.gather(all_idx)
+        parts = np.split(frames, 4 + len(ks_sorted))
+        b.observations, b.next_observations, b.value_goals, b.planner_goals = parts[:4]
+        b.targets = {k: parts[4 + i] for i, k in enumerate(ks_sorted)}
+        return b
