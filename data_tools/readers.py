@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import hashlib
 import os
+import queue
 import re
+import threading
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -254,6 +256,47 @@ def _iter_array(path: Path, meta: _Meta) -> Iterator[np.ndarray]:
 # ---------------------------------------------------------------------------------------------
 
 
+_END = object()
+
+
+def prefetch(frames: Iterator[np.ndarray], depth: int = 32) -> Iterator[np.ndarray]:
+    """Run a frame iterator in a background thread, ``depth`` frames ahead.
+
+    OpenCV releases the GIL while decoding and resizing, so decoding the next frames overlaps
+    with processing the current one. Exceptions from the decoder are re-raised here.
+    """
+    q: queue.Queue = queue.Queue(maxsize=depth)
+    stop = threading.Event()
+
+    def produce() -> None:
+        try:
+            for f in frames:
+                if stop.is_set():
+                    return
+                q.put(f)
+            q.put(_END)
+        except BaseException as exc:  # handed to the consumer
+            q.put(exc)
+
+    thread = threading.Thread(target=produce, name="frame-prefetch", daemon=True)
+    thread.start()
+    try:
+        while True:
+            item = q.get()
+            if item is _END:
+                return
+            if isinstance(item, BaseException):
+                raise item
+            yield item
+    finally:
+        stop.set()
+        while thread.is_alive():  # unblock a producer waiting on a full queue
+            try:
+                q.get_nowait()
+            except queue.Empty:
+                thread.join(timeout=0.01)
+
+
 def source_sha256(source: Source) -> str:
     """sha256 of the file, or for an image folder the sha256 of its (name, sha256) manifest."""
     if source.kind != "images":
@@ -284,13 +327,13 @@ def decode_source(source: Source, options: DecodeOptions, part_path: Path) -> So
     """Decode and process one source into ``part_path`` (a .npy of uint8 (T, S, S, 3))."""
     meta = _Meta()
     if source.kind == "video":
-        frames = _iter_video(source.path, meta)
+        frames = prefetch(_iter_video(source.path, meta))
     elif source.kind == "images":
         frames = _iter_images(source, meta)
     else:
         frames = _iter_array(source.path, meta)
     where = source.path
-    out = NpyAppender(part_path, (options.size, options.size, 3), np.uint8)
+    out = NpyAppender(part_path, (options.size, options.size, 3), np.uint8, fsync=False)  # a temporary
     kept: list[int] = []
     selector: TimeSelector | None = None
     original_size = None

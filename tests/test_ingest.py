@@ -132,11 +132,15 @@ def test_non_square_crop_and_pad(tmp_path):
     assert f[16, 2, 0] == 200 and f[16, 16, 0] == 100
 
 
-def test_resize_uses_area_interpolation(tmp_path):
-    big = np.random.default_rng(1).integers(0, 255, (2, 128, 128, 3), dtype=np.uint8)
+@pytest.mark.parametrize("side", [256, 96])  # a power-of-two scale (fast path) and a general one
+def test_resize_uses_area_interpolation(tmp_path, side):
+    big = np.random.default_rng(1).integers(0, 255, (2, side, side, 3), dtype=np.uint8)
     np.save(tmp_path / "big.npy", big)
     ds = open_dataset(ingest([tmp_path / "big.npy"], tmp_path / "ds", progress=False).out)
-    np.testing.assert_array_equal(ds.frames[0], cv2.resize(big[0], (64, 64), interpolation=cv2.INTER_AREA))
+    area = cv2.resize(big[0], (64, 64), interpolation=cv2.INTER_AREA).astype(int)
+    box = big[0].reshape(64, side // 64, 64, side // 64, 3).mean(axis=(1, 3)) if side % 64 == 0 else area
+    assert np.abs(ds.frames[0].astype(int) - area).max() <= (1 if side == 256 else 0)
+    assert np.abs(ds.frames[0] - box).max() <= 1.0  # each pixel is its block's mean
 
 
 def test_stride_fps_and_max_episode_len(tmp_path):

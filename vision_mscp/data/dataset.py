@@ -289,8 +289,9 @@ class NpyAppender:
 
     _HEADER_BYTES = 256  # room for any shape we write; version-1 headers are padded to this
 
-    def __init__(self, path: Path, row_shape: tuple[int, ...], dtype: np.dtype):
+    def __init__(self, path: Path, row_shape: tuple[int, ...], dtype: np.dtype, fsync: bool = True):
         self.path = path
+        self.fsync = fsync
         self.row_shape = tuple(row_shape)
         self.dtype = np.dtype(dtype)
         self.rows = 0
@@ -318,7 +319,8 @@ class NpyAppender:
         self._f.seek(0)
         self._f.write(blob)
         self._f.flush()
-        os.fsync(self._f.fileno())
+        if self.fsync:
+            os.fsync(self._f.fileno())
         self._f.close()
 
     def abort(self) -> None:
