@@ -20,6 +20,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from data_tools.collect import COLLECTION_MARKER, read_collection_truth
 from data_tools.frames import FrameFormatError, TimeSelector, process_frame, to_rgb
 from vision_mscp.data.dataset import NpyAppender, sha256_file
 from vision_mscp.errors import UserError
@@ -46,6 +47,7 @@ class Source:
     kind: str  # "video", "images" or "array"
     path: Path
     files: tuple[Path, ...] = ()  # the frames of an image folder, in natural order
+    truth: Path | None = None  # ground truth of a recording made by data-tools collect
 
 
 @dataclass(frozen=True)
@@ -103,11 +105,14 @@ def discover_sources(paths: Sequence[str | os.PathLike]) -> tuple[list[Source], 
                     f"{p}: unsupported file type {p.suffix or '(none)'}; give videos "
                     f"({', '.join(sorted(VIDEO_EXTS))}), image folders, or .npy/.npz arrays"
                 )
-            sources.append(Source(kind, p))
+            sources.append(Source(kind, p, truth=read_collection_truth(p)))
             continue
         found_before = len(sources)
         for dirpath, dirnames, filenames in os.walk(p):
             dirnames[:] = sorted((d for d in dirnames if not d.startswith(".")), key=natural_key)
+            if COLLECTION_MARKER in filenames:  # a collection: frames/ are recordings, ground_truth/ is not
+                dirnames[:] = [d for d in dirnames if d != "ground_truth"]
+                filenames = [f for f in filenames if f != COLLECTION_MARKER]
             d = Path(dirpath)
             files = sorted((d / f for f in filenames if not f.startswith(".")), key=natural_key)
             images = [f for f in files if f.suffix.lower() in IMAGE_EXTS]
@@ -124,6 +129,9 @@ def discover_sources(paths: Sequence[str | os.PathLike]) -> tuple[list[Source], 
                     ignored.append((f, f"unsupported file type {f.suffix or '(none)'}"))
             if images:
                 sources.append(Source("images", d, tuple(images)))
+        sources[found_before:] = [
+            Source(s.kind, s.path, s.files, read_collection_truth(s.path)) for s in sources[found_before:]
+        ]
         if len(sources) == found_before:
             what = "is empty" if not any(p.iterdir()) else "holds no videos, image folders or .npy/.npz arrays"
             raise UserError(f"{p}: the folder {what}; nothing to ingest")
@@ -378,6 +386,15 @@ def decode_source(source: Source, options: DecodeOptions, part_path: Path) -> So
         raise BadSourceError(
             f"{where}: truncated or corrupt video (decoded {decoded} of {meta.reported_frames} frames); re-encode or remove it"
         )
+    if source.truth is not None:
+        with np.load(source.truth) as z:
+            meta.sidecar = {k: z[k] for k in z.files}
+        bad = [k for k, v in meta.sidecar.items() if len(v) != decoded]
+        if bad:
+            raise BadSourceError(
+                f"{source.truth}: ground truth {bad[0]!r} has {len(meta.sidecar[bad[0]])} rows for {decoded} "
+                "decoded frames; the collection is inconsistent, collect it again"
+            )
     kept_arr = np.asarray(kept, dtype=np.int64)
     cuts: list[int] = []
     if meta.terminals is not None:

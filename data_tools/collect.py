@@ -1,0 +1,310 @@
+"""``data-tools collect``: record what a camera would have seen in our environments.
+
+Frames only go into the recordings; ground truth (agent cells or positions, actions, level ids)
+goes into a separate sidecar. Output formats:
+
+* ``dataset``: a passive dataset directly (ground truth in its sidecar);
+* ``mp4`` / ``png``: a *collection* folder::
+
+      OUT/collect.json              what was collected, and how
+      OUT/frames/episode_00000.mp4  (or OUT/frames/episode_00000/frame_00000.png ...)
+      OUT/ground_truth/episode_00000.npz
+
+  ``data-tools ingest OUT`` reads a collection's frames and attaches its ground truth as the
+  dataset's sidecar, so collect -> mp4 -> ingest keeps episodes and ground truth aligned.
+
+Policies: ``random`` (uniform actions) and ``noisy-oracle``: in the maze a shortest-path walk
+to random goal cells, re-targeted each time one is reached, with epsilon-random actions; in the
+MuJoCo mazes the waypoint-following controller to a random goal with Gaussian action noise.
+"""
+
+from __future__ import annotations
+
+import argparse
+import concurrent.futures as cf
+import json
+import multiprocessing as mp
+import os
+import shutil
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from vision_mscp import __version__
+from vision_mscp.atomic import atomic_write_json, make_temp_dir_beside, replace_dir
+from vision_mscp.data.dataset import DatasetWriter
+from vision_mscp.errors import UserError
+
+COLLECTION_MARKER = "collect.json"
+FORMATS = ("dataset", "mp4", "png")
+POLICIES = ("random", "noisy-oracle")
+
+
+@dataclass(frozen=True)
+class CollectConfig:
+    """What to collect (the command-line flags of ``data-tools collect``)."""
+
+    env: str
+    levels: int = 10
+    episodes: int = 20
+    max_steps: int = 200
+    policy: str = "noisy-oracle"
+    epsilon: float = 0.25
+    action_noise: float = 0.3
+    split: str = "train"
+    start_level: int = 0
+    seed: int = 0
+    frame_size: int = 64
+    fps: float = 15.0
+    video_scale: int = 4
+
+
+def _is_maze(env_id: str) -> bool:
+    return "ProcgenMaze" in env_id
+
+
+def episode_level(cfg: CollectConfig, episode: int) -> int:
+    """Level seed of an episode: the levels are visited round-robin."""
+    from vision_mscp.envs.maze_core import level_seeds
+
+    seeds = level_seeds(cfg.split, cfg.levels, cfg.start_level)
+    return int(seeds[episode % len(seeds)])
+
+
+def collect_maze_episode(cfg: CollectConfig, episode: int) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """One maze episode of ``max_steps`` moves: frames (T+1, S, S, 3) and its ground truth."""
+    from vision_mscp.envs.maze_core import action_deltas, generate_level, get_renderer
+
+    rng = np.random.default_rng([cfg.seed, episode])
+    level = generate_level(episode_level(cfg, episode), "easy")
+    renderer = get_renderer(cfg.frame_size, level.world_dim)
+    n_actions = len(action_deltas("procgen15"))
+    free = level.free_cells()
+    cell = tuple(int(v) for v in level.start_cell)
+    cells = [cell]
+    actions = []
+    target = None
+    for _ in range(cfg.max_steps):
+        if cfg.policy == "random" or rng.random() < cfg.epsilon:
+            a = int(rng.integers(n_actions))
+        else:
+            while target is None or target == cell:
+                target = tuple(int(v) for v in free[rng.integers(len(free))])
+            a = int(level.shortest_path_action(cell, target, "procgen15"))
+        cell = tuple(int(v) for v in level.next_cell(cell, a, "procgen15"))
+        actions.append(a)
+        cells.append(cell)
+    cells_arr = np.asarray(cells, dtype=np.int16)
+    frames = renderer.render_cells(level, cells_arr.astype(np.int64))
+    truth = {
+        "agent_cell": cells_arr,
+        "actions": np.asarray(actions + [-1], dtype=np.int16),  # action taken at frame t; -1 on the last
+        "level_id": np.full(len(cells), level.seed, dtype=np.int64),
+    }
+    return frames, truth
+
+
+def collect_mujoco_episode(cfg: CollectConfig, episode: int) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """One MuJoCo-maze episode: to a random goal (or until ``max_steps``), frames and ground truth."""
+    import gymnasium as gym
+
+    import vision_mscp.envs  # noqa: F401  (registers the ids)
+    from vision_mscp.envs.mujoco_maze import WaypointController
+
+    rng = np.random.default_rng([cfg.seed, episode])
+    env = gym.make(cfg.env, frame_size=cfg.frame_size, max_episode_steps=cfg.max_steps).unwrapped
+    try:
+        obs, info = env.reset(seed=int(rng.integers(2**31)))
+        controller = WaypointController(env, action_noise=cfg.action_noise, rng=rng)
+        frames, xy, actions = [obs["image"]], [info["agent_xy"]], []
+        for _ in range(cfg.max_steps):
+            a = env.action_space.sample() if cfg.policy == "random" else controller()
+            obs, _, terminated, truncated, info = env.step(a)
+            frames.append(obs["image"])
+            xy.append(info["agent_xy"])
+            actions.append(np.asarray(a, dtype=np.float32))
+            if terminated or truncated:
+                break
+        actions.append(np.zeros_like(actions[-1]))  # no action at the last frame
+    finally:
+        env.close()
+    truth = {
+        "agent_xy": np.asarray(xy, dtype=np.float32),
+        "actions": np.stack(actions).astype(np.float32),
+        "level_id": np.zeros(len(frames), dtype=np.int64),
+    }
+    return np.stack(frames).astype(np.uint8), truth
+
+
+def collect_episode(cfg: CollectConfig, episode: int) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    if _is_maze(cfg.env):
+        return collect_maze_episode(cfg, episode)
+    return collect_mujoco_episode(cfg, episode)
+
+
+def _write_mp4(path: Path, frames: np.ndarray, fps: float, scale: int = 4) -> None:
+    """MPEG-4 video, upscaled ``scale`` times with nearest neighbour.
+
+    OpenCV's MPEG-4 encoder has a fixed quality: at 64x64 a maze round trip keeps only ~27 dB
+    PSNR, at 4x (256x256, area-resized back by ingest) ~40 dB, at 1.7x the file size.
+    """
+    h, w = frames.shape[1:3]
+    size = (w * scale, h * scale)
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, size)
+    if not writer.isOpened():
+        raise UserError(f"{path}: cannot open an MP4 writer (OpenCV without FFmpeg?); use --format png")
+    for f in frames:
+        big = cv2.resize(f, size, interpolation=cv2.INTER_NEAREST) if scale > 1 else f
+        writer.write(np.ascontiguousarray(big[:, :, ::-1]))
+    writer.release()
+
+
+def _write_pngs(folder: Path, frames: np.ndarray) -> None:
+    folder.mkdir(parents=True)
+    for t, f in enumerate(frames):
+        if not cv2.imwrite(str(folder / f"frame_{t:05d}.png"), np.ascontiguousarray(f[:, :, ::-1])):
+            raise UserError(f"{folder}: could not write frame {t}")
+
+
+def collect(cfg: CollectConfig, out: str | os.PathLike, fmt: str = "mp4", workers: int = 1,
+            overwrite: bool = False, progress: bool = True) -> dict:
+    """Collect ``cfg.episodes`` episodes into ``out``; returns a summary dict."""
+    import gymnasium as gym
+
+    import vision_mscp.envs  # noqa: F401
+
+    if cfg.env not in gym.envs.registration.registry:
+        from vision_mscp.envs import ALL_ENV_IDS
+
+        raise UserError(f"--env {cfg.env}: unknown environment; choose one of {', '.join(ALL_ENV_IDS)}")
+    if fmt not in FORMATS:
+        raise UserError(f"--format {fmt}: choose one of {', '.join(FORMATS)}")
+    if cfg.policy not in POLICIES:
+        raise UserError(f"--policy {cfg.policy}: choose one of {', '.join(POLICIES)}")
+    out = Path(out)
+    if out.exists() and not overwrite:
+        raise UserError(f"{out}: already exists; pass --overwrite to replace it")
+    t0 = time.perf_counter()
+    tmp = make_temp_dir_beside(out)
+    n_frames = 0
+    try:
+        writer = None
+        if fmt == "dataset":
+            writer = DatasetWriter(out, cfg.frame_size, cfg.frame_size, overwrite=True, fps=cfg.fps,
+                                   extra_info={"collect": asdict(cfg)})
+            writer.open()
+        else:
+            (tmp / "frames").mkdir()
+            (tmp / "ground_truth").mkdir()
+        bar = tqdm(total=cfg.episodes, unit="episode", desc="collect", disable=None if progress else True)
+
+        def consume(e: int, frames: np.ndarray, truth: dict[str, np.ndarray]) -> None:
+            nonlocal n_frames
+            n_frames += len(frames)
+            name = f"episode_{e:05d}"
+            if writer is not None:
+                writer.add_episode(frames, source={"path": f"{cfg.env}#{name}", "kind": "collect"}, sidecar=truth)
+            else:
+                if fmt == "mp4":
+                    _write_mp4(tmp / "frames" / f"{name}.mp4", frames, cfg.fps, cfg.video_scale)
+                else:
+                    _write_pngs(tmp / "frames" / name, frames)
+                np.savez(tmp / "ground_truth" / f"{name}.npz", **truth)
+            bar.update(1)
+            bar.set_postfix(frames=n_frames)
+
+        try:
+            if workers <= 1:
+                for e in range(cfg.episodes):
+                    consume(e, *collect_episode(cfg, e))
+            else:
+                ctx = mp.get_context("forkserver")
+                with cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+                    # results are consumed in episode order, so the output does not depend on workers
+                    for e, result in enumerate(pool.map(collect_episode, [cfg] * cfg.episodes, range(cfg.episodes))):
+                        consume(e, *result)
+        finally:
+            bar.close()
+        summary = {
+            "env": cfg.env, "format": fmt, "episodes": cfg.episodes, "frames": n_frames,
+            "seconds": round(time.perf_counter() - t0, 3), "config": asdict(cfg),
+            "writer": {"tool": "data-tools collect", "version": __version__},
+        }
+        if writer is not None:
+            writer.commit()
+            shutil.rmtree(tmp, ignore_errors=True)
+        else:
+            atomic_write_json(tmp / COLLECTION_MARKER, summary)
+            replace_dir(tmp, out)
+    except BaseException:
+        if writer is not None:
+            writer.abort()
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return summary
+
+
+def read_collection_truth(recording: Path) -> Path | None:
+    """The ground-truth .npz of a recording inside a collection folder, if there is one."""
+    frames_dir = recording.parent
+    root = frames_dir.parent
+    if frames_dir.name != "frames" or not (root / COLLECTION_MARKER).exists():
+        return None
+    truth = root / "ground_truth" / f"{recording.stem if recording.is_file() else recording.name}.npz"
+    return truth if truth.exists() else None
+
+
+def _cmd_collect(args: argparse.Namespace) -> int:
+    cfg = CollectConfig(env=args.env, levels=args.levels, episodes=args.episodes, max_steps=args.max_steps,
+                        policy=args.policy, epsilon=args.epsilon, action_noise=args.action_noise, split=args.split,
+                        start_level=args.start_level, seed=args.seed, frame_size=args.size, fps=args.fps,
+                        video_scale=args.video_scale)
+    summary = collect(cfg, args.out, fmt=args.format, workers=args.workers, overwrite=args.overwrite,
+                      progress=not args.quiet)
+    fps = summary["frames"] / max(summary["seconds"], 1e-9)
+    print(f"collected {summary['episodes']} episode(s), {summary['frames']} frames of {cfg.env} "
+          f"({cfg.policy}) in {summary['seconds']:.1f} s ({fps:,.0f} frames/s) -> {args.out} [{args.format}]")
+    if args.format != "dataset":
+        print(f"next: data-tools ingest {args.out} --out DATASET   (keeps episodes and ground truth)")
+    return 0
+
+
+def register(subparsers) -> None:
+    """Add ``data-tools collect``."""
+    p = subparsers.add_parser(
+        "collect", help="record frame-only episodes from our environments (ground truth kept apart)",
+        description=(
+            "Roll out a policy in one of our environments and write what a camera would have "
+            "recorded: frames only. Ground truth (agent cells or positions, actions, level ids) goes "
+            "to a separate sidecar. Maze levels are visited round-robin: episode i uses level i mod N."
+        ),
+    )
+    p.add_argument("--env", required=True, help="environment id, e.g. vision_mscp/ProcgenMaze-v0")
+    p.add_argument("--levels", type=int, default=10, metavar="N", help="number of maze levels (default 10)")
+    p.add_argument("--episodes", type=int, default=20, metavar="E", help="episodes in total (default 20)")
+    p.add_argument("--max-steps", type=int, default=200, metavar="T", help="steps per episode at most (default 200)")
+    p.add_argument("--policy", choices=POLICIES, default="noisy-oracle",
+                   help="random actions, or a noisy shortest-path / waypoint oracle (default)")
+    p.add_argument("--epsilon", type=float, default=0.25, help="maze: probability of a random action (default 0.25)")
+    p.add_argument("--action-noise", type=float, default=0.3, help="MuJoCo: Gaussian action noise std (default 0.3)")
+    p.add_argument("--split", choices=["train", "test"], default="train", help="maze levels: training or held-out")
+    p.add_argument("--start-level", type=int, default=0, help="first training level seed (default 0)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the policy's randomness (default 0)")
+    p.add_argument("--size", type=int, default=64, help="frame size in pixels (default 64)")
+    p.add_argument("--fps", type=float, default=15.0, help="frame rate written into videos (default 15)")
+    p.add_argument("--video-scale", type=int, default=4,
+                   help="mp4: upscale frames K times (nearest) so the codec keeps detail (default 4)")
+    p.add_argument("--format", choices=FORMATS, default="mp4", help="mp4 or png recordings, or a dataset")
+    p.add_argument("--out", required=True, metavar="DIR")
+    p.add_argument("--workers", type=int, default=1, metavar="N", help="collect N episodes in parallel")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing DIR")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_collect)
+
+
+def load_collection_info(root: Path) -> dict:
+    return json.loads((root / COLLECTION_MARKER).read_text())
