@@ -12,6 +12,16 @@ PROCGEN_MAZE_ID = "vision_mscp/ProcgenMaze-v0"
 MUJOCO_MAZE_LAYOUTS = ("UMaze", "Medium", "Large")
 POINT_MAZE_IDS = tuple(f"vision_mscp/PointMaze-{name}-v0" for name in MUJOCO_MAZE_LAYOUTS)
 ANT_MAZE_IDS = tuple(f"vision_mscp/AntMaze-{name}-v0" for name in MUJOCO_MAZE_LAYOUTS)
+# Episode lengths (env steps at 10 Hz) of the MuJoCo maze ids, after D4RL / OGBench; gym.make applies
+# them as a TimeLimit (override with gym.make(id, max_episode_steps=N)).
+MUJOCO_MAZE_MAX_EPISODE_STEPS = {
+    ("point", "umaze"): 700,
+    ("point", "medium"): 1000,
+    ("point", "large"): 1000,
+    ("ant", "umaze"): 700,
+    ("ant", "medium"): 1000,
+    ("ant", "large"): 1000,
+}
 ALL_ENV_IDS = (PROCGEN_MAZE_ID, *POINT_MAZE_IDS, *ANT_MAZE_IDS)
 
 
@@ -31,6 +41,7 @@ def _register() -> None:
                     id=env_id,
                     entry_point="vision_mscp.envs.mujoco_maze:MujocoMazeEnv",
                     kwargs={"robot": robot, "layout": name.lower()},
+                    max_episode_steps=MUJOCO_MAZE_MAX_EPISODE_STEPS[(robot, name.lower())],
                 )
 
 
