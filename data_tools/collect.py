@@ -61,6 +61,7 @@ class CollectConfig:
     frame_size: int = 64
     fps: float = 15.0
     video_scale: int = 4
+    distribution: str = "easy"
 
 
 def _is_maze(env_id: str) -> bool:
@@ -80,7 +81,7 @@ def collect_maze_episode(cfg: CollectConfig, episode: int) -> tuple[np.ndarray, 
     from vision_mscp.envs.maze_core import action_deltas, generate_level, get_renderer
 
     rng = np.random.default_rng([cfg.seed, episode])
-    level = generate_level(episode_level(cfg, episode), "easy")
+    level = generate_level(episode_level(cfg, episode), cfg.distribution)
     renderer = get_renderer(cfg.frame_size, level.world_dim)
     n_actions = len(action_deltas("procgen15"))
     free = level.free_cells()
@@ -262,7 +263,7 @@ def _cmd_collect(args: argparse.Namespace) -> int:
     cfg = CollectConfig(env=args.env, levels=args.levels, episodes=args.episodes, max_steps=args.max_steps,
                         policy=args.policy, epsilon=args.epsilon, action_noise=args.action_noise, split=args.split,
                         start_level=args.start_level, seed=args.seed, frame_size=args.size, fps=args.fps,
-                        video_scale=args.video_scale)
+                        video_scale=args.video_scale, distribution=args.distribution)
     summary = collect(cfg, args.out, fmt=args.format, workers=args.workers, overwrite=args.overwrite,
                       progress=not args.quiet)
     fps = summary["frames"] / max(summary["seconds"], 1e-9)
@@ -291,6 +292,8 @@ def register(subparsers) -> None:
                    help="random actions, or a noisy shortest-path / waypoint oracle (default)")
     p.add_argument("--epsilon", type=float, default=0.25, help="maze: probability of a random action (default 0.25)")
     p.add_argument("--action-noise", type=float, default=0.3, help="MuJoCo: Gaussian action noise std (default 0.3)")
+    p.add_argument("--distribution", choices=["easy", "hard", "small"], default="easy",
+                   help="maze sizes: Procgen's easy (3..15 cells) or hard (3..25), or small (5..9, for CPU runs)")
     p.add_argument("--split", choices=["train", "test"], default="train", help="maze levels: training or held-out")
     p.add_argument("--start-level", type=int, default=0, help="first training level seed (default 0)")
     p.add_argument("--seed", type=int, default=0, help="seed of the policy's randomness (default 0)")

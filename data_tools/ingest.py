@@ -207,8 +207,14 @@ def _write(out: Path, results: list[SourceResult], base: PassiveDataset | None, 
     if len(fps_values) > 1:
         summary.notes.append("sources differ in frame rate: fps is recorded per source, not for the dataset")
     size = int(np.load(results[0].part_path, mmap_mode="r").shape[1])
+    extra = {}
+    collections = {r.source.truth.parent.parent for r in results if r.source.truth is not None}
+    if len(collections) == 1:  # recordings of one data-tools collect run: keep what it was
+        from data_tools.collect import load_collection_info
+
+        extra["collect"] = load_collection_info(collections.pop()).get("config", {})
     with DatasetWriter(out, size, size, overwrite=overwrite or base is not None, base=base, fps=fps,
-                       base_sidecars=sorted(common) if base is not None else None) as writer:
+                       base_sidecars=sorted(common) if base is not None else None, extra_info=extra) as writer:
         start_frames, start_eps = writer.num_frames, writer.num_episodes
         for r in results:
             frames = np.load(r.part_path, mmap_mode="r")

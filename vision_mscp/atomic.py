@@ -20,6 +20,13 @@ from typing import Any
 _TMP_PREFIX = ".tmp-"
 
 
+def _default_mode(directory: bool = False) -> int:
+    """The mode a plain open()/mkdir() would give under the current umask (mkstemp gives 0600)."""
+    umask = os.umask(0)
+    os.umask(umask)
+    return (0o777 if directory else 0o666) & ~umask
+
+
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
     """Write ``data`` to ``path`` atomically (fsync, then rename over the old file)."""
     path = Path(path)
@@ -30,6 +37,7 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
+        os.chmod(tmp, _default_mode())
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
@@ -95,9 +103,7 @@ def replace_dir(new_dir: str | os.PathLike, target: str | os.PathLike) -> None:
     directory is first renamed aside, then the new one into place, then the old one removed.
     """
     new_dir, target = Path(new_dir), Path(target)
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(new_dir, 0o777 & ~umask)  # mkdtemp makes 0700 folders; give the final one normal permissions
+    os.chmod(new_dir, _default_mode(directory=True))  # mkdtemp makes 0700 folders; give the final one normal ones
     if not target.exists():
         os.rename(new_dir, target)
         return

@@ -16,6 +16,8 @@ from vision_mscp.errors import UserError
 # Modules that add sub-commands, in the order they appear in --help. A module that fails to
 # import (a missing optional feature) is skipped with a note instead of breaking every command.
 COMMAND_MODULES: list[str] = [
+    "vision_mscp.training.pretrain",
+    "vision_mscp.training.eval_pretrain",
     "vision_mscp.theory.cli",
 ]
 

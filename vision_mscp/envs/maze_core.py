@@ -38,7 +38,10 @@ import numpy as np
 
 Cell = tuple[int, int]
 
-WORLD_DIM: dict[str, int] = {"easy": 15, "hard": 25}
+WORLD_DIM: dict[str, int] = {"easy": 15, "hard": 25, "small": 15}
+# "small" is ours, not Procgen's: mazes of 5..9 cells drawn in the easy world (same pixels per
+# tile), for pretraining that finishes on a 2-core CPU (configs/procgen_maze_cpu.yaml).
+SMALL_MAZE_DIMS = (5, 7, 9)
 DISTRIBUTION_MODES = tuple(WORLD_DIM)
 
 # Held-out test levels start here; unlimited training levels (num_levels=0) stay below it.
@@ -366,7 +369,10 @@ def _generate_level(seed: int, distribution_mode: str) -> MazeLevel:
         raise ValueError(f"level seed must lie in [0, {MAX_LEVEL_SEED}], got {seed}")
     world_dim = WORLD_DIM[distribution_mode]
     rng = np.random.default_rng(int(seed))
-    maze_dim = int(rng.integers((world_dim - 1) // 2)) * 2 + 3  # as Procgen: randn((W - 1) / 2) * 2 + 3
+    if distribution_mode == "small":
+        maze_dim = int(SMALL_MAZE_DIMS[int(rng.integers(len(SMALL_MAZE_DIMS)))])
+    else:
+        maze_dim = int(rng.integers((world_dim - 1) // 2)) * 2 + 3  # as Procgen: randn((W - 1) / 2) * 2 + 3
     margin = (world_dim - maze_dim) // 2
     walls = np.ones((world_dim, world_dim), dtype=bool)
     walls[margin : margin + maze_dim, margin : margin + maze_dim] = carve_kruskal_maze(rng, maze_dim)

@@ -1,0 +1,283 @@
+"""MSCPAgent: the pretraining step learns a chain, gradients go where Algorithm 3 says, NaN guard."""
+
+from __future__ import annotations
+
+import io
+import math
+import warnings
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+from scipy.stats import spearmanr
+
+from vision_mscp.agents import MSCPAgent, NonFiniteLossError
+from vision_mscp.config import AgentConfig, NetworkConfig, load_config
+from vision_mscp.errors import UserError
+
+N = 8  # states on the chain 0 -> 1 -> ... -> N-1
+H = 3  # slow horizon
+SIZE = 16  # frame size of the pixel chain
+
+
+def one_hot(i: np.ndarray) -> np.ndarray:
+    return np.eye(N, dtype=np.float32)[i]
+
+
+def render(i: np.ndarray) -> np.ndarray:
+    """Frames of the chain: state k is a bright 2-pixel column at x = 2k."""
+    img = np.zeros((len(i), SIZE, SIZE, 3), np.uint8)
+    for j, k in enumerate(i):
+        img[j, :, 2 * k : 2 * k + 2, :] = 255
+    return img
+
+
+def chain_batch(obs_fn, h: int = H):
+    """Every (t, g) pair with g >= t on a forward chain, as the sampler would label it."""
+    t = np.repeat(np.arange(N), N)
+    g = np.tile(np.arange(N), N)
+    keep = g >= t
+    t, g = t[keep], g[keep]
+    obs = obs_fn(np.arange(N))
+    nxt = np.minimum(t + 1, N - 1)
+    at_goal = (g == t).astype(np.float32)
+    planner_goal = np.minimum(np.maximum(g, t + 1), N - 1)
+    batch = SimpleNamespace(
+        observations=obs[t],
+        next_observations=obs[nxt],
+        value_goals=obs[g],
+        rewards=at_goal - 1.0,
+        masks=1.0 - at_goal,
+        planner_goals=obs[planner_goal],
+        targets={k: obs[np.minimum(t + k, planner_goal)] for k in (1, h)},
+    )
+    return batch, t, g
+
+
+def state_agent(seed: int = 0, **agent_kw) -> MSCPAgent:
+    net = NetworkConfig(goal_rep_mlp_dims=(64,), value_hidden_dims=(64, 64), scp_hidden_dims=(32,), latent_dim=4)
+    kw = {"lr": 3e-3, "target_update_rate": 0.05, "slow_horizon": H} | agent_kw
+    return MSCPAgent((N,), net, AgentConfig(**kw), seed=seed)
+
+
+def pixel_agent(seed: int = 0, channels_last: bool = True) -> MSCPAgent:
+    net = NetworkConfig(
+        pixel_encoder="impala_small", encoder_proj_dim=32, value_hidden_dims=(64, 64), scp_hidden_dims=(32,),
+        latent_dim=10, channels_last=channels_last,
+    )
+    return MSCPAgent((SIZE, SIZE, 3), net, AgentConfig(lr=1e-3, target_update_rate=0.05, slow_horizon=H), seed=seed)
+
+
+def clone_params(module: torch.nn.Module) -> list[torch.Tensor]:
+    return [p.detach().clone() for p in module.parameters()]
+
+
+def test_pretrain_update_fits_the_chain_value_with_distance_ordering():
+    batch, t, g = chain_batch(one_hot)
+    agent = state_agent()
+    losses = [agent.pretrain_update(batch)["value_loss"] for _ in range(120)]
+    assert np.mean(losses[-10:]) < 0.1 * losses[0]
+    v = agent.value(batch.observations, batch.value_goals).numpy()
+    assert spearmanr(v, -(g - t)).statistic > 0.95
+    # toward the last state, V increases along the chain and is about 0 at the goal itself
+    obs = one_hot(np.arange(N))
+    v_end = agent.value(obs, np.repeat(obs[-1:], N, axis=0)).numpy()
+    assert np.all(np.diff(v_end) > 0)
+    assert abs(v_end[-1]) < 0.5
+    optimum = -(1 - 0.99 ** (N - 1)) / (1 - 0.99)  # -sum of gamma^i over the 7 steps to the goal
+    assert v_end[0] == pytest.approx(optimum, abs=1.5)
+
+
+def test_pixel_agent_learns_value_ordering_on_rendered_chain():
+    batch, t, g = chain_batch(render)
+    agent = pixel_agent()
+    for _ in range(50):
+        metrics = agent.pretrain_update(batch)
+    assert metrics["skipped"] == 0.0 and all(math.isfinite(x) for x in metrics.values())
+    v = agent.value(batch.observations, batch.value_goals).numpy()
+    assert spearmanr(v, -(g - t)).statistic > 0.85
+
+
+def test_slow_and_fast_scps_fit_their_latent_targets():
+    batch, _, _ = chain_batch(one_hot)
+    agent = state_agent()
+    first = agent.pretrain_update(batch)
+    for _ in range(150):
+        last = agent.pretrain_update(batch)
+    for name in ("slow", "fast"):
+        assert last[f"{name}_latent_mse"] < 0.5 * first[f"{name}_latent_mse"]
+        assert last[f"{name}_log_std_mean"] < first[f"{name}_log_std_mean"]  # more confident
+
+
+def test_update_steps_every_network_and_moves_target_by_the_polyak_rate():
+    batch, _, _ = chain_batch(render)
+    agent = pixel_agent()
+    before = {name: clone_params(getattr(agent, name)) for name in ("value_net", "slow_scp", "fast_scp")}
+    target_before = clone_params(agent.target_value_net)
+    agent.pretrain_update(batch)
+    for name, params in before.items():
+        assert any(not torch.equal(a, b) for a, b in zip(params, getattr(agent, name).parameters(), strict=True)), name
+    rate = agent.cfg.target_update_rate
+    for tb, t_new, online in zip(target_before, agent.target_value_net.parameters(), agent.value_net.parameters(),
+                                 strict=True):
+        torch.testing.assert_close(t_new, tb + rate * (online.detach() - tb))
+    assert agent.num_updates == 1
+
+
+def test_scp_losses_do_not_reach_the_value_network_and_value_loss_not_the_planners():
+    batch, _, _ = chain_batch(render)
+    agent = pixel_agent()
+    tb = agent.batch_to_torch(batch)
+    losses, _ = agent.pretrain_losses(tb)
+    (losses["slow_scp_loss"] + losses["fast_scp_loss"]).backward(retain_graph=True)
+    assert all(p.grad is None for p in agent.value_net.parameters())  # phi targets are stop-gradient
+    assert all(p.grad is None for p in agent.target_value_net.parameters())
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in agent.slow_scp.parameters())
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in agent.fast_scp.parameters())
+    for p in agent.parameters():
+        p.grad = None
+    losses["value_loss"].backward()
+    assert all(p.grad is None for p in agent.slow_scp.parameters())
+    assert all(p.grad is None for p in agent.fast_scp.parameters())
+    assert agent.value_net.goal_rep.proj.weight.grad.abs().sum() > 0  # phi is trained by the value loss
+
+
+def test_plan_returns_renormalised_latents():
+    batch, _, _ = chain_batch(render)
+    agent = pixel_agent()
+    s, g = batch.observations[:5], batch.planner_goals[:5]
+    for which in ("slow", "fast"):
+        z = agent.plan(s, g, which)
+        assert z.shape == (5, 10)
+        torch.testing.assert_close(torch.linalg.vector_norm(z, dim=-1), torch.full((5,), math.sqrt(10)))
+        torch.testing.assert_close(agent.plan(s, g, which), z)  # the mean: deterministic
+        assert not torch.allclose(agent.plan(s, g, which, temperature=1.0), z)
+    assert not torch.allclose(agent.plan(s, g, "slow"), agent.plan(s, g, "fast"))
+    with pytest.raises(ValueError, match="slow' or 'fast"):
+        agent.plan(s, g, "medium")
+    phi = agent.goal_rep(g, s)
+    torch.testing.assert_close(torch.linalg.vector_norm(phi, dim=-1), torch.full((5,), math.sqrt(10)))
+
+
+def test_channels_last_agent_computes_the_same_as_default_layout():
+    batch, _, _ = chain_batch(render)
+    a_cl, a_default = pixel_agent(seed=1, channels_last=True), pixel_agent(seed=1, channels_last=False)
+    conv = next(p for p in a_cl.value_net.parameters() if p.ndim == 4)
+    assert conv.is_contiguous(memory_format=torch.channels_last)
+    torch.testing.assert_close(
+        a_cl.value(batch.observations, batch.value_goals), a_default.value(batch.observations, batch.value_goals),
+        rtol=1e-4, atol=1e-4,
+    )
+    m_cl, m_default = a_cl.pretrain_update(batch), a_default.pretrain_update(batch)
+    for key in ("value_loss", "slow_scp_loss", "fast_scp_loss"):
+        assert m_cl[key] == pytest.approx(m_default[key], rel=1e-3)
+
+
+def test_nan_guard_skips_warns_then_raises_after_the_limit():
+    batch, _, _ = chain_batch(one_hot)
+    bad = SimpleNamespace(**vars(batch))
+    bad.rewards = batch.rewards.copy()
+    bad.rewards[0] = np.nan
+    agent = state_agent(max_consecutive_nonfinite=3)
+    agent.pretrain_update(batch)
+    params = clone_params(agent)
+    with pytest.warns(RuntimeWarning, match=r"non-finite value_loss=nan.*; step skipped"):
+        out = agent.pretrain_update(bad)
+    assert out["skipped"] == 1.0 and agent.nonfinite_streak == 1
+    assert all(torch.equal(a, b) for a, b in zip(params, agent.parameters(), strict=True))  # nothing moved
+    assert agent.pretrain_update(batch)["skipped"] == 0.0 and agent.nonfinite_streak == 0  # a good step resets
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        agent.pretrain_update(bad)
+        agent.pretrain_update(bad)
+    with pytest.raises(NonFiniteLossError, match="3 gradient steps in a row") as e:
+        agent.pretrain_update(bad)
+    assert isinstance(e.value, UserError)
+
+
+def test_nan_guard_catches_a_non_finite_gradient_with_a_finite_loss():
+    batch, _, _ = chain_batch(one_hot)
+    agent = state_agent()
+    params = clone_params(agent)
+    handle = agent.fast_scp.head.log_std_param.register_hook(lambda grad: torch.full_like(grad, float("inf")))
+    with pytest.warns(RuntimeWarning, match="grad_norm_fast_scp=inf"):
+        out = agent.pretrain_update(batch)
+    handle.remove()
+    assert math.isfinite(out["fast_scp_loss"]) and out["skipped"] == 1.0
+    assert all(torch.equal(a, b) for a, b in zip(params, agent.parameters(), strict=True))
+
+
+def test_state_dict_and_optimizer_round_trip():
+    batch, _, _ = chain_batch(one_hot)
+    agent = state_agent(seed=0)
+    for _ in range(3):
+        agent.pretrain_update(batch)
+    buf = io.BytesIO()  # through torch.save, as a checkpoint would
+    torch.save({"agent": agent.state_dict(), "optim": agent.optimizer_state_dict()}, buf)
+    buf.seek(0)
+    ckpt = torch.load(buf)
+    other = state_agent(seed=1)
+    other.load_state_dict(ckpt["agent"])
+    other.load_optimizer_state_dict(ckpt["optim"])
+    m1, m2 = agent.pretrain_update(batch), other.pretrain_update(batch)
+    assert m1["value_loss"] == pytest.approx(m2["value_loss"], rel=1e-6)
+    for a, b in zip(agent.parameters(), other.parameters(), strict=True):
+        torch.testing.assert_close(a, b)
+    assert set(agent.optimizers) == {"value", "slow_scp", "fast_scp"}
+    with pytest.raises(UserError, match="optimizer names"):
+        other.load_optimizer_state_dict({"value": {}})
+
+
+def test_seed_controls_initialisation_without_touching_the_global_rng():
+    torch.manual_seed(123)
+    expected_next = torch.rand(1)
+    torch.manual_seed(123)
+    a, b, c = state_agent(seed=5), state_agent(seed=5), state_agent(seed=6)
+    assert torch.equal(torch.rand(1), expected_next)
+    assert all(torch.equal(x, y) for x, y in zip(a.parameters(), b.parameters(), strict=True))
+    assert not all(torch.equal(x, y) for x, y in zip(a.parameters(), c.parameters(), strict=True))
+
+
+def test_batch_shape_and_missing_targets_are_user_errors():
+    batch, _, _ = chain_batch(one_hot)
+    agent = state_agent()
+    wrong = SimpleNamespace(**vars(batch))
+    wrong.observations = batch.observations[:, :-1]
+    with pytest.raises(UserError, match=r"batch\.observations: expected shape \(B, 8\)"):
+        agent.pretrain_update(wrong)
+    no_slow = SimpleNamespace(**vars(batch))
+    no_slow.targets = {1: batch.targets[1]}
+    with pytest.raises(UserError, match=r"sample with ks=\(1, 3\)"):
+        agent.pretrain_update(no_slow)
+    assert agent.target_offsets == (1, 3)
+
+
+def test_from_config_uses_the_tiny_cpu_config():
+    cfg = load_config(Path(__file__).resolve().parent.parent / "configs" / "tiny_cpu.yaml",
+                      ["train.seed=4", "agent.slow_horizon=2"])
+    agent = MSCPAgent.from_config(cfg, obs_shape=(SIZE, SIZE, 3))
+    assert agent.device == torch.device("cpu") and not agent.use_amp
+    assert agent.target_offsets == (1, 2)
+    batch, _, _ = chain_batch(render, h=2)
+    out = agent.pretrain_update(batch)
+    assert out["skipped"] == 0.0
+    again = MSCPAgent.from_config(cfg, obs_shape=(SIZE, SIZE, 3))
+    fresh = MSCPAgent.from_config(cfg, obs_shape=(SIZE, SIZE, 3))
+    assert all(torch.equal(x, y) for x, y in zip(again.parameters(), fresh.parameters(), strict=True))
+
+
+def test_bf16_autocast_path_keeps_float32_losses_and_parameters(monkeypatch):
+    # The GPU path runs the forward passes under bf16 autocast; CPU autocast exercises the same
+    # dtype handling here (the agent itself enables autocast on CUDA only).
+    batch, _, _ = chain_batch(render)
+    agent = pixel_agent()
+    monkeypatch.setattr(agent, "_autocast", lambda: torch.autocast("cpu", dtype=torch.bfloat16))
+    losses, _ = agent.pretrain_losses(agent.batch_to_torch(batch))
+    assert all(loss.dtype == torch.float32 for loss in losses.values())
+    for _ in range(3):
+        out = agent.pretrain_update(batch)
+    assert out["skipped"] == 0.0 and all(math.isfinite(x) for x in out.values())
+    assert all(p.dtype == torch.float32 for p in agent.parameters())
+    assert agent.plan(batch.observations[:2], batch.planner_goals[:2]).dtype == torch.float32

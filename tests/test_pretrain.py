@@ -1,0 +1,126 @@
+"""The pretraining loop: resume after an interruption (and after a kill), run-directory rules, DDP."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from data_tools.collect import CollectConfig, collect
+from vision_mscp.config import load_config
+from vision_mscp.errors import UserError
+from vision_mscp.training.checkpoint import latest_checkpoint, list_checkpoints, load_checkpoint
+from vision_mscp.training.pretrain import load_pretrained, pretrain
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = [
+    "network.pixel_encoder=impala_small", "network.encoder_proj_dim=32", "network.value_hidden_dims=[32]",
+    "network.scp_hidden_dims=[32]", "network.goal_rep_mlp_dims=[32]", "train.batch_size=8", "train.device=cpu",
+    "train.log_every=2", "train.checkpoint_every=4",
+]
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    out = tmp_path_factory.mktemp("pretrain") / "ds"
+    collect(CollectConfig(env="vision_mscp/ProcgenMaze-v0", levels=2, episodes=4, max_steps=30, frame_size=16,
+                          distribution="small"), out, fmt="dataset", progress=False)
+    return out
+
+
+def tiny_cfg(dataset, *extra):
+    return load_config(ROOT / "configs/tiny_cpu.yaml", [*TINY, f"data.path={dataset}", *extra])
+
+
+def params(run_dir):
+    return load_checkpoint(latest_checkpoint(run_dir))["agent"]
+
+
+def assert_same_state(a: dict, b: dict) -> None:
+    assert a.keys() == b.keys()
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=1e-5, atol=1e-6, msg=k)
+
+
+def test_resume_reaches_the_uninterrupted_state(dataset, tmp_path):
+    pretrain(tiny_cfg(dataset, "train.steps=12"), tmp_path / "full", progress=False)
+    # interrupted after step 6: the last checkpoint is at step 4, steps 5-6 are lost and redone
+    s = pretrain(tiny_cfg(dataset, "train.steps=12"), tmp_path / "cut", progress=False, stop_after=6)
+    assert not s["finished"] and [st for st, _ in list_checkpoints(tmp_path / "cut")] == [4]
+    s = pretrain(tiny_cfg(dataset, "train.steps=12"), tmp_path / "cut", resume=True, progress=False)
+    assert s["finished"] and s["steps"] == 12
+    assert_same_state(params(tmp_path / "full"), params(tmp_path / "cut"))
+    # the metrics log equals the uninterrupted one, row for row (timings aside)
+    full = (tmp_path / "full" / "metrics.csv").read_text().splitlines()
+    cut = (tmp_path / "cut" / "metrics.csv").read_text().splitlines()
+    assert [r.split(",")[:4] for r in full] == [r.split(",")[:4] for r in cut]
+    agent, cfg = load_pretrained(tmp_path / "cut")
+    assert cfg.train.steps == 12 and agent.obs_shape == (16, 16, 3)
+
+
+def test_killed_process_resumes_and_loses_nothing(dataset, tmp_path):
+    cmd = [sys.executable, "-m", "vision_mscp", "pretrain", "--config", str(ROOT / "configs/tiny_cpu.yaml"),
+           "--dataset", str(dataset), "--out", str(tmp_path / "run"), "-q"]
+    sets = [x for kv in [*TINY, "train.steps=24"] for x in ("--set", kv)]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.Popen(cmd + sets, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    deadline = time.time() + 120
+    while time.time() < deadline and not any(st >= 8 for st, _ in list_checkpoints(tmp_path / "run")):
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    done = [st for st, _ in list_checkpoints(tmp_path / "run")]
+    assert done and max(done) < 24, "the process should have been killed mid-run"
+    rc = subprocess.run(cmd + sets + ["--resume"], env=env, capture_output=True, text=True)
+    assert rc.returncode == 0, rc.stderr
+    # the reference runs uninterrupted in the same kind of process (same thread count, same float order)
+    ref_cmd = [c if c != str(tmp_path / "run") else str(tmp_path / "ref") for c in cmd]
+    assert subprocess.run(ref_cmd + sets, env=env, capture_output=True).returncode == 0
+    assert_same_state(params(tmp_path / "ref"), params(tmp_path / "run"))
+
+
+def test_run_directory_rules(dataset, tmp_path):
+    pretrain(tiny_cfg(dataset, "train.steps=2"), tmp_path / "run", progress=False)
+    with pytest.raises(UserError, match="already holds a run"):
+        pretrain(tiny_cfg(dataset, "train.steps=2"), tmp_path / "run", progress=False)
+    with pytest.raises(UserError, match="different settings.*agent.lr"):
+        pretrain(tiny_cfg(dataset, "train.steps=4", "agent.lr=0.5"), tmp_path / "run", resume=True, progress=False)
+    with pytest.raises(UserError, match="nothing to resume"):
+        pretrain(tiny_cfg(dataset, "train.steps=2"), tmp_path / "new", resume=True, progress=False)
+    # train.steps may grow on resume
+    s = pretrain(tiny_cfg(dataset, "train.steps=4"), tmp_path / "run", resume=True, progress=False)
+    assert s["steps"] == 4
+
+
+def test_cli_errors_are_one_line(dataset, tmp_path, capsys):
+    from vision_mscp.cli import main
+
+    assert main(["pretrain", "--config", str(ROOT / "configs/tiny_cpu.yaml"), "--dataset", str(tmp_path / "nope"),
+                 "--out", str(tmp_path / "r")]) == 1
+    assert "no such dataset" in capsys.readouterr().err
+    assert main(["pretrain", "--config", str(ROOT / "configs/tiny_cpu.yaml"), "--dataset", str(dataset),
+                 "--out", str(tmp_path / "r"), "--set", "agent.bogus=1"]) == 1
+    assert "agent.bogus" in capsys.readouterr().err
+
+
+def test_ddp_two_cpu_processes_keep_replicas_equal(dataset, tmp_path):
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29517",
+           "-m", "vision_mscp", "pretrain", "--config", str(ROOT / "configs/tiny_cpu.yaml"), "--dataset", str(dataset),
+           "--out", str(tmp_path / "ddp"), "-q"]
+    sets = [x for kv in [*TINY, "train.steps=4"] for x in ("--set", kv)]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    rc = subprocess.run(cmd + sets, env=env, capture_output=True, text=True, timeout=300)
+    assert rc.returncode == 0, rc.stderr[-3000:]
+    summary = json.loads((tmp_path / "ddp" / "summary.json").read_text())
+    assert summary["world_size"] == 2 and summary["replica_max_abs_diff"] == 0.0
+    # the ranks saw different batches and averaged gradients, so DDP differs from one process alone
+    pretrain(tiny_cfg(dataset, "train.steps=4"), tmp_path / "single", progress=False)
+    a, b = params(tmp_path / "ddp"), params(tmp_path / "single")
+    assert any(not torch.allclose(a[k], b[k]) for k in a if a[k].is_floating_point())

@@ -1,0 +1,406 @@
+"""The MSCP agent's networks and its passive pretraining step (paper Algorithm 3; Eqs. 5 and 6).
+
+A CleanRL-style loop drives it::
+
+    agent = MSCPAgent.from_config(cfg, obs_shape=dataset.frame_shape)
+    for step in range(cfg.train.steps):
+        batch = sampler.sample(cfg.train.batch_size, ks=agent.target_offsets)
+        metrics = agent.pretrain_update(batch)          # one gradient step of V and both SCPs
+    torch.save({"agent": agent.state_dict(), "optim": agent.optimizer_state_dict()}, path)
+
+Roles and their encoders (separate, as in the references; ALGORITHM.md, "Networks"):
+
+* value: a state encoder enc_v(s) and the goal representation phi([g ; s]) (its own encoder of
+  the 6-channel concatenation, then Linear(d), length sqrt(d)); two LayerNorm-MLP heads over
+  [enc_v(s) ; phi([g ; s])]; a Polyak-averaged target copy of all of it;
+* slow SCP (k = h) and fast SCP (k = 1): each its own encoder of [g ; s] and a diagonal-Gaussian
+  head over the latent; the regression target is phi([s_{t+k} ; s_t]) with gradient stopped.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import math
+import warnings
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from vision_mscp.agents.losses import polyak_update, scp_awr_loss, value_loss
+from vision_mscp.config import AgentConfig, NetworkConfig, PretrainConfig, resolve_device
+from vision_mscp.errors import UserError
+from vision_mscp.nets.encoders import frames_to_input, make_encoder
+from vision_mscp.nets.heads import (
+    GaussianSCP,
+    GoalConditionedValue,
+    GoalRepresentation,
+    ValueEnsemble,
+    length_normalize,
+)
+
+
+class NonFiniteLossError(UserError):
+    """Training produced NaN/Inf losses or gradients for too many gradient steps in a row."""
+
+
+class Planner(nn.Module):
+    """A k-step state-centric planner pi^(k)(latent | s, g): encoder of [g ; s], then a Gaussian head."""
+
+    def __init__(self, encoder: nn.Module, head: GaussianSCP):
+        super().__init__()
+        self.encoder = encoder
+        self.head = head
+
+    def forward(self, goal_and_state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(mean (B, d), clipped log_std (d,)) of the latent subgoal."""
+        return self.head(self.encoder(goal_and_state))
+
+
+@dataclass
+class TorchBatch:
+    """A goal-relabelled batch on the agent's device (observations keep their raw dtype)."""
+
+    observations: torch.Tensor
+    next_observations: torch.Tensor
+    value_goals: torch.Tensor
+    rewards: torch.Tensor
+    masks: torch.Tensor
+    planner_goals: torch.Tensor
+    targets: dict[int, torch.Tensor]
+
+    def __len__(self) -> int:
+        return self.observations.shape[0]
+
+
+def _grad_norm(params: Sequence[nn.Parameter]) -> torch.Tensor:
+    """L2 norm of all gradients of ``params`` (0 when none has a gradient)."""
+    grads = [p.grad for p in params if p.grad is not None]
+    if not grads:
+        return torch.zeros(())
+    return torch.linalg.vector_norm(torch.stack(torch._foreach_norm(grads)))
+
+
+class MSCPAgent(nn.Module):
+    """MSCP's value, goal representation and two SCPs, with the pretraining update.
+
+    Args:
+        obs_shape: one observation's shape: (H, W, C) uint8 frames or (D,) float state vectors.
+        network, agent: the config sections (defaults: paper scale, Procgen maze).
+        device: where the networks live.
+        amp: bf16 autocast of the forward passes when ``device`` is CUDA (ignored on CPU).
+        compile: ``torch.compile`` every network in place (state_dict keys are unchanged).
+        seed: seed of the network initialisation (global RNG state is left untouched).
+
+    Attributes:
+        value_net, target_value_net, slow_scp, fast_scp: the networks.
+        optimizers: {"value", "slow_scp", "fast_scp"} -> Adam, for checkpointing.
+        target_offsets: the k's a batch's ``targets`` must hold: (1, h).
+        grad_sync: optional callable run on the trainable parameters after backward and before
+            the finiteness check and the step; a data-parallel trainer sets it to all-reduce the
+            gradients (every rank then sees the same gradients and skips the same steps).
+        nonfinite_streak: consecutive skipped steps so far; num_updates: applied steps.
+    """
+
+    def __init__(
+        self,
+        obs_shape: Sequence[int],
+        network: NetworkConfig | None = None,
+        agent: AgentConfig | None = None,
+        *,
+        device: str | torch.device = "cpu",
+        amp: bool = False,
+        compile: bool = False,
+        seed: int | None = None,
+    ):
+        super().__init__()
+        self.net_cfg = network if network is not None else NetworkConfig()
+        self.cfg = agent if agent is not None else AgentConfig()
+        self.obs_shape = tuple(int(d) for d in obs_shape)
+        if len(self.obs_shape) not in (1, 3):
+            raise UserError(f"observations: shape {self.obs_shape} is neither (H, W, C) frames nor (D,) vectors")
+        self.pixels = len(self.obs_shape) == 3
+        self.device = torch.device(device)
+        self.use_amp = bool(amp) and self.device.type == "cuda"
+        self.channels_last = self.pixels and self.net_cfg.channels_last
+        self.target_offsets: tuple[int, ...] = tuple(sorted({1, self.cfg.slow_horizon}))
+        self.grad_sync: Callable[[list[nn.Parameter]], None] | None = None
+        self.nonfinite_streak = 0
+        self.num_updates = 0
+
+        with torch.random.fork_rng(devices=[]):
+            if seed is not None:
+                torch.manual_seed(seed)
+            self.value_net = self._build_value()
+            self.slow_scp = self._build_planner()
+            self.fast_scp = self._build_planner()
+        self.target_value_net = copy.deepcopy(self.value_net).requires_grad_(False)
+        self.to(self.device)
+        if self.channels_last:
+            self.to(memory_format=torch.channels_last)
+        if compile:
+            for m in (self.value_net, self.target_value_net, self.slow_scp, self.fast_scp):
+                m.compile()
+
+        self._param_groups: dict[str, list[nn.Parameter]] = {
+            "value": list(self.value_net.parameters()),
+            "slow_scp": list(self.slow_scp.parameters()),
+            "fast_scp": list(self.fast_scp.parameters()),
+        }
+        self.optimizers: dict[str, torch.optim.Optimizer] = {
+            name: torch.optim.Adam(params, lr=self.cfg.lr) for name, params in self._param_groups.items()
+        }
+
+    @classmethod
+    def from_config(
+        cls, cfg: PretrainConfig, obs_shape: Sequence[int], device: str | torch.device | None = None
+    ) -> MSCPAgent:
+        """Build from a whole config: device (``train.device`` unless given), amp, compile, seed."""
+        dev = resolve_device(cfg.train.device) if device is None else torch.device(device)
+        return cls(
+            obs_shape, cfg.network, cfg.agent, device=dev, amp=cfg.train.amp, compile=cfg.train.compile,
+            seed=cfg.train.seed,
+        )
+
+    # ------------------------------------------------------------------ construction
+
+    def _encoder(self, num_inputs: int, proj_dim: int, mlp_dims: Sequence[int]) -> nn.Module:
+        n = self.net_cfg
+        return make_encoder(
+            self.obs_shape, num_inputs=num_inputs, pixel_encoder=n.pixel_encoder, proj_dim=proj_dim,
+            mlp_dims=mlp_dims,
+        )
+
+    def _build_value(self) -> GoalConditionedValue:
+        n = self.net_cfg
+        state_enc = self._encoder(1, n.encoder_proj_dim, n.mlp_encoder_dims)
+        # phi: the CNN flatten goes straight to Linear(d) (no 512 layer), as in the references
+        goal_enc = self._encoder(2, 0, n.goal_rep_mlp_dims)
+        goal_rep = GoalRepresentation(goal_enc, n.latent_dim)
+        ensemble = ValueEnsemble(state_enc.out_dim + n.latent_dim, n.value_hidden_dims, n.value_num_heads)
+        return GoalConditionedValue(state_enc, goal_rep, ensemble)
+
+    def _build_planner(self) -> Planner:
+        n = self.net_cfg
+        # One encoder of [g ; s] per planner (OGBench HIQL's high actor); the concatenation
+        # already shows s, and a second CNN per planner would double its cost on CPU.
+        enc = self._encoder(2, n.encoder_proj_dim, n.mlp_encoder_dims)
+        head = GaussianSCP(enc.out_dim, n.latent_dim, n.scp_hidden_dims, n.log_std_min, n.log_std_max)
+        return Planner(enc, head)
+
+    # ------------------------------------------------------------------ inputs
+
+    def _autocast(self) -> contextlib.AbstractContextManager:
+        if self.use_amp:
+            return torch.autocast(device_type="cuda", dtype=torch.bfloat16)
+        return contextlib.nullcontext()
+
+    def _as_tensor(self, x: Any, name: str) -> torch.Tensor:
+        t = torch.as_tensor(np.ascontiguousarray(x)) if isinstance(x, np.ndarray) else torch.as_tensor(x)
+        if tuple(t.shape[1:]) != self.obs_shape:
+            raise UserError(
+                f"{name}: expected shape (B, {', '.join(map(str, self.obs_shape))}), got {tuple(t.shape)}; "
+                "the agent was built for another observation shape"
+            )
+        return t.to(self.device, non_blocking=True)
+
+    def _obs(self, x: torch.Tensor) -> torch.Tensor:
+        """Raw observations (uint8 NHWC frames / float vectors) -> encoder input."""
+        if self.pixels:
+            return frames_to_input(x, self.channels_last)
+        return x.float()
+
+    def _pair(self, first: torch.Tensor, second: torch.Tensor) -> torch.Tensor:
+        """Encoder input for the concatenation [first ; second] on the channel / feature axis."""
+        return self._obs(torch.cat([first, second], dim=-1))
+
+    def batch_to_torch(self, batch: Any) -> TorchBatch:
+        """Move a sampler batch (attribute access; numpy or torch fields) to the device."""
+        missing = [k for k in self.target_offsets if k not in batch.targets]
+        if missing:
+            raise UserError(
+                f"batch.targets: no target for k={missing} (has {sorted(batch.targets)}); "
+                f"sample with ks={self.target_offsets}"
+            )
+        vec = lambda x: torch.as_tensor(np.asarray(x, dtype=np.float32)).to(self.device)  # noqa: E731
+        return TorchBatch(
+            observations=self._as_tensor(batch.observations, "batch.observations"),
+            next_observations=self._as_tensor(batch.next_observations, "batch.next_observations"),
+            value_goals=self._as_tensor(batch.value_goals, "batch.value_goals"),
+            rewards=vec(batch.rewards),
+            masks=vec(batch.masks),
+            planner_goals=self._as_tensor(batch.planner_goals, "batch.planner_goals"),
+            targets={k: self._as_tensor(batch.targets[k], f"batch.targets[{k}]") for k in self.target_offsets},
+        )
+
+    # ------------------------------------------------------------------ inference
+
+    @torch.no_grad()
+    def value(self, s: Any, g: Any) -> torch.Tensor:
+        """V(s, g), the mean of the value heads: (B,) float32. No gradient."""
+        s, g = self._as_tensor(s, "s"), self._as_tensor(g, "g")
+        with self._autocast():
+            v = self.value_net(self._obs(s), self._pair(g, s))
+        return v.float().mean(dim=0)
+
+    @torch.no_grad()
+    def goal_rep(self, g: Any, s: Any) -> torch.Tensor:
+        """phi([g ; s]): (B, d), each row of length sqrt(d). No gradient."""
+        g, s = self._as_tensor(g, "g"), self._as_tensor(s, "s")
+        with self._autocast():
+            z = self.value_net.goal_rep(self._pair(g, s))
+        return z.float()
+
+    @torch.no_grad()
+    def plan(self, s: Any, g: Any, which: str = "slow", temperature: float = 0.0) -> torch.Tensor:
+        """A latent subgoal from the slow (k = h) or fast (k = 1) SCP, re-normalised to length sqrt(d).
+
+        ``temperature`` 0 takes the mean; otherwise a sample with the std scaled by it.
+        """
+        planners = {"slow": self.slow_scp, "fast": self.fast_scp}
+        if which not in planners:
+            raise ValueError(f"which must be 'slow' or 'fast', got {which!r}")
+        s, g = self._as_tensor(s, "s"), self._as_tensor(g, "g")
+        with self._autocast():
+            mean, log_std = planners[which](self._pair(g, s))
+        mean, log_std = mean.float(), log_std.float()
+        if temperature > 0.0:
+            mean = mean + torch.randn_like(mean) * torch.exp(log_std) * temperature
+        return length_normalize(mean)
+
+    # ------------------------------------------------------------------ pretraining
+
+    def pretrain_losses(self, tb: TorchBatch) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
+        """The three losses of Algorithm 3 on one batch, and detached diagnostics (0-d tensors).
+
+        value_loss (Eq. 5) has gradient into value_net only; slow_scp_loss and fast_scp_loss
+        (Eq. 6, k = h and k = 1) into their planner only: their advantages and latent targets
+        come from value_net under no_grad.
+        """
+        cfg = self.cfg
+        s, s1, g, gp = tb.observations, tb.next_observations, tb.value_goals, tb.planner_goals
+        x_fast, x_slow = tb.targets[1], tb.targets[cfg.slow_horizon]
+        b = len(tb)
+        with self._autocast():
+            # Eq. 5 targets from the Polyak copy, s' and s in one pass: (heads, 2B)
+            with torch.no_grad():
+                vt = self.target_value_net(self._obs(torch.cat([s1, s])), self._pair(torch.cat([g, g]), torch.cat([s1, s])))
+            vt = vt.float()
+            v, phi_g = self.value_net(self._obs(s), self._pair(g, s), return_goal_rep=True)
+            v = v.float()
+            v_loss, v_info = value_loss(
+                v, vt[:, :b], vt[:, b:], tb.rewards, tb.masks, cfg.discount, cfg.expectile
+            )
+
+            # Eq. 6: advantages V(s_{t+k}, g) - V(s_t, g) (mean of the online heads) and latent
+            # targets phi([s_{t+k} ; s_t]), all stop-gradient; k = 1 and k = h in shared passes
+            with torch.no_grad():
+                xs = torch.cat([x_fast, x_slow, s])
+                vp = self.value_net(self._obs(xs), self._pair(torch.cat([gp, gp, gp]), xs)).float().mean(dim=0)
+                adv_fast, adv_slow = vp[:b] - vp[2 * b :], vp[b : 2 * b] - vp[2 * b :]
+                z = self.value_net.goal_rep(self._pair(torch.cat([x_fast, x_slow]), torch.cat([s, s]))).float()
+                z_fast, z_slow = z[:b], z[b:]
+
+            gp_s = self._pair(gp, s)
+            losses = {"value_loss": v_loss}
+            metrics = dict(v_info)
+            for name, planner, z_k, adv in (
+                ("slow", self.slow_scp, z_slow, adv_slow),
+                ("fast", self.fast_scp, z_fast, adv_fast),
+            ):
+                mean, log_std = planner(gp_s)
+                mean, log_std = mean.float(), log_std.float()
+                loss, weights = scp_awr_loss(mean, log_std, z_k, adv, cfg.beta, cfg.awr_max_weight)
+                losses[f"{name}_scp_loss"] = loss
+                with torch.no_grad():
+                    metrics[f"{name}_adv_mean"] = adv.mean()
+                    metrics[f"{name}_weight_mean"] = weights.mean()
+                    metrics[f"{name}_log_std_mean"] = log_std.mean()
+                    # squared distance of the re-normalised mean to the target latent
+                    metrics[f"{name}_latent_mse"] = (length_normalize(mean) - z_k).pow(2).sum(-1).mean()
+            # per-dimension spread of phi([g ; s]) over the value goals; a fall signals a collapsing
+            # representation (ALGORITHM.md saw 0.62 -> 0.19 and back in a 32x32 prototype)
+            metrics["goal_rep_std"] = phi_g.detach().float().std(dim=0).mean()
+        return losses, metrics
+
+    def trainable_parameters(self) -> list[nn.Parameter]:
+        """Every parameter an optimizer steps (the target network excluded)."""
+        return [p for params in self._param_groups.values() for p in params]
+
+    def pretrain_update(self, batch: Any) -> dict[str, float]:
+        """One gradient step of the value and both SCPs (Algorithm 3, lines 4-8), then Polyak.
+
+        ``batch`` has the sampler's fields (observations, next_observations, value_goals,
+        rewards, masks, planner_goals, targets[k] for k in ``target_offsets``). Returns the
+        losses, diagnostics, per-network gradient norms and ``skipped`` (1.0 when the step was
+        dropped because a loss or gradient was NaN/Inf). Raises NonFiniteLossError after
+        ``agent.max_consecutive_nonfinite`` dropped steps in a row.
+        """
+        tb = self.batch_to_torch(batch)
+        self.train()
+        for opt in self.optimizers.values():
+            opt.zero_grad(set_to_none=True)
+        losses, metrics = self.pretrain_losses(tb)
+        total = losses["value_loss"] + losses["slow_scp_loss"] + losses["fast_scp_loss"]
+        # backward even on a non-finite loss: the gradients then carry the NaN, so a
+        # data-parallel grad_sync makes every rank skip the same step
+        total.backward()
+        if self.grad_sync is not None:
+            self.grad_sync(self.trainable_parameters())
+        grad_norms = {f"grad_norm_{k}": _grad_norm(p).to(self.device) for k, p in self._param_groups.items()}
+        named = {**losses, **metrics, **grad_norms}
+        values = torch.stack([t.detach().float().reshape(()) for t in named.values()]).cpu().tolist()
+        out = dict(zip(named, values, strict=True))  # one device sync for all the figures
+
+        bad = [k for k in (*losses, *grad_norms) if not math.isfinite(out[k])]
+        if bad:
+            for opt in self.optimizers.values():
+                opt.zero_grad(set_to_none=True)
+            self.nonfinite_streak += 1
+            out["skipped"] = 1.0
+            limit = self.cfg.max_consecutive_nonfinite
+            detail = ", ".join(f"{k}={out[k]}" for k in bad)
+            if self.nonfinite_streak >= limit:
+                raise NonFiniteLossError(
+                    f"pretraining: {self.nonfinite_streak} gradient steps in a row had a non-finite loss or "
+                    f"gradient (last: {detail}); lower agent.lr, check the dataset for NaN/Inf values, or "
+                    "try --set train.amp=false"
+                )
+            warnings.warn(
+                f"MSCP update {self.num_updates + 1}: non-finite {detail}; step skipped "
+                f"({self.nonfinite_streak} of at most {limit - 1} in a row)",
+                RuntimeWarning,
+                stacklevel=2,
+            )
+            return out
+
+        for opt in self.optimizers.values():
+            opt.step()
+        polyak_update(self.target_value_net, self.value_net, self.cfg.target_update_rate)  # Alg. 3, line 8
+        self.nonfinite_streak = 0
+        self.num_updates += 1
+        out["skipped"] = 0.0
+        return out
+
+    # ------------------------------------------------------------------ checkpointing
+
+    def optimizer_state_dict(self) -> dict[str, dict]:
+        """{name: optimizer.state_dict()} for every optimizer."""
+        return {name: opt.state_dict() for name, opt in self.optimizers.items()}
+
+    def load_optimizer_state_dict(self, state: dict[str, dict]) -> None:
+        """Restore what :meth:`optimizer_state_dict` returned (names must match)."""
+        if set(state) != set(self.optimizers):
+            raise UserError(
+                f"checkpoint: optimizer names {sorted(state)} do not match the agent's {sorted(self.optimizers)}"
+            )
+        for name, opt in self.optimizers.items():
+            opt.load_state_dict(state[name])
+
+    def extra_repr(self) -> str:
+        return f"obs_shape={self.obs_shape}, pixels={self.pixels}, device={self.device}, amp={self.use_amp}"
+

@@ -1,0 +1,419 @@
+"""Typed experiment configuration: dataclasses, strict YAML loading, ``--set key=value`` overrides.
+
+A config is a :class:`PretrainConfig` with four sections (``data``, ``network``, ``agent``,
+``train``). YAML files give any subset of the keys; the rest keep their defaults (paper scale,
+Procgen maze, Table 6). An unknown key, a value of the wrong type or an invalid setting is a
+:class:`~vision_mscp.errors.UserError` that names the file and the dotted key.
+
+    cfg = load_config("configs/tiny_cpu.yaml", ["train.steps=200", "agent.lr=1e-3"])
+    save_config(cfg, run_dir / "config.yaml")
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import random
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import torch
+import yaml
+
+from vision_mscp.atomic import atomic_write_text
+from vision_mscp.errors import UserError
+
+
+@dataclass
+class DataConfig:
+    """The passive dataset and the goal-relabelling sampler (ALGORITHM.md, "Notation")."""
+
+    path: str = ""
+    """Dataset directory. Empty means "not set": give it with ``--set data.path=DIR``."""
+    p_current: float = 0.2
+    """Value goals: probability that the goal is the current state (reward 0, mask 0)."""
+    p_future: float = 0.5
+    """Value goals: probability of a future state of the same episode (geometric offset, p = 1 - discount)."""
+    p_random: float = 0.3
+    """Value goals: probability of a uniformly random dataset state."""
+
+    def validate(self) -> None:
+        for name in ("p_current", "p_future", "p_random"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"data.{name} must be in [0, 1], got {getattr(self, name)}")
+        total = self.p_current + self.p_future + self.p_random
+        if not np.isclose(total, 1.0):
+            raise ValueError(f"data.p_current + data.p_future + data.p_random must be 1, got {total:g}")
+
+
+@dataclass
+class NetworkConfig:
+    """Network sizes (ALGORITHM.md, "Networks"). Frames use the IMPALA CNN, state vectors MLPs."""
+
+    pixel_encoder: Literal["impala", "impala_small"] = "impala"
+    """CNN for frames: "impala" (16, 32, 32 channels, 2 residual blocks a stack) or "impala_small" (1 block)."""
+    encoder_proj_dim: int = 512
+    """Width of the dense layer after the CNN flatten in the state/planner encoders (0 = raw flatten)."""
+    channels_last: bool = True
+    """Run the CNNs in torch.channels_last memory layout (same numbers, ~1.9x faster on CPU)."""
+    mlp_encoder_dims: tuple[int, ...] = ()
+    """State vectors only: hidden sizes of the value-state and planner encoders (empty = raw input)."""
+    goal_rep_mlp_dims: tuple[int, ...] = (512, 512, 512)
+    """State vectors only: hidden sizes of the goal representation's MLP before Linear(latent_dim)."""
+    latent_dim: int = 10
+    """Width of the goal representation phi and of the SCPs' latent subgoals."""
+    value_hidden_dims: tuple[int, ...] = (512, 512, 512)
+    """Hidden sizes of each LayerNorm-MLP value head."""
+    value_num_heads: int = 2
+    """Number of value heads in the ensemble (the bootstrap takes the min of the target heads)."""
+    scp_hidden_dims: tuple[int, ...] = (512, 512, 512)
+    """Hidden sizes of the SCPs' Gaussian-mean MLPs."""
+    policy_hidden_dims: tuple[int, ...] = (512, 512, 512)
+    """Hidden sizes of the low-level policy MLP (online phase)."""
+    log_std_min: float = -5.0
+    """Lower clip of the SCPs' (and policy's) learned log-std."""
+    log_std_max: float = 2.0
+    """Upper clip of the SCPs' (and policy's) learned log-std."""
+
+    def validate(self) -> None:
+        if self.encoder_proj_dim < 0:
+            raise ValueError(f"network.encoder_proj_dim must be >= 0, got {self.encoder_proj_dim}")
+        if self.latent_dim < 1:
+            raise ValueError(f"network.latent_dim must be >= 1, got {self.latent_dim}")
+        if self.value_num_heads < 1:
+            raise ValueError(f"network.value_num_heads must be >= 1, got {self.value_num_heads}")
+        for name in ("mlp_encoder_dims", "goal_rep_mlp_dims", "value_hidden_dims", "scp_hidden_dims",
+                     "policy_hidden_dims"):
+            if any(d < 1 for d in getattr(self, name)):
+                raise ValueError(f"network.{name} must hold positive sizes, got {list(getattr(self, name))}")
+        if self.log_std_min > self.log_std_max:
+            raise ValueError(f"network.log_std_min ({self.log_std_min}) must be <= network.log_std_max ({self.log_std_max})")
+
+
+@dataclass
+class AgentConfig:
+    """Loss and optimiser settings of MSCP (paper Eqs. 5, 6, 11, 12; Table 6)."""
+
+    discount: float = 0.99
+    """gamma of the goal-reaching value (Eq. 5)."""
+    expectile: float = 0.7
+    """tau of the offline value's expectile loss (Eq. 5)."""
+    beta: float = 1.0
+    """AWR inverse temperature for the SCPs (Eq. 6) and the low-level policy (Eq. 12)."""
+    awr_max_weight: float = 100.0
+    """Clip of the exponentiated advantage in every AWR weight."""
+    slow_horizon: int = 3
+    """h: the slow SCP predicts the latent of s_{min(t+h, g)} (the fast SCP uses k = 1)."""
+    target_update_rate: float = 0.005
+    """Polyak rate of the value's target network (Algorithm 3, line 8)."""
+    lr: float = 3e-4
+    """Adam learning rate of every network."""
+    max_consecutive_nonfinite: int = 5
+    """Stop with an error after this many gradient steps in a row with a NaN/Inf loss or gradient."""
+    fast_coef: float = 3.0
+    """C_f: weight of the fast-SCP advantage in the policy's AWR weight (Eq. 12; online phase)."""
+    online_expectile: float = 0.5
+    """Expectile of the value loss on online batches during fine-tuning (the offline half keeps ``expectile``)."""
+    exploration_temperature: float = 1.0
+    """Std scale of the slow SCP's and the policy's samples when acting online."""
+
+    def validate(self) -> None:
+        if not 0.0 <= self.discount < 1.0:
+            raise ValueError(f"agent.discount must be in [0, 1), got {self.discount}")
+        for name in ("expectile", "online_expectile"):
+            if not 0.0 < getattr(self, name) < 1.0:
+                raise ValueError(f"agent.{name} must be in (0, 1), got {getattr(self, name)}")
+        if self.slow_horizon < 1:
+            raise ValueError(f"agent.slow_horizon must be >= 1, got {self.slow_horizon}")
+        if not 0.0 < self.target_update_rate <= 1.0:
+            raise ValueError(f"agent.target_update_rate must be in (0, 1], got {self.target_update_rate}")
+        if self.lr <= 0.0:
+            raise ValueError(f"agent.lr must be > 0, got {self.lr}")
+        if self.awr_max_weight <= 0.0:
+            raise ValueError(f"agent.awr_max_weight must be > 0, got {self.awr_max_weight}")
+        if self.max_consecutive_nonfinite < 1:
+            raise ValueError(f"agent.max_consecutive_nonfinite must be >= 1, got {self.max_consecutive_nonfinite}")
+        if self.exploration_temperature < 0.0:
+            raise ValueError(f"agent.exploration_temperature must be >= 0, got {self.exploration_temperature}")
+
+
+@dataclass
+class TrainConfig:
+    """The pretraining loop's schedule and runtime."""
+
+    steps: int = 500_000
+    """Number of pretraining gradient steps (Appendix C.1: 500K on Procgen maze)."""
+    batch_size: int = 256
+    """Batch size (the reference code uses 256 on Procgen)."""
+    seed: int = 0
+    """Seed of the network initialisation, the sampler and torch/numpy/random."""
+    device: str = "auto"
+    """"auto" (cuda if available, else cpu), "cpu", "cuda" or "cuda:N"."""
+    amp: bool = True
+    """bf16 autocast of the forward passes on GPU (ignored on CPU)."""
+    compile: bool = False
+    """torch.compile the networks (first steps are slow while it compiles)."""
+    log_every: int = 1000
+    """Write training metrics every this many steps."""
+    checkpoint_every: int = 50_000
+    """Save a checkpoint every this many steps (and at the end)."""
+
+    def validate(self) -> None:
+        for name in ("steps", "batch_size", "log_every", "checkpoint_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"train.{name} must be >= 1, got {getattr(self, name)}")
+        if self.seed < 0:
+            raise ValueError(f"train.seed must be >= 0, got {self.seed}")
+        if not _is_device_name(self.device):
+            raise ValueError(f"train.device must be auto, cpu, cuda or cuda:N, got {self.device!r}")
+
+
+@dataclass
+class PretrainConfig:
+    """The whole configuration of an MSCP run."""
+
+    data: DataConfig = field(default_factory=DataConfig)
+    """The passive dataset and its goal sampling."""
+    network: NetworkConfig = field(default_factory=NetworkConfig)
+    """Network architecture."""
+    agent: AgentConfig = field(default_factory=AgentConfig)
+    """Losses and optimiser."""
+    train: TrainConfig = field(default_factory=TrainConfig)
+    """Loop schedule and runtime."""
+
+    def validate(self) -> None:
+        """Raise ValueError naming the dotted key of the first invalid setting."""
+        for f in dataclasses.fields(self):
+            getattr(self, f.name).validate()
+
+
+# ----------------------------------------------------------------------------- parsing
+
+
+
+def _field_types(cls: type) -> dict[str, Any]:
+    return typing.get_type_hints(cls)
+
+
+def _describe(tp: Any) -> str:
+    if typing.get_origin(tp) is Literal:
+        return "one of " + ", ".join(repr(c) for c in typing.get_args(tp))
+    if typing.get_origin(tp) is tuple:
+        return f"a list of {_describe(typing.get_args(tp)[0])}"
+    return {bool: "true or false", int: "an integer", float: "a number", str: "a string"}.get(tp, str(tp))
+
+
+def _coerce(value: Any, tp: Any, key: str, source: str) -> Any:
+    """Convert a YAML (or --set) value to the field type ``tp``, or raise UserError naming ``key``."""
+
+    def bad() -> UserError:
+        return UserError(f"{source}: {key} must be {_describe(tp)}, got {value!r}; fix the value")
+
+    origin = typing.get_origin(tp)
+    if origin is Literal:
+        if isinstance(value, str) and value in typing.get_args(tp):
+            return value
+        raise bad()
+    if origin is tuple:
+        elem_tp = typing.get_args(tp)[0]
+        if isinstance(value, str):  # "--set x=512,512" or "" for the empty list
+            value = [v.strip() for v in value.split(",")] if value.strip() else []
+            value = [yaml.safe_load(v) for v in value]
+        if not isinstance(value, (list, tuple)):
+            raise bad()
+        return tuple(_coerce(v, elem_tp, f"{key}[{i}]", source) for i, v in enumerate(value))
+    if tp is bool:
+        if isinstance(value, bool):
+            return value
+        raise bad()
+    if tp is int:
+        if isinstance(value, bool):
+            raise bad()
+        if isinstance(value, int):
+            return value
+        if isinstance(value, float) and value.is_integer():
+            return int(value)
+        if isinstance(value, str):
+            try:
+                f = float(value.replace("_", ""))
+            except ValueError:
+                raise bad() from None
+            if f.is_integer():
+                return int(f)
+        raise bad()
+    if tp is float:
+        if isinstance(value, bool):
+            raise bad()
+        if isinstance(value, (int, float)):
+            return float(value)
+        if isinstance(value, str):  # PyYAML reads "3e-4" (no dot) as a string
+            try:
+                return float(value)
+            except ValueError:
+                raise bad() from None
+        raise bad()
+    if tp is str:
+        if isinstance(value, str):
+            return value
+        raise bad()
+    raise TypeError(f"unsupported config field type {tp!r} for {key}")  # a bug in this module
+
+
+def _build(cls: type, data: Any, prefix: str, source: str) -> Any:
+    """Instantiate dataclass ``cls`` from a mapping, rejecting unknown keys by their dotted name."""
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        where = prefix.rstrip(".") or "the top level"
+        raise UserError(f"{source}: {where} must be a mapping of keys to values, got {data!r}; fix the file")
+    types = _field_types(cls)
+    names = [f.name for f in dataclasses.fields(cls)]
+    kwargs = {}
+    for key, value in data.items():
+        dotted = f"{prefix}{key}"
+        if key not in types:
+            raise UserError(
+                f"{source}: unknown key {dotted!r} (known keys{' in ' + prefix.rstrip('.') if prefix else ''}: "
+                f"{', '.join(names)}); remove or rename it"
+            )
+        tp = types[key]
+        if dataclasses.is_dataclass(tp):
+            kwargs[key] = _build(tp, value, f"{dotted}.", source)
+        else:
+            kwargs[key] = _coerce(value, tp, dotted, source)
+    return cls(**kwargs)
+
+
+def _lookup_type(dotted: str, source: str) -> Any:
+    """The field type at ``dotted`` (e.g. "agent.lr"), or UserError naming the unknown part."""
+    cls: Any = PretrainConfig
+    parts = dotted.split(".")
+    for i, part in enumerate(parts):
+        types = _field_types(cls) if dataclasses.is_dataclass(cls) else {}
+        so_far = ".".join(parts[: i + 1])
+        if part not in types:
+            known = ", ".join(f.name for f in dataclasses.fields(cls)) if dataclasses.is_dataclass(cls) else ""
+            raise UserError(f"{source}: unknown key {so_far!r}" + (f" (known here: {known})" if known else "")
+                            + "; check the spelling")
+        cls = types[part]
+    if dataclasses.is_dataclass(cls):
+        keys = ", ".join(f.name for f in dataclasses.fields(cls))
+        raise UserError(f"{source}: {dotted!r} is a section, not a key; set one of its keys ({keys})")
+    return cls
+
+
+def parse_override(item: str) -> tuple[str, Any]:
+    """Parse one ``key=value`` override into (dotted key, typed value)."""
+    source = f"--set {item}"
+    if "=" not in item:
+        raise UserError(f"{source}: expected key=value (e.g. --set agent.lr=1e-4)")
+    key, raw = item.split("=", 1)
+    key = key.strip()
+    tp = _lookup_type(key, source)
+    if tp is str or typing.get_origin(tp) is Literal:
+        value: Any = raw  # keep strings verbatim (no YAML guessing of "123" or "null")
+    elif typing.get_origin(tp) is tuple and not raw.strip().startswith("["):
+        value = raw
+    else:
+        try:
+            value = yaml.safe_load(raw)
+        except yaml.YAMLError:
+            value = raw
+    return key, _coerce(value, tp, key, source)
+
+
+def config_from_dict(data: Any, overrides: list[str] | tuple[str, ...] = (), source: str = "config") -> PretrainConfig:
+    """Build and validate a :class:`PretrainConfig` from a nested mapping plus ``key=value`` overrides."""
+    cfg = _build(PretrainConfig, data, "", source)
+    for item in overrides:
+        key, value = parse_override(item)
+        section, _, name = key.rpartition(".")
+        obj: Any = cfg
+        for part in section.split(".") if section else []:
+            obj = getattr(obj, part)
+        setattr(obj, name, value)
+    try:
+        cfg.validate()
+    except ValueError as e:
+        raise UserError(f"{source}: {e}; fix the value") from None
+    return cfg
+
+
+def load_config(path: str | os.PathLike | None, overrides: list[str] | tuple[str, ...] = ()) -> PretrainConfig:
+    """Load a YAML config (None = all defaults), apply ``--set key=value`` overrides, validate.
+
+    Raises UserError for a missing or malformed file, an unknown key (named with its dotted
+    path, e.g. ``network.encodr``), a value of the wrong type, or an invalid setting.
+    """
+    if path is None:
+        return config_from_dict({}, overrides, source="defaults")
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise UserError(f"{path}: config file not found; check the path") from None
+    except OSError as e:
+        raise UserError(f"{path}: cannot read the config ({e.strerror}); check permissions") from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as e:
+        mark = getattr(e, "problem_mark", None)
+        where = f" at line {mark.line + 1}" if mark is not None else ""
+        raise UserError(f"{path}: invalid YAML{where}; fix the syntax") from None
+    return config_from_dict(data, overrides, source=str(path))
+
+
+def config_to_dict(cfg: PretrainConfig) -> dict[str, Any]:
+    """A plain nested dict (tuples as lists), ready for YAML or JSON."""
+
+    def plain(v: Any) -> Any:
+        if isinstance(v, dict):
+            return {k: plain(x) for k, x in v.items()}
+        if isinstance(v, (list, tuple)):
+            return [plain(x) for x in v]
+        return v
+
+    return plain(dataclasses.asdict(cfg))
+
+
+def save_config(cfg: PretrainConfig, path: str | os.PathLike) -> None:
+    """Write ``cfg`` as YAML to ``path`` atomically (every key, so the run dir records all settings)."""
+    text = "# vision-mscp config (every key, as used by the run)\n" + yaml.safe_dump(
+        config_to_dict(cfg), sort_keys=False, default_flow_style=None
+    )
+    atomic_write_text(path, text)
+
+
+# ----------------------------------------------------------------------------- runtime
+
+
+def _is_device_name(name: str) -> bool:
+    if name in ("auto", "cpu", "cuda"):
+        return True
+    return name.startswith("cuda:") and name[5:].isdigit()
+
+
+def resolve_device(name: str = "auto") -> torch.device:
+    """"auto" -> cuda when available, else cpu; "cpu"; "cuda" / "cuda:N" (UserError if unavailable)."""
+    if not _is_device_name(name):
+        raise UserError(f"train.device: unknown device {name!r}; use auto, cpu, cuda or cuda:N")
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cpu":
+        return torch.device("cpu")
+    if not torch.cuda.is_available():
+        raise UserError(f"train.device: {name} requested but no CUDA device is available; use --set train.device=cpu")
+    dev = torch.device(name)
+    if dev.index is not None and dev.index >= torch.cuda.device_count():
+        raise UserError(f"train.device: {name} requested but only {torch.cuda.device_count()} CUDA device(s) exist")
+    return dev
+
+
+def seed_everything(seed: int) -> None:
+    """Seed Python's, NumPy's and torch's global generators (all devices)."""
+    random.seed(seed)
+    np.random.seed(seed)  # noqa: NPY002 - seeds third-party code that uses the legacy global generator
+    torch.manual_seed(seed)

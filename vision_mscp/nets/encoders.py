@@ -1,0 +1,189 @@
+"""Observation encoders: the IMPALA CNN for frames and an MLP for state vectors.
+
+Frames arrive as uint8 (B, H, W, C); :func:`frames_to_input` turns them into float (B, C, H, W)
+in [0, 1], in ``torch.channels_last`` memory layout when asked (about 1.9x faster for these CNNs
+on the project's CPUs, ALGORITHM.md). The layout never changes the numbers a network computes,
+only the speed, so checkpoints move freely between layouts.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+#: Named IMPALA variants. "impala" is the reference network (ALGORITHM.md: stacks of 16, 32, 32
+#: channels, two residual blocks a stack). "impala_small" keeps the channels and uses one residual
+#: block a stack (OGBench's ``impala_small``), for CPU runs.
+IMPALA_VARIANTS: dict[str, dict] = {
+    "impala": {"channels": (16, 32, 32), "num_blocks": 2},
+    "impala_small": {"channels": (16, 32, 32), "num_blocks": 1},
+}
+
+
+def init_weights(module: nn.Module) -> nn.Module:
+    """Xavier-uniform weights and zero biases for every Linear and Conv2d (the JAX references' init)."""
+    for m in module.modules():
+        if isinstance(m, (nn.Linear, nn.Conv2d)):
+            nn.init.xavier_uniform_(m.weight)
+            if m.bias is not None:
+                nn.init.zeros_(m.bias)
+    return module
+
+
+def frames_to_input(frames: torch.Tensor, channels_last: bool = True) -> torch.Tensor:
+    """uint8 (B, H, W, C) frames -> float32 (B, C, H, W) in [0, 1].
+
+    Permuting an NHWC tensor already gives channels_last strides, so with ``channels_last`` the
+    conversion is a single elementwise pass; otherwise the result is made NCHW-contiguous.
+    """
+    if frames.ndim != 4:
+        raise ValueError(f"expected frames of shape (B, H, W, C), got {tuple(frames.shape)}")
+    x = frames.permute(0, 3, 1, 2)
+    if frames.dtype == torch.uint8:
+        x = x.float().div_(255.0)
+    else:
+        x = x.float()
+    fmt = torch.channels_last if channels_last else torch.contiguous_format
+    return x.contiguous(memory_format=fmt)
+
+
+class ResidualBlock(nn.Module):
+    """relu -> conv3x3 -> relu -> conv3x3, plus the skip connection."""
+
+    def __init__(self, channels: int):
+        super().__init__()
+        self.conv0 = nn.Conv2d(channels, channels, 3, padding=1)
+        self.conv1 = nn.Conv2d(channels, channels, 3, padding=1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        y = self.conv0(F.relu(x))
+        y = self.conv1(F.relu(y))
+        return x + y
+
+
+class ImpalaStack(nn.Module):
+    """conv3x3 stride 1 -> maxpool 3x3 stride 2 -> ``num_blocks`` residual blocks."""
+
+    def __init__(self, in_channels: int, out_channels: int, num_blocks: int):
+        super().__init__()
+        self.conv = nn.Conv2d(in_channels, out_channels, 3, padding=1)
+        # TF "SAME" pooling pads (0, 1) on even sizes; PyTorch's symmetric padding=1 gives the
+        # same output size (ceil(n / 2)) with windows shifted by one pixel. That shift does not
+        # matter for learning and avoids an extra padding copy per stack.
+        self.pool = nn.MaxPool2d(kernel_size=3, stride=2, padding=1)
+        self.blocks = nn.Sequential(*[ResidualBlock(out_channels) for _ in range(num_blocks)])
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.blocks(self.pool(self.conv(x)))
+
+
+class ImpalaCNN(nn.Module):
+    """The IMPALA CNN (Espeholt et al., 2018) as used by HIQL and MSCP on Procgen maze.
+
+    Input: float (B, C, H, W) in [0, 1]. Output: the flattened features after a final relu,
+    ``out_dim`` = channels[-1] * ceil(H / 8) * ceil(W / 8) (2048 for 64x64 with 32 channels).
+    """
+
+    def __init__(
+        self,
+        in_channels: int = 3,
+        image_size: tuple[int, int] = (64, 64),
+        channels: Sequence[int] = (16, 32, 32),
+        num_blocks: int = 2,
+    ):
+        super().__init__()
+        stacks, c, (h, w) = [], in_channels, image_size
+        for out_c in channels:
+            stacks.append(ImpalaStack(c, out_c, num_blocks))
+            c, h, w = out_c, (h + 1) // 2, (w + 1) // 2
+        self.stacks = nn.Sequential(*stacks)
+        self.in_channels = in_channels
+        self.out_dim = c * h * w
+        init_weights(self)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = F.relu(self.stacks(x))
+        # flatten in logical (C, H, W) order whatever the memory layout, so that weights after
+        # the CNN mean the same thing in both layouts
+        return x.flatten(1)
+
+
+def mlp_layers(in_dim: int, hidden_dims: Sequence[int], layer_norm: bool) -> tuple[list[nn.Module], int]:
+    """Linear -> GELU (-> LayerNorm) for each hidden size; returns the layers and the output width."""
+    layers: list[nn.Module] = []
+    d = in_dim
+    for h in hidden_dims:
+        layers += [nn.Linear(d, h), nn.GELU()]
+        if layer_norm:
+            layers.append(nn.LayerNorm(h))
+        d = h
+    return layers, d
+
+
+class MLPEncoder(nn.Module):
+    """An encoder for state vectors: Linear -> GELU -> LayerNorm per hidden size.
+
+    With no hidden sizes it is the identity (``out_dim`` = ``in_dim``), which is what the
+    state-based references do for the value's state input and the planners.
+    """
+
+    def __init__(self, in_dim: int, hidden_dims: Sequence[int] = (512, 512), layer_norm: bool = True):
+        super().__init__()
+        layers, self.out_dim = mlp_layers(in_dim, hidden_dims, layer_norm)
+        self.net = nn.Sequential(*layers)
+        self.in_dim = in_dim
+        init_weights(self)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.net(x)
+
+
+class ProjectedEncoder(nn.Module):
+    """A trunk (CNN) followed by Linear -> GELU -> LayerNorm to ``proj_dim`` features.
+
+    The references put a 512-wide dense layer after the IMPALA flatten for every encoder except
+    the goal representation (which maps the flatten straight to the latent).
+    """
+
+    def __init__(self, trunk: nn.Module, proj_dim: int):
+        super().__init__()
+        self.trunk = trunk
+        self.proj = nn.Sequential(nn.Linear(trunk.out_dim, proj_dim), nn.GELU(), nn.LayerNorm(proj_dim))
+        self.out_dim = proj_dim
+        init_weights(self.proj)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.proj(self.trunk(x))
+
+
+def make_encoder(
+    obs_shape: Sequence[int],
+    *,
+    num_inputs: int = 1,
+    pixel_encoder: str = "impala",
+    proj_dim: int = 512,
+    mlp_dims: Sequence[int] = (),
+) -> nn.Module:
+    """Build one role's encoder for ``num_inputs`` observations concatenated on the last axis.
+
+    Args:
+        obs_shape: (H, W, C) for frames or (D,) for state vectors (one observation).
+        num_inputs: 1 for enc(s), 2 for the concatenation [g ; s] (6 channels on RGB frames).
+        pixel_encoder: a key of :data:`IMPALA_VARIANTS` (frames only).
+        proj_dim: width of the dense layer after the CNN; 0 keeps the raw flatten (frames only).
+        mlp_dims: hidden sizes of the MLP encoder (state vectors only; empty = identity).
+
+    The result has an ``out_dim`` attribute.
+    """
+    if len(obs_shape) == 3:
+        if pixel_encoder not in IMPALA_VARIANTS:
+            raise ValueError(f"unknown pixel encoder {pixel_encoder!r}; choose one of {sorted(IMPALA_VARIANTS)}")
+        h, w, c = obs_shape
+        trunk = ImpalaCNN(c * num_inputs, (h, w), **IMPALA_VARIANTS[pixel_encoder])
+        return ProjectedEncoder(trunk, proj_dim) if proj_dim > 0 else trunk
+    if len(obs_shape) == 1:
+        return MLPEncoder(obs_shape[0] * num_inputs, mlp_dims)
+    raise ValueError(f"observations must be (H, W, C) frames or (D,) vectors, got shape {tuple(obs_shape)}")

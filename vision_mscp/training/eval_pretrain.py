@@ -1,0 +1,256 @@
+"""How good is pretraining? Ground truth that training never saw, on training and held-out levels.
+
+``vision-mscp eval-pretrain --run RUN --env vision_mscp/ProcgenMaze-v0 --json`` renders every free
+cell of maze levels and reports:
+
+* ``value_spearman_{train,test}``: Spearman rank correlation between V(s, g) and minus the true
+  shortest-path distance, over random (s, g) pairs; beside it ``manhattan_spearman_*``, the
+  wall-blind baseline (minus the Manhattan distance of the true cells), which scores about 0.8
+  on small mazes with no knowledge of walls at all;
+* ``subgoal_progress_test``: the slow SCP's latent subgoal is decoded to the candidate state x of
+  the level (all free cells) whose phi([x ; s]) is nearest; the mean reduction of the true
+  distance to the goal, relative to min(h, distance), and ``subgoal_any_progress_test``, the
+  fraction of decoded subgoals that are closer to the goal than s;
+* ``fast_scp_next_state_acc_test``: the same decoding for the fast SCP: the fraction that lands
+  on a neighbour of s that is closer to g.
+
+The same SCP metrics of an untrained agent of the same architecture are reported beside them
+(``untrained_*``), measured in the same run.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from vision_mscp.agents.mscp import MSCPAgent
+from vision_mscp.envs.maze_core import MazeLevel, generate_level, get_renderer, level_seeds
+from vision_mscp.errors import UserError
+
+
+def rankdata(x: np.ndarray) -> np.ndarray:
+    """Ranks 1..n with ties given their average rank (as scipy.stats.rankdata)."""
+    x = np.asarray(x, dtype=np.float64)
+    order = np.argsort(x, kind="mergesort")
+    ranks = np.empty(len(x), dtype=np.float64)
+    ranks[order] = np.arange(1, len(x) + 1)
+    _, inverse, counts = np.unique(x, return_inverse=True, return_counts=True)
+    sums = np.bincount(inverse, weights=ranks)
+    return (sums / counts)[inverse]
+
+
+def spearman(a: np.ndarray, b: np.ndarray) -> float:
+    """Spearman's rank correlation (Pearson correlation of the ranks)."""
+    ra, rb = rankdata(a), rankdata(b)
+    ra -= ra.mean()
+    rb -= rb.mean()
+    denom = np.sqrt((ra**2).sum() * (rb**2).sum())
+    return float((ra * rb).sum() / denom) if denom > 0 else 0.0
+
+
+@dataclass
+class LevelStates:
+    """Every free cell of a level, rendered, with all-pairs true distances."""
+
+    level: MazeLevel
+    cells: np.ndarray  # (K, 2)
+    frames: np.ndarray  # (K, S, S, 3)
+    dist: np.ndarray  # (K, K) shortest-path distances
+
+    @classmethod
+    def build(cls, seed: int, distribution: str, frame_size: int) -> LevelStates:
+        level = generate_level(int(seed), distribution)
+        cells = level.free_cells()
+        frames = get_renderer(frame_size, level.world_dim).render_cells(level, cells)
+        return cls(level, cells, frames, level.all_pairs_distances())
+
+
+def _batched(fn, *arrays: np.ndarray, batch: int = 256) -> np.ndarray:
+    out = []
+    for i in range(0, len(arrays[0]), batch):
+        out.append(fn(*(a[i : i + batch] for a in arrays)).cpu().numpy())
+    return np.concatenate(out) if out else np.zeros((0,))
+
+
+def value_metrics(agent: MSCPAgent, levels: list[LevelStates], pairs: int, rng: np.random.Generator) -> dict[str, float]:
+    """Spearman of V(s, g) and of minus the Manhattan distance against minus the true distance."""
+    s_frames, g_frames, true_d, manhattan = [], [], [], []
+    which = rng.integers(len(levels), size=pairs)
+    for li, lv in enumerate(levels):
+        n = int((which == li).sum())
+        if n == 0:
+            continue
+        i, j = rng.integers(len(lv.cells), size=n), rng.integers(len(lv.cells), size=n)
+        s_frames.append(lv.frames[i])
+        g_frames.append(lv.frames[j])
+        true_d.append(lv.dist[i, j])
+        manhattan.append(np.abs(lv.cells[i] - lv.cells[j]).sum(axis=1))
+    s, g = np.concatenate(s_frames), np.concatenate(g_frames)
+    d, m = np.concatenate(true_d), np.concatenate(manhattan)
+    v = _batched(agent.value, s, g)
+    return {"value_spearman": spearman(v, -d), "manhattan_spearman": spearman(-m, -d), "pairs": len(d)}
+
+
+def scp_metrics(agent: MSCPAgent, levels: list[LevelStates], pairs: int, rng: np.random.Generator,
+                horizon: int) -> dict[str, float]:
+    """Decode both SCPs' predictions to the nearest candidate state and score them with the truth."""
+    progress, any_progress, fast_ok = [], [], []
+    which = rng.integers(len(levels), size=pairs)
+    for li, lv in enumerate(levels):
+        n = int((which == li).sum())
+        if n == 0:
+            continue
+        k = len(lv.cells)
+        i = rng.integers(k, size=n)
+        j = rng.integers(k, size=n)
+        keep = lv.dist[i, j] > 0
+        i, j = i[keep], j[keep]
+        if len(i) == 0:
+            continue
+        s, g = lv.frames[i], lv.frames[j]
+        w_slow = _batched(lambda a, b: agent.plan(a, b, "slow"), s, g)
+        w_fast = _batched(lambda a, b: agent.plan(a, b, "fast"), s, g)
+        for p in range(len(i)):
+            # phi([x ; s]) for every candidate x of the level, with s fixed
+            z = _batched(agent.goal_rep, lv.frames, np.repeat(s[p : p + 1], k, axis=0))
+            d_sg = lv.dist[i[p], j[p]]
+            x_slow = int(np.argmin(((z - w_slow[p]) ** 2).sum(1)))
+            gain = d_sg - lv.dist[x_slow, j[p]]
+            progress.append(gain / min(horizon, d_sg))
+            any_progress.append(gain > 0)
+            x_fast = int(np.argmin(((z - w_fast[p]) ** 2).sum(1)))
+            fast_ok.append(lv.dist[i[p], x_fast] == 1 and lv.dist[x_fast, j[p]] < d_sg)
+    return {
+        "subgoal_progress": float(np.mean(progress)),
+        "subgoal_any_progress": float(np.mean(any_progress)),
+        "fast_scp_next_state_acc": float(np.mean(fast_ok)),
+        "scp_pairs": len(progress),
+    }
+
+
+def training_levels(cfg_data_path: str) -> tuple[np.ndarray | None, str | None]:
+    """Level seeds and maze distribution the dataset was collected on, when it says."""
+    from vision_mscp.data import open_dataset
+
+    try:
+        ds = open_dataset(cfg_data_path)
+    except UserError:
+        return None, None
+    seeds = np.unique(np.asarray(ds.sidecar("level_id"))) if "level_id" in ds.sidecar_names else None
+    dist = ds.info.get("extra", {}).get("collect", {}).get("distribution")
+    return seeds, dist
+
+
+def evaluate_pretraining(
+    agent: MSCPAgent,
+    horizon: int,
+    train_seeds: np.ndarray,
+    distribution: str = "easy",
+    test_levels: int = 20,
+    max_levels: int = 20,
+    value_pairs: int = 2000,
+    scp_pairs: int = 200,
+    seed: int = 0,
+    baseline_agent: MSCPAgent | None = None,
+) -> dict[str, Any]:
+    """All metrics on training levels (at most ``max_levels`` of them) and held-out test levels."""
+    t0 = time.perf_counter()
+    rng = np.random.default_rng(seed)
+    frame_size = agent.obs_shape[0]
+    train_seeds = np.asarray(train_seeds)
+    if len(train_seeds) > max_levels:
+        train_seeds = rng.choice(train_seeds, max_levels, replace=False)
+    splits = {
+        "train": [LevelStates.build(s, distribution, frame_size) for s in train_seeds],
+        "test": [LevelStates.build(s, distribution, frame_size) for s in level_seeds("test", test_levels)],
+    }
+    out: dict[str, Any] = {"distribution": distribution, "train_levels": len(splits["train"]),
+                           "test_levels": len(splits["test"]), "horizon": horizon}
+    for split, levels in splits.items():
+        vm = value_metrics(agent, levels, value_pairs, np.random.default_rng([seed, 1, split == "test"]))
+        out[f"value_spearman_{split}"] = vm["value_spearman"]
+        out[f"manhattan_spearman_{split}"] = vm["manhattan_spearman"]
+        out[f"value_pairs_{split}"] = vm["pairs"]
+    sm = scp_metrics(agent, splits["test"], scp_pairs, np.random.default_rng([seed, 2]), horizon)
+    out.update({f"{k}_test": v for k, v in sm.items()})
+    if baseline_agent is not None:
+        bm = scp_metrics(baseline_agent, splits["test"], scp_pairs, np.random.default_rng([seed, 2]), horizon)
+        out.update({f"untrained_{k}_test": v for k, v in bm.items() if k != "scp_pairs"})
+        bv = value_metrics(baseline_agent, splits["test"], value_pairs, np.random.default_rng([seed, 1, True]))
+        out["untrained_value_spearman_test"] = bv["value_spearman"]
+    out["seconds"] = round(time.perf_counter() - t0, 2)
+    return out
+
+
+def format_report(r: dict[str, Any]) -> str:
+    lines = [
+        f"value Spearman vs -true distance: train {r['value_spearman_train']:.3f}  test {r['value_spearman_test']:.3f}"
+        f"   (wall-blind Manhattan baseline: train {r['manhattan_spearman_train']:.3f}  test {r['manhattan_spearman_test']:.3f})",
+        f"slow SCP subgoal progress (test): {r['subgoal_progress_test']:.3f} of min(h, d); "
+        f"{100 * r['subgoal_any_progress_test']:.1f}% make progress",
+        f"fast SCP next-state accuracy (test): {100 * r['fast_scp_next_state_acc_test']:.1f}%",
+    ]
+    if "untrained_subgoal_progress_test" in r:
+        lines.append(
+            f"untrained network, same metrics: value Spearman test {r['untrained_value_spearman_test']:.3f}, "
+            f"subgoal progress {r['untrained_subgoal_progress_test']:.3f} "
+            f"({100 * r['untrained_subgoal_any_progress_test']:.1f}%), "
+            f"fast acc {100 * r['untrained_fast_scp_next_state_acc_test']:.1f}%"
+        )
+    lines.append(f"({r['train_levels']} training and {r['test_levels']} test levels, {r['seconds']:.1f} s)")
+    return "\n".join(lines)
+
+
+def cmd_eval_pretrain(args) -> int:
+    from vision_mscp.training.pretrain import load_pretrained
+
+    if "ProcgenMaze" not in args.env:
+        raise UserError(f"--env {args.env}: eval-pretrain scores maze levels with BFS ground truth; use vision_mscp/ProcgenMaze-v0")
+    torch.set_grad_enabled(False)
+    agent, cfg = load_pretrained(args.run)
+    seeds, dist = training_levels(cfg.data.path)
+    if args.train_levels is not None:
+        seeds = level_seeds("train", args.train_levels)
+    if seeds is None:
+        raise UserError(f"{cfg.data.path}: the dataset has no level_id sidecar; say which levels it covers with --train-levels N")
+    distribution = args.distribution or dist or "easy"
+    baseline = MSCPAgent(agent.obs_shape, cfg.network, cfg.agent, seed=cfg.train.seed + 12345)
+    baseline.eval()
+    report = evaluate_pretraining(agent, cfg.agent.slow_horizon, seeds, distribution, test_levels=args.test_levels,
+                                  value_pairs=args.pairs, scp_pairs=args.scp_pairs, seed=args.seed,
+                                  baseline_agent=baseline)
+    report["run"] = str(args.run)
+    path = Path(args.run) / "eval_pretrain.json"
+    from vision_mscp.atomic import atomic_write_json
+
+    atomic_write_json(path, report)
+    print(json.dumps(report, indent=2) if args.json else format_report(report))
+    return 0
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "eval-pretrain", help="score a pretraining run with maze ground truth (value Spearman, subgoal progress)",
+        description=(
+            "Render every free cell of training and held-out maze levels and score the pretrained value "
+            "and SCPs against true shortest-path distances. Writes RUN/eval_pretrain.json."
+        ),
+    )
+    p.add_argument("--run", required=True, help="pretraining run directory")
+    p.add_argument("--env", default="vision_mscp/ProcgenMaze-v0", help="environment id (the maze)")
+    p.add_argument("--distribution", choices=["easy", "hard", "small"], default=None,
+                   help="maze distribution (default: what the dataset was collected with, else easy)")
+    p.add_argument("--train-levels", type=int, default=None, metavar="N",
+                   help="training levels are [0, N) (default: the dataset's level_id sidecar)")
+    p.add_argument("--test-levels", type=int, default=20, metavar="N", help="held-out test levels (default 20)")
+    p.add_argument("--pairs", type=int, default=2000, help="(s, g) pairs per split for the value (default 2000)")
+    p.add_argument("--scp-pairs", type=int, default=200, help="(s, g) pairs for the SCP metrics (default 200)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", action="store_true", help="print the full JSON report")
+    p.set_defaults(func=cmd_eval_pretrain)

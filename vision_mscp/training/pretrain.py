@@ -1,0 +1,311 @@
+"""MSCP pretraining on a passive dataset (paper Algorithm 3), CleanRL style: one loop, top to bottom.
+
+    sample a goal-relabelled batch -> agent.pretrain_update (Eq. 5 value, Eq. 6 SCPs, Polyak)
+    -> log -> checkpoint
+
+The run directory holds ``config.yaml`` (the full resolved config), ``metrics.csv``, ``tb/``
+(TensorBoard), ``checkpoints/`` and, at the end, ``model.pt`` and ``summary.json``.
+
+Resuming (``resume=True``) restores the networks, optimisers, the sampler's and every global RNG,
+and the metric accumulators, so a run killed and resumed reaches the same final state as an
+uninterrupted one with the same seed (within float tolerance).
+
+Data parallel: under ``torchrun`` (``WORLD_SIZE > 1``) each rank samples its own batches (seeded
+by rank) and the gradients are all-reduced (mean) before every step, so all replicas stay equal.
+Rank 0 alone writes logs and checkpoints.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.distributed as dist
+from tqdm import tqdm
+
+from vision_mscp.agents.mscp import MSCPAgent
+from vision_mscp.atomic import atomic_output_file, atomic_write_json
+from vision_mscp.config import (
+    PretrainConfig,
+    config_from_dict,
+    config_to_dict,
+    load_config,
+    resolve_device,
+    save_config,
+    seed_everything,
+)
+from vision_mscp.data import GoalSampler, open_dataset
+from vision_mscp.errors import UserError
+from vision_mscp.training.checkpoint import (
+    latest_checkpoint,
+    load_checkpoint,
+    rng_state,
+    save_checkpoint,
+    set_rng_state,
+)
+from vision_mscp.training.logger import RunLogger, format_metrics
+
+CONFIG_FILE = "config.yaml"
+MODEL_FILE = "model.pt"
+SUMMARY_FILE = "summary.json"
+BAR_KEYS = ["value_loss", "slow_scp_loss", "fast_scp_loss", "goal_rep_std"]
+
+
+@dataclass
+class DistInfo:
+    """Where this process sits in a data-parallel job (rank 0 of 1 when not distributed)."""
+
+    rank: int = 0
+    world_size: int = 1
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+
+def init_distributed(device: torch.device) -> DistInfo:
+    """Join the torchrun job if there is one (gloo on CPU, nccl on GPU)."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return DistInfo()
+    if not dist.is_initialized():
+        dist.init_process_group(backend="nccl" if device.type == "cuda" else "gloo")
+    return DistInfo(rank=dist.get_rank(), world_size=dist.get_world_size())
+
+
+def allreduce_mean_gradients(params: list[torch.nn.Parameter]) -> None:
+    """Average the gradients over the ranks in one flat all-reduce (missing grads count as zero)."""
+    world = dist.get_world_size()
+    grads = [p.grad if p.grad is not None else torch.zeros_like(p) for p in params]
+    flat = torch.cat([g.reshape(-1) for g in grads])
+    dist.all_reduce(flat)
+    flat /= world
+    offset = 0
+    for p, g in zip(params, grads, strict=True):
+        n = g.numel()
+        if p.grad is None:
+            p.grad = flat[offset : offset + n].view_as(p).clone()
+        else:
+            p.grad.copy_(flat[offset : offset + n].view_as(p))
+        offset += n
+
+
+def replica_divergence(model: torch.nn.Module) -> float:
+    """Largest absolute difference between this rank's parameters and rank 0's, over all ranks."""
+    flat = torch.cat([p.detach().reshape(-1).float() for p in model.parameters()])
+    ref = flat.clone()
+    dist.broadcast(ref, src=0)
+    diff = (flat - ref).abs().max().reshape(1)
+    dist.all_reduce(diff, op=dist.ReduceOp.MAX)
+    return float(diff.item())
+
+
+def _prepare_config(cfg: PretrainConfig, run_dir: Path, resume: bool) -> PretrainConfig:
+    saved = run_dir / CONFIG_FILE
+    if resume:
+        if not saved.exists():
+            raise UserError(f"{run_dir}: nothing to resume (no {CONFIG_FILE}); drop --resume to start a new run")
+        old = load_config(saved)
+        a, b = config_to_dict(old), config_to_dict(cfg)
+        # train.steps may grow on resume (train longer); anything else would change the run
+        a["train"].pop("steps"), b["train"].pop("steps")
+        if a != b:
+            diffs = [f"{sec}.{k}" for sec in a for k in a[sec] if a[sec].get(k) != b.get(sec, {}).get(k)]
+            raise UserError(
+                f"{saved}: the resumed run was made with different settings ({', '.join(diffs[:5])}); "
+                "resume with the same config (only train.steps may change)"
+            )
+        return cfg
+    if run_dir.exists() and (saved.exists() or latest_checkpoint(run_dir) is not None):
+        raise UserError(f"{run_dir}: already holds a run; pass --resume to continue it or choose another --out")
+    return cfg
+
+
+def pretrain(
+    cfg: PretrainConfig,
+    run_dir: str | os.PathLike,
+    resume: bool = False,
+    progress: bool = True,
+    stop_after: int | None = None,
+) -> dict[str, Any]:
+    """Run (or resume) MSCP pretraining; returns the summary written to ``RUN/summary.json``.
+
+    ``stop_after`` ends the loop early after that many steps in this call (tests use it to
+    simulate an interruption); the checkpoint schedule is unchanged.
+    """
+    run_dir = Path(run_dir)
+    cfg.validate()
+    if not cfg.data.path:
+        raise UserError("no dataset: give --dataset DIR (or --set data.path=DIR)")
+    device = resolve_device(cfg.train.device)
+    if device.type == "cuda" and "LOCAL_RANK" in os.environ:
+        device = torch.device("cuda", int(os.environ["LOCAL_RANK"]))  # one GPU per torchrun rank
+    dinfo = init_distributed(device)
+    if dinfo.is_main:
+        cfg = _prepare_config(cfg, run_dir, resume)
+        run_dir.mkdir(parents=True, exist_ok=True)
+        save_config(cfg, run_dir / CONFIG_FILE)
+    if dinfo.world_size > 1:
+        dist.barrier()
+
+    # ---- data, agent, optimisers
+    seed_everything(cfg.train.seed + dinfo.rank)
+    dataset = open_dataset(cfg.data.path)
+    sampler = GoalSampler.from_dataset(
+        dataset, gamma=cfg.agent.discount, p_current=cfg.data.p_current, p_future=cfg.data.p_future,
+        p_random=cfg.data.p_random, seed=cfg.train.seed * 1000 + dinfo.rank,
+    )
+    agent = MSCPAgent.from_config(cfg, dataset.frame_shape, device=device)
+    if dinfo.world_size > 1:
+        agent.grad_sync = allreduce_mean_gradients
+    ks = agent.target_offsets
+
+    # ---- resume
+    start_step, accum, accum_n, elapsed_before = 0, {}, 0, 0.0
+    ckpt_path = latest_checkpoint(run_dir) if resume else None
+    if ckpt_path is not None:
+        ckpt = load_checkpoint(ckpt_path, map_location=device)
+        agent.load_state_dict(ckpt["agent"])
+        agent.load_optimizer_state_dict(ckpt["optimizers"])
+        agent.num_updates = ckpt.get("num_updates", ckpt["step"])
+        rng = ckpt["rng"][dinfo.rank] if isinstance(ckpt["rng"], list) else ckpt["rng"]
+        set_rng_state(rng, {"sampler": sampler.rng})
+        start_step = int(ckpt["step"])
+        accum, accum_n = ckpt.get("accum", {}), ckpt.get("accum_n", 0)
+        elapsed_before = float(ckpt.get("elapsed", 0.0))
+    logger = RunLogger(run_dir, tensorboard=True, resume_step=start_step) if dinfo.is_main else None
+
+    def checkpoint(step: int, elapsed: float) -> None:
+        rngs = [rng_state({"sampler": sampler.rng})]
+        if dinfo.world_size > 1:
+            gathered: list[Any] = [None] * dinfo.world_size
+            dist.all_gather_object(gathered, rngs[0])
+            rngs = gathered
+        if dinfo.is_main:
+            save_checkpoint(run_dir, step, {
+                "agent": agent.state_dict(), "optimizers": agent.optimizer_state_dict(),
+                "num_updates": agent.num_updates, "rng": rngs if dinfo.world_size > 1 else rngs[0],
+                "accum": accum, "accum_n": accum_n, "elapsed": elapsed, "config": config_to_dict(cfg),
+            })
+
+    # ---- the loop
+    steps = cfg.train.steps
+    end = steps if stop_after is None else min(steps, start_step + stop_after)
+    bar = tqdm(total=steps, initial=start_step, desc="pretrain", unit="step", dynamic_ncols=True,
+               disable=None if (progress and dinfo.is_main) else True)
+    t0 = time.perf_counter()
+    last_log_t, last_log_step = t0, start_step
+    metrics: dict[str, float] = {}
+    step = start_step
+    try:
+        while step < end:
+            batch = sampler.sample(cfg.train.batch_size, ks=ks)  # Alg. 3 line 3: goal-relabelled batch
+            out = agent.pretrain_update(batch)  # Alg. 3 lines 4-8: Eq. 5, Eq. 6 (k = h and k = 1), Polyak
+            step += 1
+            for k, v in out.items():
+                accum[k] = accum.get(k, 0.0) + v
+            accum_n += 1
+            bar.update(1)
+            if step % cfg.train.log_every == 0 or step == end:
+                now = time.perf_counter()
+                metrics = {k: v / accum_n for k, v in accum.items()}
+                metrics["steps_per_s"] = (step - last_log_step) / max(now - last_log_t, 1e-9)
+                metrics["samples_per_s"] = metrics["steps_per_s"] * cfg.train.batch_size * dinfo.world_size
+                last_log_t, last_log_step = now, step
+                accum, accum_n = {}, 0
+                if logger is not None:
+                    logger.log(step, metrics)
+                bar.set_postfix_str(format_metrics(metrics, BAR_KEYS + ["steps_per_s"]))
+            if step % cfg.train.checkpoint_every == 0 and step < steps:
+                checkpoint(step, elapsed_before + time.perf_counter() - t0)
+    finally:
+        bar.close()
+        if logger is not None:
+            logger.close()
+
+    elapsed = elapsed_before + time.perf_counter() - t0
+    summary = {"steps": step, "finished": step >= steps, "seconds": round(elapsed, 2),
+               "last_metrics": metrics, "dataset": str(dataset.root), "world_size": dinfo.world_size}
+    if dinfo.world_size > 1:
+        summary["replica_max_abs_diff"] = replica_divergence(agent)
+    if step >= steps:
+        checkpoint(step, elapsed)
+        if dinfo.is_main:
+            save_model(agent, cfg, run_dir / MODEL_FILE)
+            atomic_write_json(run_dir / SUMMARY_FILE, summary)
+    if dinfo.world_size > 1:
+        dist.barrier()
+    return summary
+
+
+def save_model(agent: MSCPAgent, cfg: PretrainConfig, path: Path) -> None:
+    """Weights and the config that built them (what eval, online and viz load)."""
+    with atomic_output_file(path) as tmp:
+        torch.save({"agent": agent.state_dict(), "config": config_to_dict(cfg),
+                    "obs_shape": list(agent.obs_shape)}, tmp)
+
+
+def load_pretrained(run_dir: str | os.PathLike, device: str | torch.device = "cpu") -> tuple[MSCPAgent, PretrainConfig]:
+    """The agent of a finished pretraining run (``model.pt``), or of its latest checkpoint."""
+    run_dir = Path(run_dir)
+    path = run_dir / MODEL_FILE
+    if not path.exists():
+        path = latest_checkpoint(run_dir)
+        if path is None:
+            raise UserError(f"{run_dir}: no model.pt and no checkpoint; is this a pretraining run directory?")
+    blob = load_checkpoint(path, map_location=device)
+    cfg = config_from_dict(blob["config"], source=str(path))
+    obs_shape = blob.get("obs_shape") or open_dataset(cfg.data.path).frame_shape
+    agent = MSCPAgent(obs_shape, cfg.network, cfg.agent, device=device)
+    agent.load_state_dict(blob["agent"])
+    agent.eval()
+    return agent, cfg
+
+
+def _summary_line(summary: dict[str, Any]) -> str:
+    m = summary.get("last_metrics", {})
+    state = "finished" if summary["finished"] else "stopped"
+    return f"pretraining {state} at step {summary['steps']} after {summary['seconds']:.1f} s; " + format_metrics(m, BAR_KEYS)
+
+
+def cmd_pretrain(args) -> int:
+    overrides = list(args.set or [])
+    if args.dataset:
+        overrides.append(f"data.path={args.dataset}")
+    if args.resume and args.config is None:
+        saved = Path(args.out) / CONFIG_FILE
+        cfg = load_config(saved if saved.exists() else None, overrides)
+    else:
+        cfg = load_config(args.config, overrides)
+    summary = pretrain(cfg, args.out, resume=args.resume, progress=not args.quiet)
+    if int(os.environ.get("RANK", "0")) == 0:
+        print(_summary_line(summary))
+        print(json.dumps({k: v for k, v in summary.items() if k != "last_metrics"}))
+    return 0
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "pretrain",
+        help="pretrain V, the fast and the slow SCP on a passive dataset (Algorithm 3)",
+        description=(
+            "Pretrain MSCP on frames only: the GCAF-IQL value V(s, g) over a 10-d goal representation "
+            "(Eq. 5), and the fast (k = 1) and slow (k = h) state-centric planners by AWR (Eq. 6). "
+            "Writes config.yaml, metrics.csv, TensorBoard logs, checkpoints and model.pt under --out. "
+            "Multi-GPU/CPU: torchrun --nproc_per_node K -m vision_mscp pretrain ..."
+        ),
+    )
+    p.add_argument("--config", help="YAML config (see configs/); keys not given keep their defaults")
+    p.add_argument("--dataset", help="passive dataset directory (sets data.path)")
+    p.add_argument("--out", required=True, metavar="RUN", help="run directory")
+    p.add_argument("--resume", action="store_true", help="continue the run in RUN from its last checkpoint")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config key, e.g. train.steps=1000")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_pretrain)
+
+
