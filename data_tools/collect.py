@@ -121,12 +121,16 @@ def collect_mujoco_episode(cfg: CollectConfig, episode: int) -> tuple[np.ndarray
     try:
         obs, info = env.reset(seed=int(rng.integers(2**31)))
         controller = WaypointController(env, action_noise=cfg.action_noise, rng=rng)
-        frames, xy, actions = [obs["image"]], [info["agent_xy"]], []
+        def state() -> np.ndarray:  # what the env's state variant observes: [qpos, qvel]
+            return np.concatenate([env.data.qpos, env.data.qvel]).astype(np.float32)
+
+        frames, xy, actions, states = [obs["image"]], [info["agent_xy"]], [], [state()]
         for _ in range(cfg.max_steps):
             a = env.action_space.sample() if cfg.policy == "random" else controller()
             obs, _, terminated, truncated, info = env.step(a)
             frames.append(obs["image"])
             xy.append(info["agent_xy"])
+            states.append(state())
             actions.append(np.asarray(a, dtype=np.float32))
             if terminated or truncated:
                 break
@@ -135,6 +139,7 @@ def collect_mujoco_episode(cfg: CollectConfig, episode: int) -> tuple[np.ndarray
         env.close()
     truth = {
         "agent_xy": np.asarray(xy, dtype=np.float32),
+        "state": np.stack(states),
         "actions": np.stack(actions).astype(np.float32),
         "level_id": np.zeros(len(frames), dtype=np.int64),
     }

@@ -55,11 +55,22 @@ def test_every_field_is_documented():
             )
 
 
-def test_shipped_configs_load_and_have_expected_values():
-    paper = load_config(CONFIGS / "procgen_maze.yaml")
+@pytest.mark.parametrize("name", ["procgen_maze_500.yaml", "procgen_maze_1000.yaml"])
+def test_paper_scale_configs_hold_table_6(name):
+    paper = load_config(CONFIGS / name)
     assert paper.agent.slow_horizon == 3 and paper.agent.expectile == 0.7 and paper.agent.fast_coef == 3.0
     assert paper.train.batch_size == 256 and paper.train.steps == 500_000 and paper.agent.lr == 3e-4
-    assert paper.network.pixel_encoder == "impala"
+    assert paper.network.pixel_encoder == "impala" and paper.network.latent_dim == 10
+
+
+def test_every_shipped_config_loads():
+    for path in sorted(CONFIGS.glob("*.yaml")):
+        load_config(path).validate()
+    state = load_config(CONFIGS / "pointmaze_state.yaml")
+    assert state.data.observations == "state" and state.agent.slow_horizon == 25
+
+
+def test_shipped_configs_load_and_have_expected_values():
     tiny = load_config(CONFIGS / "tiny_cpu.yaml")
     assert tiny.network.pixel_encoder == "impala_small" and tiny.train.batch_size <= 32
     assert tiny.train.device == "cpu" and tiny.train.steps < 10_000

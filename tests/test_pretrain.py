@@ -124,3 +124,23 @@ def test_ddp_two_cpu_processes_keep_replicas_equal(dataset, tmp_path):
     pretrain(tiny_cfg(dataset, "train.steps=4"), tmp_path / "single", progress=False)
     a, b = params(tmp_path / "ddp"), params(tmp_path / "single")
     assert any(not torch.allclose(a[k], b[k]) for k in a if a[k].is_floating_point())
+
+
+def test_state_observations_from_the_sidecar(tmp_path):
+    collect(CollectConfig(env="vision_mscp/PointMaze-UMaze-v0", episodes=3, max_steps=40), tmp_path / "pm",
+            fmt="dataset", progress=False)
+    cfg = load_config(ROOT / "configs/pointmaze_state.yaml",
+                      [f"data.path={tmp_path / 'pm'}", "train.steps=30", "train.batch_size=16", "train.log_every=10",
+                       "network.goal_rep_mlp_dims=[32]", "network.value_hidden_dims=[32]",
+                       "network.scp_hidden_dims=[32]", "agent.slow_horizon=5", "agent.lr=1e-3"])
+    s = pretrain(cfg, tmp_path / "run", progress=False)
+    assert s["finished"]
+    agent, _ = load_pretrained(tmp_path / "run")
+    assert agent.obs_shape == (4,) and not agent.pixels
+    rows = (tmp_path / "run" / "metrics.csv").read_text().splitlines()
+    first, last = (float(r.split(",")[1]) for r in (rows[1], rows[-1]))
+    assert last < first  # the value loss falls
+    with pytest.raises(UserError, match="no sidecar 'qpos'"):
+        pretrain(load_config(ROOT / "configs/pointmaze_state.yaml", [f"data.path={tmp_path / 'pm'}",
+                                                                     "data.observations=qpos"]),
+                 tmp_path / "bad", progress=False)

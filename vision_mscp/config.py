@@ -39,6 +39,10 @@ class DataConfig:
     """Value goals: probability of a future state of the same episode (geometric offset, p = 1 - discount)."""
     p_random: float = 0.3
     """Value goals: probability of a uniformly random dataset state."""
+    observations: str = "frames"
+    """What the agent sees: "frames" (the passive pixels), or the name of a per-frame sidecar array
+    such as "state" (position and velocity, recorded by data-tools collect in the MuJoCo mazes) for
+    fast state-based checks of the algorithm. Only frames come from real recordings."""
 
     def validate(self) -> None:
         for name in ("p_current", "p_future", "p_random"):
@@ -154,6 +158,9 @@ class TrainConfig:
     """"auto" (cuda if available, else cpu), "cpu", "cuda" or "cuda:N"."""
     amp: bool = True
     """bf16 autocast of the forward passes on GPU (ignored on CPU)."""
+    cpu_bf16: bool = False
+    """bf16 autocast on CPU as well, where the CPU has native bf16 (AVX512-BF16/AMX): about 1.6x faster
+    IMPALA forward+backward on the Zen 4 machines of this project; ignored on CPUs without it."""
     compile: bool = False
     """torch.compile the networks (first steps are slow while it compiles)."""
     log_every: int = 1000

@@ -21,10 +21,12 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import functools
 import math
 import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -42,6 +44,16 @@ from vision_mscp.nets.heads import (
     ValueEnsemble,
     length_normalize,
 )
+
+
+@functools.lru_cache(maxsize=1)
+def cpu_has_native_bf16() -> bool:
+    """True where the CPU computes bf16 natively (AVX512-BF16 or AMX), so bf16 autocast is faster."""
+    try:
+        flags = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return False
+    return "avx512_bf16" in flags or "amx_bf16" in flags
 
 
 class NonFiniteLossError(UserError):
@@ -93,6 +105,8 @@ class MSCPAgent(nn.Module):
         network, agent: the config sections (defaults: paper scale, Procgen maze).
         device: where the networks live.
         amp: bf16 autocast of the forward passes when ``device`` is CUDA (ignored on CPU).
+        cpu_bf16: bf16 autocast on the CPU too, where it has native bf16 instructions
+            (:func:`cpu_has_native_bf16`); ignored elsewhere.
         compile: ``torch.compile`` every network in place (state_dict keys are unchanged).
         seed: seed of the network initialisation (global RNG state is left untouched).
 
@@ -114,6 +128,7 @@ class MSCPAgent(nn.Module):
         *,
         device: str | torch.device = "cpu",
         amp: bool = False,
+        cpu_bf16: bool = False,
         compile: bool = False,
         seed: int | None = None,
     ):
@@ -126,6 +141,7 @@ class MSCPAgent(nn.Module):
         self.pixels = len(self.obs_shape) == 3
         self.device = torch.device(device)
         self.use_amp = bool(amp) and self.device.type == "cuda"
+        self.use_cpu_bf16 = bool(cpu_bf16) and self.device.type == "cpu" and cpu_has_native_bf16()
         self.channels_last = self.pixels and self.net_cfg.channels_last
         self.target_offsets: tuple[int, ...] = tuple(sorted({1, self.cfg.slow_horizon}))
         self.grad_sync: Callable[[list[nn.Parameter]], None] | None = None
@@ -162,7 +178,8 @@ class MSCPAgent(nn.Module):
         """Build from a whole config: device (``train.device`` unless given), amp, compile, seed."""
         dev = resolve_device(cfg.train.device) if device is None else torch.device(device)
         return cls(
-            obs_shape, cfg.network, cfg.agent, device=dev, amp=cfg.train.amp, compile=cfg.train.compile,
+            obs_shape, cfg.network, cfg.agent, device=dev, amp=cfg.train.amp, cpu_bf16=cfg.train.cpu_bf16,
+            compile=cfg.train.compile,
             seed=cfg.train.seed,
         )
 
@@ -197,6 +214,8 @@ class MSCPAgent(nn.Module):
     def _autocast(self) -> contextlib.AbstractContextManager:
         if self.use_amp:
             return torch.autocast(device_type="cuda", dtype=torch.bfloat16)
+        if self.use_cpu_bf16:
+            return torch.autocast(device_type="cpu", dtype=torch.bfloat16)
         return contextlib.nullcontext()
 
     def _as_tensor(self, x: Any, name: str) -> torch.Tensor:

@@ -95,6 +95,16 @@ def allreduce_mean_gradients(params: list[torch.nn.Parameter]) -> None:
         offset += n
 
 
+def training_observations(dataset, name: str):
+    """The array the agent learns from: the frames, or a per-frame sidecar (state variants)."""
+    if name == "frames":
+        return dataset.frames
+    arr = dataset.sidecar(name)
+    if arr.ndim != 2 or arr.dtype.kind != "f":
+        raise UserError(f"{dataset.root}: sidecar {name!r} is {arr.dtype} {arr.shape}; state observations must be float (N, D)")
+    return arr
+
+
 def replica_divergence(model: torch.nn.Module) -> float:
     """Largest absolute difference between this rank's parameters and rank 0's, over all ranks."""
     flat = torch.cat([p.detach().reshape(-1).float() for p in model.parameters()])
@@ -156,11 +166,12 @@ def pretrain(
     # ---- data, agent, optimisers
     seed_everything(cfg.train.seed + dinfo.rank)
     dataset = open_dataset(cfg.data.path)
-    sampler = GoalSampler.from_dataset(
-        dataset, gamma=cfg.agent.discount, p_current=cfg.data.p_current, p_future=cfg.data.p_future,
-        p_random=cfg.data.p_random, seed=cfg.train.seed * 1000 + dinfo.rank,
+    observations = training_observations(dataset, cfg.data.observations)
+    sampler = GoalSampler(
+        observations, dataset.episodes, gamma=cfg.agent.discount, p_current=cfg.data.p_current,
+        p_future=cfg.data.p_future, p_random=cfg.data.p_random, seed=cfg.train.seed * 1000 + dinfo.rank,
     )
-    agent = MSCPAgent.from_config(cfg, dataset.frame_shape, device=device)
+    agent = MSCPAgent.from_config(cfg, observations.shape[1:], device=device)
     if dinfo.world_size > 1:
         agent.grad_sync = allreduce_mean_gradients
     ks = agent.target_offsets
@@ -260,7 +271,7 @@ def load_pretrained(run_dir: str | os.PathLike, device: str | torch.device = "cp
             raise UserError(f"{run_dir}: no model.pt and no checkpoint; is this a pretraining run directory?")
     blob = load_checkpoint(path, map_location=device)
     cfg = config_from_dict(blob["config"], source=str(path))
-    obs_shape = blob.get("obs_shape") or open_dataset(cfg.data.path).frame_shape
+    obs_shape = blob.get("obs_shape") or training_observations(open_dataset(cfg.data.path), cfg.data.observations).shape[1:]
     agent = MSCPAgent(obs_shape, cfg.network, cfg.agent, device=device)
     agent.load_state_dict(blob["agent"])
     agent.eval()

@@ -1,0 +1,39 @@
+# MSCP pretraining that finishes in about 20 minutes on 2 CPU cores (no GPU), and still learns
+# the maze: small mazes (5..9 cells, --distribution small), 50 training levels, 64x64 frames.
+# Data: data-tools collect --env vision_mscp/ProcgenMaze-v0 --distribution small --levels 50
+#       --episodes 500 --max-steps 100 --policy noisy-oracle --format dataset --out DATA
+# Keys not given keep the paper-scale defaults of vision_mscp/config.py (configs/procgen_maze_500.yaml).
+
+data:
+  p_current: 0.2          # value goal = the current state (ALGORITHM.md)
+  p_future: 0.5           # value goal = a future state of the same episode, geometric offset
+  p_random: 0.3           # value goal = a random dataset state
+
+network:
+  pixel_encoder: impala_small     # IMPALA (16, 32, 32) with 1 residual block a stack: ~2x cheaper
+  encoder_proj_dim: 256           # dense layer after the CNN flatten (paper-scale: 512)
+  channels_last: true             # NHWC convolutions, ~1.9x faster on these CPUs
+  latent_dim: 10                  # phi in R^10, as the paper
+  value_hidden_dims: [256, 256]   # LayerNorm-MLP value heads (paper: 512 x 3)
+  value_num_heads: 2              # value ensemble; the bootstrap takes the min of the target heads
+  scp_hidden_dims: [256, 256]     # SCP Gaussian-mean MLPs (paper: 512 x 3)
+  policy_hidden_dims: [256, 256]  # low-level policy (online phase)
+
+agent:
+  discount: 0.99                  # gamma (Table 6)
+  expectile: 0.7                  # tau (Table 6)
+  beta: 1.0                       # AWR inverse temperature (Table 6)
+  slow_horizon: 3                 # h (Table 6, Procgen maze)
+  target_update_rate: 0.005       # Polyak rate (as the references)
+  lr: 5.0e-4                      # a little above the paper's 3e-4: the run is 100x shorter
+  fast_coef: 3.0                  # C_f (Table 6; online phase)
+
+train:
+  steps: 6000                     # ~17 minutes at ~6 steps/s (batch 32, bf16) on 2 Zen 4 cores
+  batch_size: 32                  # batch 32 is ~2.4x faster per step than 64 on these CPUs (cache)
+  seed: 0
+  device: auto                    # cpu here; a GPU if present
+  amp: true                       # bf16 autocast on GPU
+  cpu_bf16: true                  # bf16 autocast on CPUs with native bf16 (~1.6x); no-op elsewhere
+  log_every: 100
+  checkpoint_every: 1000
