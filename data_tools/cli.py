@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import argparse
-import importlib
 import json
-import sys
 
+from data_tools import collect
 from vision_mscp import __version__
+from vision_mscp.cli import run
 from vision_mscp.errors import UserError
 
 EPILOG = """\
@@ -19,9 +19,6 @@ examples:
   data-tools export data/maze --format npz --out maze.npz  # OGBench-style observations/terminals
   data-tools preview data/maze --out sheet.png
 """
-
-# Modules adding more sub-commands with register(subparsers); skipped while not built yet.
-EXTRA_COMMAND_MODULES = ["data_tools.collect"]
 
 
 def _positive_int(text: str) -> int:
@@ -164,31 +161,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-frames", type=_positive_int, default=2000, metavar="T", help="frames in the video at most")
     p.set_defaults(func=cmd_preview)
 
-    for name in EXTRA_COMMAND_MODULES:
-        try:
-            module = importlib.import_module(name)
-        except ModuleNotFoundError as exc:
-            if exc.name == name:
-                continue
-            raise
-        module.register(sub)
+    collect.register(sub)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    if not getattr(args, "func", None):
-        parser.print_help()
-        return 2
-    try:
-        return int(args.func(args) or 0)
-    except UserError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 1
-    except KeyboardInterrupt:
-        print("interrupted: nothing was written", file=sys.stderr)
-        return 130
+    return run(build_parser(), argv)
 
 
 if __name__ == "__main__":

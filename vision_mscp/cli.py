@@ -13,8 +13,7 @@ import sys
 from vision_mscp import __version__
 from vision_mscp.errors import UserError
 
-# Modules that add sub-commands, in the order they appear in --help. A module that fails to
-# import (a missing optional feature) is skipped with a note instead of breaking every command.
+# Modules that add sub-commands, in the order they appear in --help.
 COMMAND_MODULES: list[str] = [
     "vision_mscp.training.pretrain",
     "vision_mscp.training.eval_pretrain",
@@ -33,18 +32,16 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"vision-mscp {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMAND_MODULES:
-        try:
-            module = importlib.import_module(name)
-        except ModuleNotFoundError as exc:
-            if exc.name and exc.name.startswith("vision_mscp"):
-                continue  # feature not built yet
-            raise
-        module.register(sub)
+        importlib.import_module(name).register(sub)
     return parser
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+def run(parser: argparse.ArgumentParser, argv: list[str] | None = None) -> int:
+    """Parse, dispatch to the sub-command's ``func`` and turn a :class:`UserError` into one line.
+
+    Shared by ``vision-mscp`` and ``data-tools``: exit 0 on success, 1 on a user error (printed as
+    ``error: ...`` without a traceback), 2 without a sub-command, 130 on Ctrl-C.
+    """
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
         parser.print_help()
@@ -55,8 +52,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
+        print("interrupted: the last checkpoint or the previous output is intact", file=sys.stderr)
         return 130
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run(build_parser(), argv)
 
 
 if __name__ == "__main__":
