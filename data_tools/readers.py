@@ -331,11 +331,17 @@ def _split_lengths(total: int, boundaries: Sequence[int], max_len: int | None) -
     return lengths
 
 
-def decode_source(source: Source, options: DecodeOptions, part_path: Path) -> SourceResult:
-    """Decode and process one source into ``part_path`` (a .npy of uint8 (T, S, S, 3))."""
+def decode_source(source: Source, options: DecodeOptions, part_path: Path, overlap: bool = True) -> SourceResult:
+    """Decode and process one source into ``part_path`` (a .npy of uint8 (T, S, S, 3)).
+
+    ``overlap`` decodes videos in a background thread while frames are processed (a second core
+    for one file); parallel workers turn it off, since each of them already keeps a core busy.
+    """
     meta = _Meta()
     if source.kind == "video":
-        frames = prefetch(_iter_video(source.path, meta))
+        frames = _iter_video(source.path, meta)
+        if overlap:
+            frames = prefetch(frames)
     elif source.kind == "images":
         frames = _iter_images(source, meta)
     else:

@@ -140,6 +140,13 @@ def test_state_observations_from_the_sidecar(tmp_path):
     rows = (tmp_path / "run" / "metrics.csv").read_text().splitlines()
     first, last = (float(r.split(",")[1]) for r in (rows[1], rows[-1]))
     assert last < first  # the value loss falls
+    from vision_mscp.cli import main
+
+    assert main(["eval-pretrain", "--run", str(tmp_path / "run"), "--env", "vision_mscp/PointMaze-UMaze-v0",
+                 "--pairs", "300"]) == 0
+    report = json.loads((tmp_path / "run" / "eval_pretrain.json").read_text())
+    assert report["pairs"] > 250 and -1.0 <= report["value_spearman_geodesic"] <= 1.0
+    assert report["euclidean_spearman_geodesic"] > 0.5  # the UMaze geodesic is mostly Euclidean-ordered
     with pytest.raises(UserError, match="no sidecar 'qpos'"):
         pretrain(load_config(ROOT / "configs/pointmaze_state.yaml", [f"data.path={tmp_path / 'pm'}",
                                                                      "data.observations=qpos"]),

@@ -188,7 +188,40 @@ def evaluate_pretraining(
     return out
 
 
+def evaluate_state_maze(agent: MSCPAgent, dataset, observations: np.ndarray, layout: str, pairs: int = 2000,
+                        seed: int = 0) -> dict[str, Any]:
+    """MuJoCo mazes, state observations: Spearman of V(s, g) against minus the geodesic (cell-BFS)
+    distance over random pairs of dataset states, beside the wall-blind Euclidean baseline."""
+    from vision_mscp.envs.mujoco_maze import maze_layout
+
+    t0 = time.perf_counter()
+    maze = maze_layout(layout)
+    xy = np.asarray(dataset.sidecar("agent_xy"))
+    rng = np.random.default_rng(seed)
+    i, j = rng.integers(len(xy), size=pairs), rng.integers(len(xy), size=pairs)
+    cells = {}
+    geo = np.empty(pairs)
+    for p in range(pairs):
+        goal_cell = maze.xy_to_cell(xy[j[p]])
+        if goal_cell not in cells:
+            cells[goal_cell] = maze.bfs_distances(goal_cell)
+        geo[p] = cells[goal_cell][maze.xy_to_cell(xy[i[p]])] * maze.unit
+    ok = geo >= 0
+    v = _batched(agent.value, np.asarray(observations[i]), np.asarray(observations[j]))
+    euclid = np.linalg.norm(xy[i] - xy[j], axis=1)
+    return {
+        "layout": layout, "pairs": int(ok.sum()),
+        "value_spearman_geodesic": spearman(v[ok], -geo[ok]),
+        "euclidean_spearman_geodesic": spearman(-euclid[ok], -geo[ok]),
+        "seconds": round(time.perf_counter() - t0, 2),
+    }
+
+
 def format_report(r: dict[str, Any]) -> str:
+    if "value_spearman_geodesic" in r:
+        return (f"value Spearman vs -geodesic distance ({r['layout']}, {r['pairs']} dataset pairs): "
+                f"{r['value_spearman_geodesic']:.3f}   (wall-blind Euclidean baseline: "
+                f"{r['euclidean_spearman_geodesic']:.3f}; {r['seconds']:.1f} s)")
     lines = [
         f"value Spearman vs -true distance: train {r['value_spearman_train']:.3f}  test {r['value_spearman_test']:.3f}"
         f"   (wall-blind Manhattan baseline: train {r['manhattan_spearman_train']:.3f}  test {r['manhattan_spearman_test']:.3f})",
@@ -210,10 +243,10 @@ def format_report(r: dict[str, Any]) -> str:
 def cmd_eval_pretrain(args) -> int:
     from vision_mscp.training.pretrain import load_pretrained
 
-    if "ProcgenMaze" not in args.env:
-        raise UserError(f"--env {args.env}: eval-pretrain scores maze levels with BFS ground truth; use vision_mscp/ProcgenMaze-v0")
     torch.set_grad_enabled(False)
     agent, cfg = load_pretrained(args.run)
+    if "ProcgenMaze" not in args.env:
+        return _cmd_eval_state_maze(args, agent, cfg)
     seeds, dist = training_levels(cfg.data.path)
     if args.train_levels is not None:
         seeds = level_seeds("train", args.train_levels)
@@ -234,6 +267,26 @@ def cmd_eval_pretrain(args) -> int:
     return 0
 
 
+def _cmd_eval_state_maze(args, agent: MSCPAgent, cfg) -> int:
+    from vision_mscp.atomic import atomic_write_json
+    from vision_mscp.data import open_dataset
+    from vision_mscp.envs import ANT_MAZE_IDS, POINT_MAZE_IDS
+    from vision_mscp.training.pretrain import training_observations
+
+    if args.env not in (*POINT_MAZE_IDS, *ANT_MAZE_IDS):
+        raise UserError(f"--env {args.env}: eval-pretrain knows vision_mscp/ProcgenMaze-v0 and the MuJoCo mazes")
+    dataset = open_dataset(cfg.data.path)
+    if "agent_xy" not in dataset.sidecar_names:
+        raise UserError(f"{cfg.data.path}: no agent_xy sidecar; collect the dataset with data-tools collect")
+    layout = args.env.split("-")[1].lower()
+    report = evaluate_state_maze(agent, dataset, training_observations(dataset, cfg.data.observations), layout,
+                                 pairs=args.pairs, seed=args.seed)
+    report["run"] = str(args.run)
+    atomic_write_json(Path(args.run) / "eval_pretrain.json", report)
+    print(json.dumps(report, indent=2) if args.json else format_report(report))
+    return 0
+
+
 def register(subparsers) -> None:
     p = subparsers.add_parser(
         "eval-pretrain", help="score a pretraining run with maze ground truth (value Spearman, subgoal progress)",
@@ -243,7 +296,9 @@ def register(subparsers) -> None:
         ),
     )
     p.add_argument("--run", required=True, help="pretraining run directory")
-    p.add_argument("--env", default="vision_mscp/ProcgenMaze-v0", help="environment id (the maze)")
+    p.add_argument("--env", default="vision_mscp/ProcgenMaze-v0",
+                   help="vision_mscp/ProcgenMaze-v0 (rendered levels, BFS truth) or a MuJoCo maze id "
+                        "(dataset states, geodesic truth)")
     p.add_argument("--distribution", choices=["easy", "hard", "small"], default=None,
                    help="maze distribution (default: what the dataset was collected with, else easy)")
     p.add_argument("--train-levels", type=int, default=None, metavar="N",
