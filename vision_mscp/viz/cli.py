@@ -54,12 +54,16 @@ def _run_dataset(cfg: Any) -> tuple[Any | None, str]:
         return None, f"the run's dataset is not readable here ({exc})"
 
 
-def _world(args: argparse.Namespace, frame_size: int) -> Any:
+def _world(args: argparse.Namespace, frame_size: int, cfg: Any = None) -> Any:
+    from vision_mscp.training.eval_pretrain import training_levels
     from vision_mscp.viz.worlds import make_world, parse_cell
 
+    distribution = args.distribution
+    if distribution is None:  # what the run's dataset was collected with, else Procgen's easy
+        distribution = (training_levels(cfg.data.path)[1] if cfg is not None and cfg.data.path else None) or "easy"
     return make_world(
         args.env, args.level, frame_size=frame_size, start=parse_cell(args.start, "--start"),
-        goal=parse_cell(args.goal, "--goal"), distribution_mode=args.distribution, grid=args.grid,
+        goal=parse_cell(args.goal, "--goal"), distribution_mode=distribution, grid=args.grid,
     )
 
 
@@ -86,7 +90,7 @@ def cmd_viz(args: argparse.Namespace) -> int:
         raise UserError("viz: --num-neighbours must be >= 1 and --max-steps >= 0")
     _inference_setup(args.seed)
     agent, cfg = _load_agent(args.run, args.device)
-    world = _world(args, int(agent.obs_shape[0]))
+    world = _world(args, int(agent.obs_shape[0]), cfg)
     if tuple(world.frame_shape) != tuple(agent.obs_shape):
         raise UserError(f"--env {args.env}: renders {world.frame_shape} frames, the run was trained on {agent.obs_shape}")
     dataset, dataset_note = _run_dataset(cfg)
@@ -166,8 +170,8 @@ def cmd_value_map(args: argparse.Namespace) -> int:
 
     _check_suffix(args.png, ".png", "--png")
     _inference_setup(0)
-    agent, _ = _load_agent(args.run, args.device)
-    world = _world(args, int(agent.obs_shape[0]))
+    agent, cfg = _load_agent(args.run, args.device)
+    world = _world(args, int(agent.obs_shape[0]), cfg)
     vmap = figures.value_map_figure(world, figures.value_map(world, figures.agent_value_fn(agent)), args.png)
     print(f"value map of {world.describe()}: Spearman(V, -true distance) = {vmap.spearman:.3f} "
           f"(wall-blind baseline {vmap.spearman_wall_blind:.3f}); wrote {vmap.path}")
@@ -185,8 +189,8 @@ def _world_args(p: argparse.ArgumentParser, goal_required: bool = False) -> None
                         " (default: the dead end farthest from the start in the maze; task 1's goal in MuJoCo)"))
     p.add_argument("--start", metavar="CELL",
                    help="start cell ROW,COL (default: the level's start; task 1's start in MuJoCo)")
-    p.add_argument("--distribution", default="easy", choices=("easy", "hard"),
-                   help="maze distribution mode (default easy: a 15x15-tile world)")
+    p.add_argument("--distribution", default=None, choices=("easy", "hard", "small"),
+                   help="maze distribution mode (default: the one the run's dataset was collected with, else easy)")
     p.add_argument("--grid", type=int, default=3, metavar="N",
                    help="MuJoCo: candidate states on an N x N lattice in every free cell (default 3)")
     p.add_argument("--device", default="cpu", help="torch device for the networks (default cpu)")

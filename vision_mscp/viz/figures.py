@@ -150,6 +150,7 @@ def summary_figure(rollout: Rollout, out_png: str | os.PathLike, max_columns: in
     bottom = outer[1].subgridspec(1, 3, width_ratios=[1.35, 1.0, 1.0], wspace=0.42)
     t_axis = np.arange(len(records))
     ax_v = fig.add_subplot(bottom[0])
+    ax_v.ticklabel_format(axis="y", useOffset=False)  # show V itself, not an offset
     ax_v.plot(t_axis, rollout.series("value_goal"), "o-", color=GOAL, ms=3, label="V(s, g)")
     ax_v.plot(t_axis, rollout.series("value_subgoal"), "s-", color=SLOW, ms=3, label="V(s, w) (w's nearest frame)")
     ax_v.set_xlabel("step")
