@@ -31,6 +31,16 @@ $PY/vision-mscp pretrain --config configs/tiny_cpu.yaml --dataset "$OUT/dataset"
 echo; echo "== 4. score pretraining with maze ground truth the training never saw"
 $PY/vision-mscp eval-pretrain --run "$OUT/pretrain" --test-levels 10 --pairs 1000 --scp-pairs 100
 
+echo; echo "== 5. look at what was learned: the slow/fast SCP chain on a held-out level, and V over the maze"
+$PY/vision-mscp viz --run "$OUT/pretrain" --env vision_mscp/ProcgenMaze-v0 --level 1000000 \
+  --png "$OUT/rollout.png" --mp4 "$OUT/rollout.mp4" --out "$OUT/rollout.rrd" --max-steps 12
+$PY/vision-mscp value-map --run "$OUT/pretrain" --env vision_mscp/ProcgenMaze-v0 --level 1000000 \
+  --png "$OUT/value_map.png"
+
+echo; echo "== 6. the paper's theory (Section 3) on small linear MDPs"
+$PY/vision-mscp theory --out "$OUT/theory" --quick
+
 echo; echo "== done in $(( $(date +%s) - t0 )) s. Outputs in $OUT/:"
 ls "$OUT"
-echo "Not in this demo yet: the online phase (Eq. 12) and the rerun viewer; they are open issues."
+echo "Open rollout.rrd with the rerun viewer (.venv/bin/rerun $OUT/rollout.rrd), or look at the PNGs."
+echo "Not in this demo yet: the online phase (Eq. 12) and policy evaluation; they are open issues."

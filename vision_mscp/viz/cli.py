@@ -277,6 +277,6 @@ def register(subparsers: Any) -> None:
         ),
     )
     v.add_argument("--run", required=True, metavar="RUN", help="a pretraining run directory")
-    _world_args(v, goal_required=True)
+    _world_args(v)  # --goal defaults as in viz: the dead end farthest from the start
     v.add_argument("--png", required=True, metavar="FILE.png", help="where to write the figure")
     v.set_defaults(func=cmd_value_map)
