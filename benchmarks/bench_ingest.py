@@ -61,6 +61,19 @@ def main() -> None:
         n, t = min((decode_only(paths) for _ in range(args.repeats)), key=lambda r: r[1])
         base = n / t
         print(f"{'decode only (cv2, 1 process)':34s} {base:10,.0f} frames/s   1.00x")
+        # one worker with the per-worker threading of a pool (1 decoder thread, no overlap): the base
+        # of the parallel speed-up
+        import data_tools.readers as readers
+
+        out = tmp / "ds-single"
+        t0 = time.perf_counter()
+        job_frames = 0
+        for i, p in enumerate(paths):
+            src = readers.Source("video", p)
+            job_frames += readers.decode_source(src, DecodeOptions(size=64), tmp / f"part{i}.npy", overlap=False,
+                                                decoder_threads=1).num_frames
+        single = job_frames / (time.perf_counter() - t0)
+        print(f"{'decode+process, 1 thread (no write)':34s} {single:10,.0f} frames/s   {single / base:.2f}x")
         for w in args.workers:
             best = None
             for _ in range(args.repeats):
@@ -71,7 +84,8 @@ def main() -> None:
                 dt = time.perf_counter() - t0
                 best = dt if best is None else min(best, dt)
             fps = s.frames / best
-            print(f"{f'ingest --workers {w}':34s} {fps:10,.0f} frames/s   {fps / base:.2f}x of decode-only")
+            print(f"{f'ingest --workers {w}':34s} {fps:10,.0f} frames/s   {fps / base:.2f}x of decode-only"
+                  + (f", {fps / single:.2f}x of one single-threaded worker" if w > 1 else ""))
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 

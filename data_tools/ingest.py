@@ -88,7 +88,7 @@ def _decode_job(args: tuple[Source, DecodeOptions, Path]) -> SourceResult:
     import cv2
 
     cv2.setNumThreads(1)  # one decoder per process; the pool provides the parallelism
-    return decode_source(*args, overlap=False)
+    return decode_source(*args, overlap=False, decoder_threads=1)
 
 
 def _strip_message(exc: BaseException) -> str:

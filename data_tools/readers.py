@@ -160,13 +160,14 @@ class _Meta:
         self.bgr = False
 
 
-def _iter_video(path: Path, meta: _Meta) -> Iterator[np.ndarray]:
+def _iter_video(path: Path, meta: _Meta, threads: int | None = None) -> Iterator[np.ndarray]:
     if path.suffix.lower() == ".gif":
         yield from _iter_gif(path, meta)
         return
     if path.stat().st_size == 0:
         raise BadSourceError(f"{path}: the file is empty (zero frames); remove it")
-    cap = cv2.VideoCapture(str(path), cv2.CAP_FFMPEG)
+    params = [] if threads is None else [cv2.CAP_PROP_N_THREADS, int(threads)]
+    cap = cv2.VideoCapture(str(path), cv2.CAP_FFMPEG, params)
     try:
         if not cap.isOpened():
             raise BadSourceError(f"{path}: cannot open the video (unreadable, corrupt or truncated); re-encode or remove it")
@@ -331,15 +332,17 @@ def _split_lengths(total: int, boundaries: Sequence[int], max_len: int | None) -
     return lengths
 
 
-def decode_source(source: Source, options: DecodeOptions, part_path: Path, overlap: bool = True) -> SourceResult:
+def decode_source(source: Source, options: DecodeOptions, part_path: Path, overlap: bool = True,
+                  decoder_threads: int | None = None) -> SourceResult:
     """Decode and process one source into ``part_path`` (a .npy of uint8 (T, S, S, 3)).
 
-    ``overlap`` decodes videos in a background thread while frames are processed (a second core
-    for one file); parallel workers turn it off, since each of them already keeps a core busy.
+    ``overlap`` decodes videos in a background thread while frames are processed, and FFmpeg's
+    decoder uses its own threads unless ``decoder_threads`` says how many: one worker keeps every
+    core busy that way. Parallel workers use one thread each instead (no overlap, 1 decoder thread).
     """
     meta = _Meta()
     if source.kind == "video":
-        frames = _iter_video(source.path, meta)
+        frames = _iter_video(source.path, meta, decoder_threads)
         if overlap:
             frames = prefetch(frames)
     elif source.kind == "images":
