@@ -17,6 +17,8 @@ from vision_mscp.errors import UserError
 COMMAND_MODULES: list[str] = [
     "vision_mscp.training.pretrain",
     "vision_mscp.training.eval_pretrain",
+    "vision_mscp.training.online",
+    "vision_mscp.training.evaluate",
     "vision_mscp.viz.cli",
     "vision_mscp.theory.cli",
 ]

@@ -1,7 +1,7 @@
 """Typed experiment configuration: dataclasses, strict YAML loading, ``--set key=value`` overrides.
 
-A config is a :class:`PretrainConfig` with four sections (``data``, ``network``, ``agent``,
-``train``). YAML files give any subset of the keys; the rest keep their defaults (paper scale,
+A config is a :class:`PretrainConfig` with five sections (``data``, ``network``, ``agent``,
+``train``, and ``online`` for the online phase). YAML files give any subset of the keys; the rest keep their defaults (paper scale,
 Procgen maze, Table 6). An unknown key, a value of the wrong type or an invalid setting is a
 :class:`~vision_mscp.errors.UserError` that names the file and the dotted key.
 
@@ -178,6 +178,104 @@ class TrainConfig:
             raise ValueError(f"train.device must be auto, cpu, cuda or cuda:N, got {self.device!r}")
 
 
+#: The method presets of the online phase (their switches live in ``vision_mscp.agents.presets``).
+METHOD_NAMES = ("mscp", "hiql", "mscp_no_Al", "mscp_no_slow", "mscp_no_scp_tuning", "oracle_hiql", "online_only")
+
+
+@dataclass
+class OnlineConfig:
+    """The online phase (paper Algorithm 2; Table 6): environment, replay, update schedule, evaluation.
+
+    Env steps count transitions summed over the workers; one *round* is one step of every worker
+    (``num_envs`` env steps). Schedules (``eval_every``, ``checkpoint_every``, ``log_every``) are in env steps.
+    """
+
+    method: Literal[
+        "mscp", "hiql", "mscp_no_Al", "mscp_no_slow", "mscp_no_scp_tuning", "oracle_hiql", "online_only"
+    ] = "mscp"
+    """Method preset (vision_mscp/agents/presets.py): mscp (full), hiql (C_f = 0), mscp_no_Al (no A_l),
+    mscp_no_slow (final-goal policy, fast guidance only), mscp_no_scp_tuning, oracle_hiql (offline, true
+    actions), online_only (no pretraining, no offline data)."""
+    env_id: str = "vision_mscp/ProcgenMaze-v0"
+    """Gymnasium id of the environment (the Procgen maze or a vision_mscp MuJoCo maze)."""
+    num_levels: int = 500
+    """Maze only: number of training levels (seeds start_level .. start_level + N - 1; 0 = unlimited)."""
+    start_level: int = 0
+    """Maze only: first training level seed (held-out test levels start at 1,000,000)."""
+    distribution_mode: Literal["easy", "hard", "small"] = "easy"
+    """Maze only: level distribution; must match the dataset's ("small" for the CPU configs)."""
+    action_space_kind: Literal["procgen15", "compact5"] = "procgen15"
+    """Maze only: action set (data-tools collect records procgen15 actions, which oracle_hiql reads)."""
+    goal_mode: Literal["dead_end_far", "random"] = "dead_end_far"
+    """Maze only: goals of the training rollouts (evaluation always uses dead_end_far, the references' protocol)."""
+    frame_size: int = 0
+    """Side of the env's frames; 0 = the pretrained model's (or the dataset's) observation size, else 64."""
+    max_episode_steps: int = 500
+    """Time limit of an episode, training and evaluation (500 as Procgen); 0 = the env id's default (MuJoCo)."""
+    num_envs: int = 8
+    """Rollout workers (Table 6: 8); the maze uses one batched NumPy vector env."""
+    vector_env: Literal["auto", "sync", "async"] = "auto"
+    """MuJoCo only: gymnasium SyncVectorEnv or AsyncVectorEnv (auto: sync for state, async for pixels)."""
+    env_steps: int = 3_000_000
+    """Total online env steps over all workers (Table 6: 3M)."""
+    replay_capacity: int = 300_000
+    """Replay buffer size in frames (Table 6: 300K); whole oldest episodes are evicted first."""
+    update_ratio: float = 2.0
+    """Gradient steps per round of num_envs env steps (Table 6: 2); fractions accumulate (0.5 = every other round)."""
+    warmup_steps: int = 500
+    """Uniform random actions for this many steps per worker before the policy acts (no updates before)."""
+    batch_size: int = 256
+    """Size of each of the two batches of a gradient step: online (replay) and offline (dataset)."""
+    tune_value: bool = True
+    """Fine-tune V online (Algorithm 2, line 10): expectile online_expectile on replay, expectile offline."""
+    tune_scps: bool = True
+    """Fine-tune both SCPs online (Algorithm 2, lines 14-16; Table 6: true on Procgen, needed on pixels)."""
+    policy_subgoal: Literal["hindsight", "planner"] = "hindsight"
+    """Training subgoal w of pi_l and A_l: "hindsight" = phi([s_{t+h} ; s_t]) of the replayed trajectory (Eq. 12,
+    as HIQL), "planner" = the slow SCP's latent for (s_t, g). Acting always uses the slow SCP."""
+    policy_goal_rep_grad: bool = False
+    """Let pi_l's gradient flow into the goal representation phi of its input w = phi([s_{t+h} ; s_t]) (HIQL's
+    policy_train_rep, used on pixels; the MSCP paper trains phi by the value loss alone). Steps phi even when
+    tune_value is false."""
+    eval_every: int = 100_000
+    """Evaluate every this many env steps (a learning-curve point; 0 = only at the end)."""
+    eval_episodes: int = 50
+    """Evaluation episodes per split (the references: 50 on training levels and 50 on held-out ones)."""
+    eval_random_action_prob: float = 0.05
+    """Evaluation: probability of a uniformly random action instead of the greedy one (references: 5%)."""
+    eval_num_envs: int = 50
+    """Evaluation episodes run side by side (a batch of the policy's forward pass)."""
+    eval_goals: Literal["tasks", "random"] = "tasks"
+    """MuJoCo only: evaluate on the fixed tasks 1..5 (round-robin) or on random start/goal cells."""
+    eval_seed: int = 0
+    """Seed of the evaluation tasks and random moves (the same tasks at every evaluation and for every method)."""
+    log_every: int = 10_000
+    """Write training metrics every this many env steps."""
+    checkpoint_every: int = 100_000
+    """Checkpoint (networks, optimisers, RNGs, env state, replay) every this many env steps."""
+    save_replay: bool = True
+    """Save the replay buffer with each checkpoint for an exact resume (False: resume refills it)."""
+
+    def validate(self) -> None:
+        for name in ("num_envs", "env_steps", "replay_capacity", "batch_size", "eval_episodes", "eval_num_envs",
+                     "log_every", "checkpoint_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"online.{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("num_levels", "start_level", "frame_size", "max_episode_steps", "warmup_steps", "eval_every",
+                     "eval_seed"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"online.{name} must be >= 0, got {getattr(self, name)}")
+        if self.update_ratio < 0.0:
+            raise ValueError(f"online.update_ratio must be >= 0, got {self.update_ratio}")
+        if not 0.0 <= self.eval_random_action_prob <= 1.0:
+            raise ValueError(f"online.eval_random_action_prob must be in [0, 1], got {self.eval_random_action_prob}")
+        if self.max_episode_steps and self.replay_capacity < self.max_episode_steps + 1:
+            raise ValueError(
+                f"online.replay_capacity ({self.replay_capacity}) must hold one whole episode "
+                f"(online.max_episode_steps + 1 = {self.max_episode_steps + 1} frames)"
+            )
+
+
 @dataclass
 class PretrainConfig:
     """The whole configuration of an MSCP run."""
@@ -190,6 +288,8 @@ class PretrainConfig:
     """Losses and optimiser."""
     train: TrainConfig = field(default_factory=TrainConfig)
     """Loop schedule and runtime."""
+    online: OnlineConfig = field(default_factory=OnlineConfig)
+    """The online phase (vision-mscp online); pretraining ignores it."""
 
     def validate(self) -> None:
         """Raise ValueError naming the dotted key of the first invalid setting."""

@@ -1,0 +1,494 @@
+"""MSCP's online learner (paper Algorithm 2; Eqs. 5, 6, 11, 12): one code path for every method preset.
+
+On top of a pretrained (or fresh) :class:`~vision_mscp.agents.mscp.MSCPAgent` (V, its Polyak
+target, the slow and the fast SCP) it adds
+
+* the low-level policy pi_l(a | s, w): its own state encoder enc_pi(s), then a categorical head
+  (discrete actions) or a tanh-Gaussian head (continuous ones) over [enc_pi(s) ; w], where w is a
+  latent goal in the space of phi (ALGORITHM.md: input [enc(s) ; phi([w ; s])]);
+* V_f(s, w): a single LayerNorm-MLP head over the stop-gradient features [enc_v(s) ; w] (the value's
+  state encoder), freshly initialised, regressing the one-step fast-SCP reward (Eq. 11).
+
+One gradient step, :meth:`OnlineMSCP.online_update`, computes every loss from the same parameters,
+then steps every optimiser:
+
+1. V fine-tuning (Alg. 2 line 10, Eq. 5): expectile ``agent.online_expectile`` (0.5) on the online
+   batch and ``agent.expectile`` (0.7) on the offline batch, the mean of the two;
+2. V_f (line 11, Eq. 11): expectile-0.5 regression of r_f = -||phi([s_{t+1} ; s_t]) - s~_{t+1}||;
+3. pi_l (line 12, Eq. 12) on the ONLINE batch only (the offline data has no actions):
+   weight = min(exp(beta * (A_l + C_f * A_f)), 100), A_l = V(s_{t+1}, w) - V(s_t, w), A_f = r_f - V_f(s_t, w);
+4. optional SCP fine-tuning (lines 14-16, Eq. 6 with k = 1 and k = h) on online + offline batches;
+5. Polyak update of V's target (line 13).
+
+Training subgoal w (``online.policy_subgoal``): "hindsight" takes phi([s_{min(t+h, g)} ; s_t]) of the
+replayed trajectory, as Eq. 12 writes pi_l(a_t | s_t, s_{t+h}) and as HIQL trains its low-level
+actor; "planner" takes the slow SCP's latent for (s_t, g). When acting, w is always the slow SCP's
+latent, re-queried every step. The method presets (``vision_mscp.agents.presets``) only flip
+switches of this code: C_f = 0 (hiql), no A_l, the final goal instead of w (no_slow), frozen SCPs,
+offline true actions (oracle_hiql), no pretraining (online_only).
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import numpy as np
+import torch
+from torch import nn
+
+from vision_mscp.agents.losses import (
+    fast_scp_reward,
+    fast_value_loss,
+    policy_awr_loss,
+    polyak_update,
+    scp_awr_loss,
+    value_loss,
+)
+from vision_mscp.agents.mscp import MSCPAgent, NonFiniteLossError, TorchBatch, _grad_norm
+from vision_mscp.agents.presets import MethodSpec
+from vision_mscp.config import OnlineConfig
+from vision_mscp.errors import UserError
+from vision_mscp.nets.heads import CategoricalPolicy, TanhGaussianPolicy, ValueEnsemble, length_normalize
+
+
+@dataclass(frozen=True)
+class ActionSpec:
+    """The env's action space, as the policy head needs it: ``n`` discrete actions or ``n`` continuous dims."""
+
+    kind: Literal["discrete", "continuous"]
+    n: int
+
+    @classmethod
+    def from_space(cls, space: Any) -> ActionSpec:
+        """From a gymnasium ``Discrete`` or ``Box`` (continuous actions must lie in [-1, 1])."""
+        if hasattr(space, "n"):
+            return cls("discrete", int(space.n))
+        shape = getattr(space, "shape", None)
+        if shape is None or len(shape) != 1:
+            raise UserError(f"action space {space}: only Discrete and 1-d Box action spaces are supported")
+        low, high = np.asarray(space.low), np.asarray(space.high)
+        if not (np.allclose(low, -1.0) and np.allclose(high, 1.0)):
+            raise UserError(f"action space {space}: the tanh-Gaussian policy needs a Box in [-1, 1]")
+        return cls("continuous", int(shape[0]))
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"kind": self.kind, "n": self.n}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> ActionSpec:
+        return cls(d["kind"], int(d["n"]))
+
+
+def _cat(a: TorchBatch | None, b: TorchBatch | None) -> TorchBatch:
+    """The rows of ``a`` then those of ``b`` (either may be None, not both)."""
+    parts = [x for x in (a, b) if x is not None]
+    if len(parts) == 1:
+        return parts[0]
+    x, y = parts
+    return TorchBatch(
+        observations=torch.cat([x.observations, y.observations]),
+        next_observations=torch.cat([x.next_observations, y.next_observations]),
+        value_goals=torch.cat([x.value_goals, y.value_goals]),
+        rewards=torch.cat([x.rewards, y.rewards]),
+        masks=torch.cat([x.masks, y.masks]),
+        planner_goals=torch.cat([x.planner_goals, y.planner_goals]),
+        targets={k: torch.cat([x.targets[k], y.targets[k]]) for k in x.targets},
+    )
+
+
+class OnlineMSCP(nn.Module):
+    """The online learner: ``base`` (V, target V, slow and fast SCP) plus pi_l and V_f.
+
+    Args:
+        base: the pretrained (or fresh) agent; its networks are fine-tuned in place.
+        actions: the env's action space (:class:`ActionSpec`).
+        spec: the method's switches (:func:`vision_mscp.agents.presets.method_spec`).
+        online: the ``online`` config section (tune flags, subgoal source).
+        seed: seed of pi_l's and V_f's initialisation (global RNG untouched).
+
+    Attributes:
+        policy_encoder, policy_head: pi_l; fast_value: V_f; optimizers: every Adam by name
+        (the base's "value", "slow_scp", "fast_scp" plus "policy" and "fast_value").
+        fast_coef: the effective C_f (0 when the method has no fast guidance).
+    """
+
+    def __init__(
+        self,
+        base: MSCPAgent,
+        actions: ActionSpec,
+        spec: MethodSpec | None = None,
+        online: OnlineConfig | None = None,
+        seed: int | None = None,
+    ):
+        super().__init__()
+        self.base = base
+        self.action_spec = actions
+        self.spec = spec if spec is not None else MethodSpec()
+        self.online_cfg = online if online is not None else OnlineConfig()
+        self.cfg = base.cfg
+        net = base.net_cfg
+        self.tune_value = self.online_cfg.tune_value if self.spec.tune_value is None else self.spec.tune_value
+        self.tune_scps = self.online_cfg.tune_scps if self.spec.tune_scps is None else self.spec.tune_scps
+        self.fast_coef = float(self.cfg.fast_coef) if self.spec.fast_guidance else 0.0
+        self.nonfinite_streak = 0
+        self.num_updates = 0
+
+        state_dim = base.value_net.state_encoder.out_dim
+        with torch.random.fork_rng(devices=[]):
+            if seed is not None:
+                torch.manual_seed(seed)
+            self.policy_encoder = base._encoder(1, net.encoder_proj_dim, net.mlp_encoder_dims)
+            in_dim = self.policy_encoder.out_dim + net.latent_dim
+            if actions.kind == "discrete":
+                self.policy_head: nn.Module = CategoricalPolicy(in_dim, actions.n, net.policy_hidden_dims)
+            else:
+                self.policy_head = TanhGaussianPolicy(
+                    in_dim, actions.n, net.policy_hidden_dims, net.log_std_min, net.log_std_max
+                )
+            self.fast_value = ValueEnsemble(state_dim + net.latent_dim, net.value_hidden_dims, num_heads=1)
+        for m in (self.policy_encoder, self.policy_head, self.fast_value):
+            m.to(base.device)
+        if base.channels_last:
+            self.policy_encoder.to(memory_format=torch.channels_last)
+
+        self._own_groups: dict[str, list[nn.Parameter]] = {
+            "policy": [*self.policy_encoder.parameters(), *self.policy_head.parameters()],
+            "fast_value": list(self.fast_value.parameters()),
+        }
+        self.optimizers: dict[str, torch.optim.Optimizer] = {
+            **base.optimizers,
+            **{k: torch.optim.Adam(p, lr=self.cfg.lr) for k, p in self._own_groups.items()},
+        }
+        self.active = ["policy", "fast_value"]
+        if self.tune_value or self.online_cfg.policy_goal_rep_grad:
+            self.active.append("value")
+        if self.tune_scps:
+            self.active += ["slow_scp", "fast_scp"]
+
+    @property
+    def device(self) -> torch.device:
+        return self.base.device
+
+    def _groups(self) -> dict[str, list[nn.Parameter]]:
+        return {**self.base._param_groups, **self._own_groups}
+
+    # ------------------------------------------------------------------ acting
+
+    def _policy_features(self, s: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+        """[enc_pi(s) ; w], the input of pi_l (float32)."""
+        return torch.cat([self.policy_encoder(self.base._obs(s)).float(), w.float()], dim=-1)
+
+    @torch.no_grad()
+    def acting_goal(self, s: torch.Tensor, g: torch.Tensor, temperature: float = 0.0) -> torch.Tensor:
+        """The latent goal pi_l acts on: the slow SCP's subgoal for (s, g), or phi([g ; s]) (no_slow)."""
+        if self.spec.policy_goal == "goal":
+            with self.base._autocast():
+                return self.base.value_net.goal_rep(self.base._pair(g, s)).float()
+        return self.base.plan(s, g, "slow", temperature)
+
+    @torch.no_grad()
+    def act(self, obs: Any, goal: Any, temperature: float = 0.0) -> np.ndarray:
+        """Actions for a batch of envs: (B,) int64 or (B, A) float32 in [-1, 1].
+
+        The slow SCP is re-queried at every call; ``temperature`` 0 takes the SCP's mean and the
+        policy's mode (greedy evaluation), otherwise both are sampled with scaled std / logits.
+        """
+        self.eval()
+        s, g = self.base._as_tensor(obs, "obs"), self.base._as_tensor(goal, "goal")
+        w = self.acting_goal(s, g, temperature)
+        with self.base._autocast():
+            a = self.policy_head.act(self._policy_features(s, w), temperature)
+        a = a.cpu().numpy()
+        return a.astype(np.int64) if self.action_spec.kind == "discrete" else a.astype(np.float32)
+
+    # ------------------------------------------------------------------ the losses, one per equation
+
+    def _mean_value(self, enc_s: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+        """mean_i V_i from the value's state features and a goal latent: (B,)."""
+        return self.base.value_net.ensemble(torch.cat([enc_s, z], dim=-1)).float().mean(dim=0)
+
+    def value_finetune_loss(
+        self, parts: Sequence[tuple[str, TorchBatch, float]]
+    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """Online fine-tuning of V (Eq. 5; Alg. 2 line 10): the mean over ``parts`` of the expectile losses.
+
+        ``parts``: (name, batch, expectile), e.g. ("online", B_R, 0.5) and ("offline", B_D, 0.7). One
+        pass of the online and of the target network over all rows.
+        """
+        base, cfg = self.base, self.cfg
+        tb = _cat(*(p[1] for p in parts)) if len(parts) == 2 else parts[0][1]
+        s, s1, g = tb.observations, tb.next_observations, tb.value_goals
+        n = len(tb)
+        with torch.no_grad():
+            vt = base.target_value_net(base._obs(torch.cat([s1, s])), base._pair(torch.cat([g, g]), torch.cat([s1, s])))
+        vt = vt.float()
+        v = base.value_net(base._obs(s), base._pair(g, s)).float()
+        losses, info, start = [], {}, 0
+        for name, part, expectile in parts:
+            rows = slice(start, start + len(part))
+            start += len(part)
+            loss, part_info = value_loss(
+                v[:, rows], vt[:, :n][:, rows], vt[:, n:][:, rows], tb.rewards[rows], tb.masks[rows],
+                cfg.discount, expectile,
+            )
+            losses.append(loss)
+            info[f"value_loss_{name}"] = loss.detach()
+            info[f"v_mean_{name}"] = part_info["v_mean"]
+        return torch.stack(losses).mean(), info
+
+    def scp_finetune_losses(
+        self, tb: TorchBatch
+    ) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor], dict[str, torch.Tensor]]:
+        """AWR losses of the slow and the fast SCP (Eq. 6, k = h and k = 1; Alg. 2 lines 14-16).
+
+        ``tb`` holds the online and the offline rows together, so the loss is the mean of the two
+        batches' losses. Returns (losses, diagnostics, shared) where ``shared`` keeps the
+        stop-gradient latents phi([s_{t+1} ; s_t]) ("z_fast"), phi([s_{t+h} ; s_t]) ("z_slow") and the
+        fast SCP's mean ("fast_mean") for reuse by the policy's guidance.
+        """
+        base, cfg = self.base, self.cfg
+        s, gp = tb.observations, tb.planner_goals
+        x_fast, x_slow = tb.targets[1], tb.targets[cfg.slow_horizon]
+        b = len(tb)
+        with torch.no_grad():
+            xs = torch.cat([x_fast, x_slow, s])
+            vp = base.value_net(base._obs(xs), base._pair(torch.cat([gp, gp, gp]), xs)).float().mean(dim=0)
+            adv = {"fast": vp[:b] - vp[2 * b :], "slow": vp[b : 2 * b] - vp[2 * b :]}
+            z = base.value_net.goal_rep(base._pair(torch.cat([x_fast, x_slow]), torch.cat([s, s]))).float()
+            targets = {"fast": z[:b], "slow": z[b:]}
+        gp_s = base._pair(gp, s)
+        losses, info = {}, {}
+        shared = {"z_fast": targets["fast"], "z_slow": targets["slow"]}
+        for name, planner in (("slow", base.slow_scp), ("fast", base.fast_scp)):
+            mean, log_std = planner(gp_s)
+            mean, log_std = mean.float(), log_std.float()
+            loss, weights = scp_awr_loss(mean, log_std, targets[name], adv[name], cfg.beta, cfg.awr_max_weight)
+            losses[f"{name}_scp_loss"] = loss
+            info[f"{name}_scp_weight_mean"] = weights.mean().detach()
+            if name == "fast":
+                shared["fast_mean"] = mean.detach()
+        return losses, info, shared
+
+    def policy_goal_latents(
+        self, tb: TorchBatch, shared: dict[str, torch.Tensor] | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(w, z_next), stop-gradient: the latent goal pi_l and V_f see at s_t, and the goal latent
+        for V at s_{t+1} in A_l.
+
+        hindsight: w = phi([s_{t+h} ; s_t]), z_next = phi([s_{t+h} ; s_{t+1}]) (Eq. 12's s_{t+h});
+        planner: w = the slow SCP's re-normalised mean for (s_t, g), z_next = w;
+        final goal (mscp_no_slow): w = phi([g ; s_t]), z_next = phi([g ; s_{t+1}]).
+        """
+        base = self.base
+        s, s1 = tb.observations, tb.next_observations
+        with torch.no_grad():
+            if self.spec.policy_goal == "subgoal" and self.online_cfg.policy_subgoal == "planner":
+                mean, _ = base.slow_scp(base._pair(tb.planner_goals, s))
+                w = length_normalize(mean.float())
+                return w, w
+            x = self._policy_goal_frames(tb)
+            if x is tb.targets[self.cfg.slow_horizon] and shared is not None and "z_slow" in shared:
+                return shared["z_slow"], base.value_net.goal_rep(base._pair(x, s1)).float()
+            z = base.value_net.goal_rep(base._pair(torch.cat([x, x]), torch.cat([s, s1]))).float()
+            return z[: len(tb)], z[len(tb) :]
+
+    def _policy_goal_frames(self, tb: TorchBatch) -> torch.Tensor:
+        """The observation w encodes: s_{min(t+h, g)} (hindsight subgoal) or the final goal g (no_slow)."""
+        return tb.planner_goals if self.spec.policy_goal == "goal" else tb.targets[self.cfg.slow_horizon]
+
+    def policy_input_goal(self, tb: TorchBatch, w: torch.Tensor) -> torch.Tensor:
+        """The w that enters pi_l: ``w`` itself, or phi([x ; s_t]) recomputed WITH gradient when
+        ``online.policy_goal_rep_grad`` lets pi_l train the goal representation (not for planner subgoals)."""
+        planner = self.spec.policy_goal == "subgoal" and self.online_cfg.policy_subgoal == "planner"
+        if not self.online_cfg.policy_goal_rep_grad or planner:
+            return w.detach()
+        base = self.base
+        return base.value_net.goal_rep(base._pair(self._policy_goal_frames(tb), tb.observations)).float()
+
+    def slow_advantage(self, enc_s: torch.Tensor, enc_s1: torch.Tensor, w: torch.Tensor,
+                       z_next: torch.Tensor) -> torch.Tensor:
+        """A_l = V(s_{t+1}, w) - V(s_t, w) (Eq. 12's slow guidance; r and gamma absorbed in beta), no grad."""
+        with torch.no_grad():
+            return self._mean_value(enc_s1, z_next) - self._mean_value(enc_s, w)
+
+    def fast_guidance(
+        self, tb: TorchBatch, enc_s: torch.Tensor, w: torch.Tensor, shared: dict[str, torch.Tensor] | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(V_f loss (Eq. 11), A_f = r_f - V_f(s_t, w) (no grad), r_f) for the policy batch.
+
+        r_f = -||phi([s_{t+1} ; s_t]) - s~_{t+1}||_2 with s~_{t+1} the fast SCP's re-normalised mean for
+        (s_t, g). V_f sees stop-gradient features [enc_v(s_t) ; w].
+        """
+        base = self.base
+        s, s1, gp = tb.observations, tb.next_observations, tb.planner_goals
+        with torch.no_grad():
+            if shared is not None and "fast_mean" in shared:
+                fast_mean, z1 = shared["fast_mean"], shared["z_fast"]
+            else:
+                fast_mean = base.fast_scp(base._pair(gp, s))[0].float()
+                z1 = base.value_net.goal_rep(base._pair(s1, s)).float()
+            r_f = fast_scp_reward(z1, fast_mean)
+        v_f = self.fast_value(torch.cat([enc_s.detach(), w.detach()], dim=-1)).float()[0]
+        loss = fast_value_loss(v_f, r_f, expectile=0.5)
+        return loss, (r_f - v_f).detach(), r_f
+
+    def policy_loss(
+        self, tb: TorchBatch, actions: torch.Tensor, w: torch.Tensor, adv_low: torch.Tensor, adv_fast: torch.Tensor
+    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """pi_l's multiscale AWR loss (Eq. 12): -mean[min(exp(beta (A_l + C_f A_f)), 100) log pi_l(a_t | s_t, w)].
+
+        ``w`` is used as given (see :meth:`policy_input_goal`); the advantages are detached.
+        """
+        cfg = self.cfg
+        log_prob = self.policy_head.log_prob(self._policy_features(tb.observations, w), actions)
+        loss, weights = policy_awr_loss(log_prob, adv_low, adv_fast, cfg.beta, self.fast_coef, cfg.awr_max_weight)
+        info = {
+            "policy_weight_mean": weights.mean().detach(),
+            "policy_weight_clipped": (weights >= cfg.awr_max_weight).float().mean(),
+            "policy_log_prob": log_prob.mean().detach(),
+        }
+        return loss, info
+
+    def online_losses(
+        self,
+        online: TorchBatch | None,
+        offline: TorchBatch | None,
+        online_actions: torch.Tensor | None = None,
+        offline_actions: torch.Tensor | None = None,
+    ) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
+        """Every loss of one online gradient step, from the same parameters (no step taken).
+
+        ``online`` is a replay batch with the actions taken (``online_actions``); ``offline`` a
+        passive-dataset batch. Only the oracle preset (``policy_data="offline"``) passes
+        ``offline_actions``, and only then does an offline batch reach the policy loss.
+        """
+        spec, cfg = self.spec, self.cfg
+        if spec.policy_data == "online":
+            if offline_actions is not None:
+                raise UserError("offline actions given to a passive method: only oracle_hiql may read actions")
+            policy_tb, policy_actions = online, online_actions
+        else:
+            policy_tb, policy_actions = offline, offline_actions
+        if policy_tb is None or policy_actions is None:
+            raise ValueError(f"the policy batch ({spec.policy_data}) and its actions are required")
+        parts = [(n, tb, e) for n, tb, e in (("online", online, cfg.online_expectile),
+                                             ("offline", offline, cfg.expectile)) if tb is not None]
+        # rows of the policy batch inside the online+offline concatenation
+        start = 0 if spec.policy_data == "online" or online is None else len(online)
+        policy_rows = slice(start, start + len(policy_tb))
+
+        losses: dict[str, torch.Tensor] = {}
+        metrics: dict[str, torch.Tensor] = {}
+        shared: dict[str, torch.Tensor] | None = None
+        with self.base._autocast():
+            if self.tune_value:  # Alg. 2 line 10 (Eq. 5, expectile 0.5 online / 0.7 offline)
+                losses["value_loss"], info = self.value_finetune_loss(parts)
+                metrics.update(info)
+            if self.tune_scps:  # Alg. 2 lines 14-16 (Eq. 6, k = h and k = 1)
+                scp_losses, info, shared_all = self.scp_finetune_losses(_cat(online, offline))
+                losses.update(scp_losses)
+                metrics.update(info)
+                shared = {k: v[policy_rows] for k, v in shared_all.items()}
+
+            w, z_next = self.policy_goal_latents(policy_tb, shared)
+            with torch.no_grad():
+                enc = self.base.value_net.state_encoder(
+                    self.base._obs(torch.cat([policy_tb.observations, policy_tb.next_observations]))
+                ).float()
+            enc_s, enc_s1 = enc[: len(policy_tb)], enc[len(policy_tb) :]
+            # Alg. 2 line 11 (Eq. 11) and A_f
+            losses["fast_value_loss"], adv_fast, r_f = self.fast_guidance(policy_tb, enc_s, w, shared)
+            adv_low = (self.slow_advantage(enc_s, enc_s1, w, z_next) if spec.slow_guidance
+                       else torch.zeros_like(adv_fast))
+            # Alg. 2 line 12 (Eq. 12)
+            w_in = self.policy_input_goal(policy_tb, w)
+            losses["policy_loss"], info = self.policy_loss(policy_tb, policy_actions, w_in, adv_low, adv_fast)
+            metrics.update(info)
+            metrics.update({"adv_low_mean": adv_low.mean(), "adv_fast_mean": adv_fast.mean(),
+                            "fast_reward_mean": r_f.mean()})
+        return losses, metrics
+
+    # ------------------------------------------------------------------ one gradient step
+
+    def _actions_to_torch(self, actions: np.ndarray | None) -> torch.Tensor | None:
+        if actions is None:
+            return None
+        dtype = torch.int64 if self.action_spec.kind == "discrete" else torch.float32
+        return torch.as_tensor(np.asarray(actions)).to(self.device, dtype)
+
+    def online_update(
+        self,
+        online_batch: Any | None,
+        offline_batch: Any | None,
+        online_actions: np.ndarray | None = None,
+        offline_actions: np.ndarray | None = None,
+    ) -> dict[str, float]:
+        """One gradient step of Algorithm 2 (lines 10-16) on sampler batches, then Polyak (line 13).
+
+        Returns the losses, diagnostics, gradient norms and ``skipped`` (1.0 when a NaN/Inf loss
+        or gradient dropped the step). Raises NonFiniteLossError after
+        ``agent.max_consecutive_nonfinite`` dropped steps in a row.
+        """
+        base = self.base
+        on = base.batch_to_torch(online_batch) if online_batch is not None else None
+        off = base.batch_to_torch(offline_batch) if offline_batch is not None else None
+        self.train()
+        for opt in self.optimizers.values():
+            opt.zero_grad(set_to_none=True)
+        losses, metrics = self.online_losses(
+            on, off, self._actions_to_torch(online_actions), self._actions_to_torch(offline_actions)
+        )
+        torch.stack([v.float() for v in losses.values()]).sum().backward()
+        groups = self._groups()
+        active_params = [p for k in self.active for p in groups[k]]
+        if base.grad_sync is not None:
+            base.grad_sync(active_params)
+        grad_norms = {f"grad_norm_{k}": _grad_norm(groups[k]).to(self.device) for k in self.active}
+        named = {**losses, **metrics, **grad_norms}
+        values = torch.stack([t.detach().float().reshape(()) for t in named.values()]).cpu().tolist()
+        out = dict(zip(named, values, strict=True))
+
+        bad = [k for k in (*losses, *grad_norms) if not math.isfinite(out[k])]
+        if bad:
+            for opt in self.optimizers.values():
+                opt.zero_grad(set_to_none=True)
+            self.nonfinite_streak += 1
+            out["skipped"] = 1.0
+            limit = self.cfg.max_consecutive_nonfinite
+            detail = ", ".join(f"{k}={out[k]}" for k in bad)
+            if self.nonfinite_streak >= limit:
+                raise NonFiniteLossError(
+                    f"online: {self.nonfinite_streak} gradient steps in a row had a non-finite loss or gradient "
+                    f"(last: {detail}); lower agent.lr or check the data for NaN/Inf values"
+                )
+            warnings.warn(f"online update {self.num_updates + 1}: non-finite {detail}; step skipped "
+                          f"({self.nonfinite_streak} of at most {limit - 1} in a row)", RuntimeWarning, stacklevel=2)
+            return out
+
+        for k in self.active:
+            self.optimizers[k].step()
+        if self.tune_value:  # Alg. 2 line 13
+            polyak_update(base.target_value_net, base.value_net, self.cfg.target_update_rate)
+        self.nonfinite_streak = 0
+        self.num_updates += 1
+        out["skipped"] = 0.0
+        return out
+
+    # ------------------------------------------------------------------ checkpointing
+
+    def optimizer_state_dict(self) -> dict[str, dict]:
+        """{name: optimizer.state_dict()} for every optimizer (base and online ones)."""
+        return {name: opt.state_dict() for name, opt in self.optimizers.items()}
+
+    def load_optimizer_state_dict(self, state: dict[str, dict]) -> None:
+        """Restore what :meth:`optimizer_state_dict` returned."""
+        if set(state) != set(self.optimizers):
+            raise UserError(f"checkpoint: optimizer names {sorted(state)} do not match {sorted(self.optimizers)}")
+        for name, opt in self.optimizers.items():
+            opt.load_state_dict(state[name])
+
+

@@ -1,0 +1,234 @@
+"""Goal-reaching evaluation with the references' protocol; ``vision-mscp evaluate --run RUN --json``.
+
+Procgen maze (ALGORITHM.md, "How the references evaluate the maze"):
+
+* ``train``: ``online.eval_episodes`` (50) episodes on training levels (drawn from the run's
+  ``num_levels`` levels from ``start_level``), ``test``: as many on held-out levels (seeds from
+  1,000,000, never seen in the dataset or online);
+* the goal is a dead end far from the start (``goal_mode="dead_end_far"``, whatever the training
+  goals were), the agent starts at the level's start cell;
+* greedy actions (the slow SCP's mean subgoal and the policy's mode) with a uniformly random
+  action instead w.p. ``online.eval_random_action_prob`` (5%);
+* success = reaching the goal cell within the time limit (``online.max_episode_steps``).
+
+MuJoCo mazes: the fixed tasks 1..5 round-robin (split ``tasks``) or random start/goal cells (split
+``random``); success = within the env's success radius before its time limit.
+
+Reported per split: ``success_rate``, ``num_successes``, ``num_episodes`` and
+``mean_success_length`` (mean episode length of the successful episodes; None without one).
+The tasks depend only on ``online.eval_seed``, so every evaluation, method and seed faces the same ones.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from gymnasium.vector import AutoresetMode
+
+from vision_mscp.atomic import atomic_write_json
+from vision_mscp.config import PretrainConfig
+from vision_mscp.envs.maze_core import TEST_LEVEL_START, level_seeds
+from vision_mscp.errors import UserError
+from vision_mscp.training.rollout import (
+    is_procgen_maze,
+    make_mujoco_env,
+    maze_kwargs,
+    mujoco_kwargs,
+    random_actions,
+)
+
+#: act(obs (B, ...), goal (B, ...), env) -> actions (B,) or (B, A); ``env`` is the maze vector env or
+#: the list of MuJoCo envs, for ground-truth policies (the oracle of the tests).
+ActFn = Callable[[np.ndarray, np.ndarray, Any], np.ndarray]
+
+_SPLIT_SALT = {"train": 1, "test": 2, "tasks": 3, "random": 4}
+
+
+def eval_splits(cfg: PretrainConfig) -> tuple[str, ...]:
+    """The splits :func:`evaluate_policy` reports for the run's env."""
+    if is_procgen_maze(cfg.online.env_id):
+        return ("train", "test")
+    return (cfg.online.eval_goals,)
+
+
+def maze_eval_levels(cfg: PretrainConfig, split: str, episodes: int) -> np.ndarray:
+    """Level seeds of the evaluation episodes of a maze split (deterministic in ``online.eval_seed``)."""
+    o = cfg.online
+    if split == "test":
+        return level_seeds("test", episodes)
+    if split != "train":
+        raise ValueError(f"maze splits are train and test, got {split!r}")
+    rng = np.random.default_rng([o.eval_seed, _SPLIT_SALT[split]])
+    if o.num_levels == 0:
+        return rng.integers(o.start_level, TEST_LEVEL_START, size=episodes)
+    pool = level_seeds("train", o.num_levels, o.start_level)
+    return rng.choice(pool, size=episodes, replace=episodes > len(pool))
+
+
+def _summary(success: np.ndarray, lengths: np.ndarray) -> dict[str, Any]:
+    n, k = len(success), int(success.sum())
+    return {
+        "success_rate": k / n if n else 0.0,
+        "num_successes": k,
+        "num_episodes": n,
+        "mean_success_length": float(lengths[success].mean()) if k else None,
+    }
+
+
+def _mix_random(actions: np.ndarray, space: Any, rng: np.random.Generator, prob: float) -> np.ndarray:
+    """Replace each action w.p. ``prob`` by a uniformly random one (the references' 5% random moves)."""
+    actions = np.array(actions, copy=True)
+    n = len(actions)
+    swap = rng.random(n) < prob
+    if swap.any():
+        actions[swap] = random_actions(space, rng, n)[swap]
+    return actions
+
+
+def _run_maze_chunk(act: ActFn, cfg: PretrainConfig, obs_shape: tuple[int, ...], seeds: np.ndarray,
+                    reset_seed: int, rng: np.random.Generator, prob: float) -> tuple[np.ndarray, np.ndarray]:
+    from vision_mscp.envs.procgen_maze import ProcgenMazeVectorEnv
+
+    kw = maze_kwargs(cfg, obs_shape)
+    kw.update(goal_mode="dead_end_far", num_levels=0, start_level=0)
+    env = ProcgenMazeVectorEnv(len(seeds), autoreset_mode=AutoresetMode.NEXT_STEP, **kw)
+    obs, _ = env.reset(seed=reset_seed, options={"level_seeds": [int(s) for s in seeds]})
+    n, limit = len(seeds), env.max_episode_steps
+    active, success, lengths = np.ones(n, bool), np.zeros(n, bool), np.zeros(n, np.int64)
+    for t in range(limit):
+        a = _mix_random(act(obs["image"], obs["goal"], env), env.single_action_space, rng, prob)
+        obs, _, term, trunc, _ = env.step(a)
+        ended = (term | trunc) & active
+        success |= term & active
+        lengths[ended] = t + 1
+        active &= ~ended
+        if not active.any():
+            break
+    env.close()
+    return success, lengths
+
+
+def _run_mujoco_chunk(act: ActFn, cfg: PretrainConfig, obs_shape: tuple[int, ...], task_ids: Sequence[int | None],
+                      reset_seed: int, rng: np.random.Generator, prob: float) -> tuple[np.ndarray, np.ndarray]:
+    envs = [make_mujoco_env(cfg.online.env_id, mujoco_kwargs(cfg, obs_shape, task_id=tid)) for tid in task_ids]
+    key = "state" if len(obs_shape) == 1 else "image"
+    try:
+        first = [e.reset(seed=reset_seed + i)[0] for i, e in enumerate(envs)]
+        obs = np.stack([o[key] for o in first])
+        goal = np.stack([o["goal"] for o in first])
+        n = len(envs)
+        active, success, lengths = np.ones(n, bool), np.zeros(n, bool), np.zeros(n, np.int64)
+        t = 0
+        while active.any():
+            a = _mix_random(act(obs, goal, envs), envs[0].action_space, rng, prob)
+            t += 1
+            for i in np.flatnonzero(active).tolist():
+                o, _, term, trunc, _ = envs[i].step(a[i])
+                obs[i] = o[key]
+                if term or trunc:
+                    success[i], lengths[i], active[i] = bool(term), t, False
+    finally:
+        for e in envs:
+            e.close()
+    return success, lengths
+
+
+def evaluate_policy(
+    act: ActFn,
+    cfg: PretrainConfig,
+    obs_shape: Sequence[int],
+    episodes: int | None = None,
+    splits: Sequence[str] | None = None,
+) -> dict[str, dict[str, Any]]:
+    """Run the protocol with ``act`` and return ``{split: summary}`` (see the module docstring)."""
+    o = cfg.online
+    obs_shape = tuple(int(d) for d in obs_shape)
+    episodes = o.eval_episodes if episodes is None else int(episodes)
+    splits = eval_splits(cfg) if splits is None else tuple(splits)
+    maze = is_procgen_maze(o.env_id)
+    results: dict[str, dict[str, Any]] = {}
+    for split in splits:
+        salt = _SPLIT_SALT.get(split)
+        if salt is None or maze != (split in ("train", "test")):
+            raise UserError(f"evaluation split {split!r} does not apply to {o.env_id}; use {eval_splits(cfg)}")
+        rng = np.random.default_rng([o.eval_seed, salt, 7])  # the random moves
+        successes, lengths = [], []
+        if maze:
+            seeds = maze_eval_levels(cfg, split, episodes)
+            for c in range(0, episodes, o.eval_num_envs):
+                chunk = seeds[c : c + o.eval_num_envs]
+                s, n = _run_maze_chunk(act, cfg, obs_shape, chunk, o.eval_seed * 100_003 + salt * 10_007 + c, rng,
+                                       o.eval_random_action_prob)
+                successes.append(s)
+                lengths.append(n)
+        else:
+            tasks = [i % 5 + 1 for i in range(episodes)] if split == "tasks" else [None] * episodes
+            for c in range(0, episodes, o.eval_num_envs):
+                s, n = _run_mujoco_chunk(act, cfg, obs_shape, tasks[c : c + o.eval_num_envs],
+                                         o.eval_seed * 100_003 + salt * 10_007 + c, rng, o.eval_random_action_prob)
+                successes.append(s)
+                lengths.append(n)
+        results[split] = _summary(np.concatenate(successes), np.concatenate(lengths))
+    return results
+
+
+def agent_act_fn(agent: Any) -> ActFn:
+    """The greedy action function of an online agent (temperature 0: SCP mean, policy mode)."""
+    return lambda obs, goal, env: agent.act(obs, goal, temperature=0.0)
+
+
+def evaluate_agent(agent: Any, cfg: PretrainConfig, episodes: int | None = None) -> dict[str, dict[str, Any]]:
+    """:func:`evaluate_policy` of an :class:`~vision_mscp.agents.online.OnlineMSCP`, leaving every RNG as it was."""
+    with torch.random.fork_rng(devices=[]):
+        return evaluate_policy(agent_act_fn(agent), cfg, agent.base.obs_shape, episodes)
+
+
+def format_results(results: dict[str, dict[str, Any]]) -> str:
+    """``train: 62.0% (31/50), mean success length 23.4; test: ...``"""
+    parts = []
+    for split, r in results.items():
+        length = "n/a" if r["mean_success_length"] is None else f"{r['mean_success_length']:.1f}"
+        parts.append(f"{split}: {100 * r['success_rate']:.1f}% ({r['num_successes']}/{r['num_episodes']}), "
+                     f"mean success length {length}")
+    return "; ".join(parts)
+
+
+def cmd_evaluate(args) -> int:
+    from vision_mscp.training.online import load_online
+
+    agent, cfg = load_online(args.run, device=args.device)
+    t0 = time.perf_counter()
+    results = evaluate_agent(agent, cfg, args.episodes)
+    out = {"run": str(Path(args.run)), "method": cfg.online.method, "env_id": cfg.online.env_id,
+           "episodes_per_split": args.episodes or cfg.online.eval_episodes, "splits": results,
+           "seconds": round(time.perf_counter() - t0, 2)}
+    if args.output:
+        atomic_write_json(args.output, out)
+    print(json.dumps(out) if args.json else format_results(results))
+    return 0
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "evaluate",
+        help="goal-reaching success of an online run (50 train + 50 held-out maze levels)",
+        description=(
+            "Evaluate an online run (vision-mscp online --out RUN) with the references' protocol: dead-end "
+            "goals far from the start, greedy actions with 5% random moves, success = reaching the goal "
+            "cell within the time limit; 50 episodes on training levels and 50 on held-out test levels "
+            "(MuJoCo mazes: the fixed tasks 1..5). Reports success per split and the mean episode length "
+            "of the successes."
+        ),
+    )
+    p.add_argument("--run", required=True, metavar="RUN", help="online run directory (model.pt or a checkpoint)")
+    p.add_argument("--episodes", type=int, default=None, help="episodes per split (default: online.eval_episodes)")
+    p.add_argument("--device", default="cpu", help="torch device (default cpu)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--output", metavar="FILE", help="also write the JSON to FILE (atomically)")
+    p.set_defaults(func=cmd_evaluate)
