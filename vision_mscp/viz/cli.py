@@ -31,12 +31,42 @@ def _check_suffix(path: str | None, suffix: str, flag: str) -> None:
         raise UserError(f"{flag} {path}: expected a {suffix} file name")
 
 
+def _load_online(run: str | Path, device: str) -> tuple[Any, Any] | None:
+    """(OnlineMSCP, config) of an online run, or None for a pretraining run."""
+    from vision_mscp.training.online import load_online
+
+    try:
+        return load_online(run, device=device)
+    except UserError:
+        return None
+
+
+def _online_policy(run: Path, agent: Any, device: str) -> ActFn | None:
+    """The low-level policy of an online run, acting greedily on the slow SCP's subgoal (as evaluate)."""
+    loaded = _load_online(run, device)
+    if loaded is None:
+        return None
+    online = loaded[0]
+
+    def act(frame: Any, goal_frame: Any, record: Any) -> Any:
+        return online.act(frame[None], goal_frame[None], temperature=0.0)[0]
+
+    return act
+
+
+POLICY_LOADERS.append(_online_policy)
+
+
 def _load_agent(run: str, device: str) -> tuple[Any, Any]:
     from vision_mscp.training.pretrain import load_pretrained
 
     if not Path(run).is_dir():
-        raise UserError(f"--run {run}: no such run directory; give the --out directory of 'vision-mscp pretrain'")
-    agent, cfg = load_pretrained(run, device=device)
+        raise UserError(f"--run {run}: no such run directory; give the --out directory of 'vision-mscp pretrain' or 'online'")
+    loaded = _load_online(run, device)
+    if loaded is not None:  # an online run: its fine-tuned V and SCPs (its policy comes via POLICY_LOADERS)
+        agent, cfg = loaded[0].base, loaded[1]
+    else:
+        agent, cfg = load_pretrained(run, device=device)
     if len(agent.obs_shape) != 3:
         raise UserError(f"--run {run}: the agent takes state vectors {agent.obs_shape}, not frames; viz needs a pixel run")
     return agent, cfg
@@ -225,7 +255,7 @@ def register(subparsers: Any) -> None:
             "  vision-mscp viz --run runs/maze --env vision_mscp/ProcgenMaze-v0 --level 3 --png viz.png --mp4 viz.mp4"
         ),
     )
-    p.add_argument("--run", required=True, metavar="RUN", help="a pretraining run directory (model.pt or checkpoints)")
+    p.add_argument("--run", required=True, metavar="RUN", help="a pretraining or online run directory (model.pt or checkpoints); an online run's policy acts")
     _world_args(p)
     p.add_argument("--out", metavar="FILE.rrd", help="write the rerun recording here")
     _viewer_args(p)
@@ -276,7 +306,7 @@ def register(subparsers: Any) -> None:
             "in MuJoCo): a value that learned the maze's geometry beats the baseline clearly."
         ),
     )
-    v.add_argument("--run", required=True, metavar="RUN", help="a pretraining run directory")
+    v.add_argument("--run", required=True, metavar="RUN", help="a pretraining or online run directory")
     _world_args(v)  # --goal defaults as in viz: the dead end farthest from the start
     v.add_argument("--png", required=True, metavar="FILE.png", help="where to write the figure")
     v.set_defaults(func=cmd_value_map)
