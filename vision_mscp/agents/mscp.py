@@ -22,8 +22,6 @@ from __future__ import annotations
 import contextlib
 import copy
 import functools
-import math
-import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -33,6 +31,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from vision_mscp.agents.guard import GuardedOptimizers, NonFiniteLossError  # noqa: F401 (re-exported)
 from vision_mscp.agents.losses import polyak_update, scp_awr_loss, value_loss
 from vision_mscp.config import AgentConfig, NetworkConfig, PretrainConfig, resolve_device
 from vision_mscp.errors import UserError
@@ -55,9 +54,6 @@ def cpu_has_native_bf16() -> bool:
         return False
     return "avx512_bf16" in flags or "amx_bf16" in flags
 
-
-class NonFiniteLossError(UserError):
-    """Training produced NaN/Inf losses or gradients for too many gradient steps in a row."""
 
 
 class Planner(nn.Module):
@@ -97,7 +93,7 @@ def _grad_norm(params: Sequence[nn.Parameter]) -> torch.Tensor:
     return torch.linalg.vector_norm(torch.stack(torch._foreach_norm(grads)))
 
 
-class MSCPAgent(nn.Module):
+class MSCPAgent(GuardedOptimizers, nn.Module):
     """MSCP's value, goal representation and two SCPs, with the pretraining update.
 
     Args:
@@ -371,30 +367,9 @@ class MSCPAgent(nn.Module):
         if self.grad_sync is not None:
             self.grad_sync(self.trainable_parameters())
         grad_norms = {f"grad_norm_{k}": _grad_norm(p).to(self.device) for k, p in self._param_groups.items()}
-        named = {**losses, **metrics, **grad_norms}
-        values = torch.stack([t.detach().float().reshape(()) for t in named.values()]).cpu().tolist()
-        out = dict(zip(named, values, strict=True))  # one device sync for all the figures
-
-        bad = [k for k in (*losses, *grad_norms) if not math.isfinite(out[k])]
-        if bad:
-            for opt in self.optimizers.values():
-                opt.zero_grad(set_to_none=True)
-            self.nonfinite_streak += 1
-            out["skipped"] = 1.0
-            limit = self.cfg.max_consecutive_nonfinite
-            detail = ", ".join(f"{k}={out[k]}" for k in bad)
-            if self.nonfinite_streak >= limit:
-                raise NonFiniteLossError(
-                    f"pretraining: {self.nonfinite_streak} gradient steps in a row had a non-finite loss or "
-                    f"gradient (last: {detail}); lower agent.lr, check the dataset for NaN/Inf values, or "
-                    "try --set train.amp=false"
-                )
-            warnings.warn(
-                f"MSCP update {self.num_updates + 1}: non-finite {detail}; step skipped "
-                f"({self.nonfinite_streak} of at most {limit - 1} in a row)",
-                RuntimeWarning,
-                stacklevel=2,
-            )
+        out = self._figures({**losses, **metrics, **grad_norms})  # one device sync for all the figures
+        if self._skip_nonfinite(out, [*losses, *grad_norms], "pretraining",
+                                "lower agent.lr, check the dataset for NaN/Inf values, or try --set train.amp=false"):
             return out
 
         for opt in self.optimizers.values():
@@ -402,23 +377,7 @@ class MSCPAgent(nn.Module):
         polyak_update(self.target_value_net, self.value_net, self.cfg.target_update_rate)  # Alg. 3, line 8
         self.nonfinite_streak = 0
         self.num_updates += 1
-        out["skipped"] = 0.0
         return out
-
-    # ------------------------------------------------------------------ checkpointing
-
-    def optimizer_state_dict(self) -> dict[str, dict]:
-        """{name: optimizer.state_dict()} for every optimizer."""
-        return {name: opt.state_dict() for name, opt in self.optimizers.items()}
-
-    def load_optimizer_state_dict(self, state: dict[str, dict]) -> None:
-        """Restore what :meth:`optimizer_state_dict` returned (names must match)."""
-        if set(state) != set(self.optimizers):
-            raise UserError(
-                f"checkpoint: optimizer names {sorted(state)} do not match the agent's {sorted(self.optimizers)}"
-            )
-        for name, opt in self.optimizers.items():
-            opt.load_state_dict(state[name])
 
     def extra_repr(self) -> str:
         return f"obs_shape={self.obs_shape}, pixels={self.pixels}, device={self.device}, amp={self.use_amp}"

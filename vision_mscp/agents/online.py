@@ -30,8 +30,6 @@ offline true actions (oracle_hiql), no pretraining (online_only).
 
 from __future__ import annotations
 
-import math
-import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -40,6 +38,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from vision_mscp.agents.guard import GuardedOptimizers, NonFiniteLossError  # noqa: F401 (re-exported)
 from vision_mscp.agents.losses import (
     fast_scp_reward,
     fast_value_loss,
@@ -48,7 +47,7 @@ from vision_mscp.agents.losses import (
     scp_awr_loss,
     value_loss,
 )
-from vision_mscp.agents.mscp import MSCPAgent, NonFiniteLossError, TorchBatch, _grad_norm
+from vision_mscp.agents.mscp import MSCPAgent, TorchBatch, _grad_norm
 from vision_mscp.agents.presets import MethodSpec
 from vision_mscp.config import OnlineConfig
 from vision_mscp.errors import UserError
@@ -100,7 +99,7 @@ def _cat(a: TorchBatch | None, b: TorchBatch | None) -> TorchBatch:
     )
 
 
-class OnlineMSCP(nn.Module):
+class OnlineMSCP(GuardedOptimizers, nn.Module):
     """The online learner: ``base`` (V, target V, slow and fast SCP) plus pi_l and V_f.
 
     Args:
@@ -448,25 +447,9 @@ class OnlineMSCP(nn.Module):
         if base.grad_sync is not None:
             base.grad_sync(active_params)
         grad_norms = {f"grad_norm_{k}": _grad_norm(groups[k]).to(self.device) for k in self.active}
-        named = {**losses, **metrics, **grad_norms}
-        values = torch.stack([t.detach().float().reshape(()) for t in named.values()]).cpu().tolist()
-        out = dict(zip(named, values, strict=True))
-
-        bad = [k for k in (*losses, *grad_norms) if not math.isfinite(out[k])]
-        if bad:
-            for opt in self.optimizers.values():
-                opt.zero_grad(set_to_none=True)
-            self.nonfinite_streak += 1
-            out["skipped"] = 1.0
-            limit = self.cfg.max_consecutive_nonfinite
-            detail = ", ".join(f"{k}={out[k]}" for k in bad)
-            if self.nonfinite_streak >= limit:
-                raise NonFiniteLossError(
-                    f"online: {self.nonfinite_streak} gradient steps in a row had a non-finite loss or gradient "
-                    f"(last: {detail}); lower agent.lr or check the data for NaN/Inf values"
-                )
-            warnings.warn(f"online update {self.num_updates + 1}: non-finite {detail}; step skipped "
-                          f"({self.nonfinite_streak} of at most {limit - 1} in a row)", RuntimeWarning, stacklevel=2)
+        out = self._figures({**losses, **metrics, **grad_norms})  # one device sync for all the figures
+        if self._skip_nonfinite(out, [*losses, *grad_norms], "online",
+                                "lower agent.lr or check the data for NaN/Inf values"):
             return out
 
         for k in self.active:
@@ -475,20 +458,6 @@ class OnlineMSCP(nn.Module):
             polyak_update(base.target_value_net, base.value_net, self.cfg.target_update_rate)
         self.nonfinite_streak = 0
         self.num_updates += 1
-        out["skipped"] = 0.0
         return out
-
-    # ------------------------------------------------------------------ checkpointing
-
-    def optimizer_state_dict(self) -> dict[str, dict]:
-        """{name: optimizer.state_dict()} for every optimizer (base and online ones)."""
-        return {name: opt.state_dict() for name, opt in self.optimizers.items()}
-
-    def load_optimizer_state_dict(self, state: dict[str, dict]) -> None:
-        """Restore what :meth:`optimizer_state_dict` returned."""
-        if set(state) != set(self.optimizers):
-            raise UserError(f"checkpoint: optimizer names {sorted(state)} do not match {sorted(self.optimizers)}")
-        for name, opt in self.optimizers.items():
-            opt.load_state_dict(state[name])
 
 
