@@ -21,7 +21,7 @@ $PY/data-tools collect --env vision_mscp/ProcgenMaze-v0 --distribution small --l
 echo; echo "== 2. ingest the videos into a passive dataset (ground truth goes to a sidecar)"
 $PY/data-tools ingest "$OUT/recordings" --out "$OUT/dataset" --workers 2
 $PY/data-tools check "$OUT/dataset"
-$PY/data-tools inspect "$OUT/dataset" | head -8
+$PY/data-tools inspect "$OUT/dataset"
 $PY/data-tools preview "$OUT/dataset" --out "$OUT/dataset_preview.png"
 
 echo; echo "== 3. pretrain MSCP on the frames ($STEPS steps, configs/tiny_cpu.yaml)"
