@@ -38,7 +38,7 @@ $PY/vision-mscp value-map --run "$OUT/pretrain" --env vision_mscp/ProcgenMaze-v0
   --png "$OUT/value_map.png"
 
 echo; echo "== 6. the paper's theory (Section 3) on small linear MDPs"
-$PY/vision-mscp theory --out "$OUT/theory" --quick
+$PY/vision-mscp theory --out "$OUT/theory"
 
 echo; echo "== done in $(( $(date +%s) - t0 )) s. Outputs in $OUT/:"
 ls "$OUT"
