@@ -22,13 +22,7 @@ MAZE_ID = "vision_mscp/ProcgenMaze-v0"
 SLOW_RGB = np.array(rerun_log.SLOW_RGB)
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    # The machine's cores are shared: one intra-op thread avoids stalls waiting on a busy core.
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # shared cores: see conftest.py
 
 
 @pytest.fixture(scope="module")
@@ -460,8 +454,6 @@ def test_chain_transition_is_the_default(agent):
 
 def test_viz_rolls_out_an_online_runs_policy(tmp_path, capsys):
     """An online run's policy steps the real env (not the SCP chain) and the figure is written."""
-    import torch
-
     from data_tools.collect import CollectConfig, collect
     from vision_mscp.cli import main
     from vision_mscp.config import load_config
@@ -469,26 +461,21 @@ def test_viz_rolls_out_an_online_runs_policy(tmp_path, capsys):
     from vision_mscp.training.pretrain import pretrain
 
     root = Path(__file__).resolve().parents[1]
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        collect(CollectConfig(env="vision_mscp/ProcgenMaze-v0", levels=2, episodes=3, max_steps=20, frame_size=16,
-                              distribution="small"), tmp_path / "ds", fmt="dataset", progress=False)
-        small = ["network.pixel_encoder=impala_small", "network.encoder_proj_dim=16", "network.value_hidden_dims=[16]",
-                 "network.scp_hidden_dims=[16]", "network.policy_hidden_dims=[16]", "train.batch_size=8",
-                 "train.device=cpu", "train.checkpoint_every=100"]
-        pretrain(load_config(root / "configs/tiny_cpu.yaml", [*small, f"data.path={tmp_path / 'ds'}", "train.steps=2"]),
-                 tmp_path / "pre", progress=False)
-        cfg = build_online_config(root / "configs/online_procgen_maze_cpu.yaml", tmp_path / "pre", [
-            "online.num_envs=2", "online.num_levels=2", "online.distribution_mode=small", "online.max_episode_steps=6",
-            "online.env_steps=8", "online.warmup_steps=2", "online.batch_size=4", "online.replay_capacity=64",
-            "online.eval_every=0", "online.eval_episodes=1", "train.device=cpu", "train.cpu_bf16=false"])
-        online(cfg, tmp_path / "on", pretrained=tmp_path / "pre", progress=False)
-        png = tmp_path / "policy.png"
-        assert main(["viz", "--run", str(tmp_path / "on"), "--env", "vision_mscp/ProcgenMaze-v0", "--level", "0",
-                     "--png", str(png), "--max-steps", "4"]) == 0
-        out = capsys.readouterr().out
-    finally:
-        torch.set_num_threads(n)
+    collect(CollectConfig(env="vision_mscp/ProcgenMaze-v0", levels=2, episodes=3, max_steps=20, frame_size=16,
+                          distribution="small"), tmp_path / "ds", fmt="dataset", progress=False)
+    small = ["network.pixel_encoder=impala_small", "network.encoder_proj_dim=16", "network.value_hidden_dims=[16]",
+             "network.scp_hidden_dims=[16]", "network.policy_hidden_dims=[16]", "train.batch_size=8",
+             "train.device=cpu", "train.checkpoint_every=100"]
+    pretrain(load_config(root / "configs/tiny_cpu.yaml", [*small, f"data.path={tmp_path / 'ds'}", "train.steps=2"]),
+             tmp_path / "pre", progress=False)
+    cfg = build_online_config(root / "configs/online_procgen_maze_cpu.yaml", tmp_path / "pre", [
+        "online.num_envs=2", "online.num_levels=2", "online.distribution_mode=small", "online.max_episode_steps=6",
+        "online.env_steps=8", "online.warmup_steps=2", "online.batch_size=4", "online.replay_capacity=64",
+        "online.eval_every=0", "online.eval_episodes=1", "train.device=cpu", "train.cpu_bf16=false"])
+    online(cfg, tmp_path / "on", pretrained=tmp_path / "pre", progress=False)
+    png = tmp_path / "policy.png"
+    assert main(["viz", "--run", str(tmp_path / "on"), "--env", "vision_mscp/ProcgenMaze-v0", "--level", "0",
+                 "--png", str(png), "--max-steps", "4"]) == 0
+    out = capsys.readouterr().out
     assert out.startswith("policy:") and "scp-chain" not in out
     assert png.stat().st_size > 10_000
