@@ -240,10 +240,10 @@ def format_report(r: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+@torch.no_grad()  # scoped: an in-process caller (a test, a notebook) keeps autograd afterwards
 def cmd_eval_pretrain(args) -> int:
     from vision_mscp.training.pretrain import load_pretrained
 
-    torch.set_grad_enabled(False)
     agent, cfg = load_pretrained(args.run)
     if "ProcgenMaze" not in args.env:
         return _cmd_eval_state_maze(args, agent, cfg)
