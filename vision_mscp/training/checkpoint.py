@@ -91,3 +91,19 @@ def latest_checkpoint(run_dir: str | os.PathLike) -> Path | None:
     """The newest complete checkpoint of a run, or None."""
     found = list_checkpoints(run_dir)
     return found[-1][1] if found else None
+
+
+def load_final_or_latest(run_dir: str | os.PathLike, final_name: str, kind: str,
+                         map_location: str | torch.device = "cpu") -> tuple[Path, dict[str, Any]]:
+    """(path, contents) of a run's final model file, else of its latest checkpoint.
+
+    ``kind`` names the run in the error ("pretraining", "online") when it has neither.
+    """
+    run_dir = Path(run_dir)
+    path = run_dir / final_name
+    if not path.exists():
+        path = latest_checkpoint(run_dir)
+        if path is None:
+            raise UserError(f"{run_dir}: no {final_name} and no checkpoint; is this a{'n' if kind[0] in 'aeiou' else ''} "
+                            f"{kind} run directory?")
+    return path, load_checkpoint(path, map_location=map_location)

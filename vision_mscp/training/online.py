@@ -60,6 +60,7 @@ from vision_mscp.training.checkpoint import (
     CHECKPOINT_DIR,
     latest_checkpoint,
     load_checkpoint,
+    load_final_or_latest,
     rng_state,
     save_checkpoint,
     set_rng_state,
@@ -109,13 +110,7 @@ def _read_yaml(path: str | os.PathLike | None) -> dict[str, Any]:
 
 
 def _pretrained_blob(run_dir: str | os.PathLike, device: str | torch.device = "cpu") -> dict[str, Any]:
-    run_dir = Path(run_dir)
-    path = run_dir / PRETRAIN_MODEL_FILE
-    if not path.exists():
-        path = latest_checkpoint(run_dir)
-        if path is None:
-            raise UserError(f"{run_dir}: no model.pt and no checkpoint; is this a pretraining run directory?")
-    return load_checkpoint(path, map_location=device)
+    return load_final_or_latest(run_dir, PRETRAIN_MODEL_FILE, "pretraining", map_location=device)[1]
 
 
 def build_online_config(
@@ -200,13 +195,7 @@ def save_online_model(agent: OnlineMSCP, cfg: PretrainConfig, path: Path) -> Non
 
 def load_online(run_dir: str | os.PathLike, device: str | torch.device = "cpu") -> tuple[OnlineMSCP, PretrainConfig]:
     """The agent of an online run (``model.pt``, else its latest checkpoint) and the run's config."""
-    run_dir = Path(run_dir)
-    path = run_dir / MODEL_FILE
-    if not path.exists():
-        path = latest_checkpoint(run_dir)
-        if path is None:
-            raise UserError(f"{run_dir}: no model.pt and no checkpoint; is this an online run directory?")
-    blob = load_checkpoint(path, map_location=device)
+    path, blob = load_final_or_latest(run_dir, MODEL_FILE, "online", map_location=device)
     if "action_spec" not in blob:
         raise UserError(f"{path}: not an online run (no action space recorded); evaluate runs of vision-mscp online")
     cfg = config_from_dict(blob["config"], source=str(path))

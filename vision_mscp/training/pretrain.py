@@ -44,6 +44,7 @@ from vision_mscp.errors import UserError
 from vision_mscp.training.checkpoint import (
     latest_checkpoint,
     load_checkpoint,
+    load_final_or_latest,
     rng_state,
     save_checkpoint,
     set_rng_state,
@@ -263,13 +264,7 @@ def save_model(agent: MSCPAgent, cfg: PretrainConfig, path: Path) -> None:
 
 def load_pretrained(run_dir: str | os.PathLike, device: str | torch.device = "cpu") -> tuple[MSCPAgent, PretrainConfig]:
     """The agent of a finished pretraining run (``model.pt``), or of its latest checkpoint."""
-    run_dir = Path(run_dir)
-    path = run_dir / MODEL_FILE
-    if not path.exists():
-        path = latest_checkpoint(run_dir)
-        if path is None:
-            raise UserError(f"{run_dir}: no model.pt and no checkpoint; is this a pretraining run directory?")
-    blob = load_checkpoint(path, map_location=device)
+    path, blob = load_final_or_latest(run_dir, MODEL_FILE, "pretraining", map_location=device)
     cfg = config_from_dict(blob["config"], source=str(path))
     obs_shape = blob.get("obs_shape") or training_observations(open_dataset(cfg.data.path), cfg.data.observations).shape[1:]
     agent = MSCPAgent(obs_shape, cfg.network, cfg.agent, device=device)
