@@ -20,6 +20,7 @@ COMMAND_MODULES: list[str] = [
     "vision_mscp.training.eval_pretrain",
     "vision_mscp.training.online",
     "vision_mscp.training.evaluate",
+    "vision_mscp.training.experiment",
     "vision_mscp.viz.cli",
     "vision_mscp.theory.cli",
 ]

@@ -233,6 +233,10 @@ class OnlineConfig:
     policy_subgoal: Literal["hindsight", "planner"] = "hindsight"
     """Training subgoal w of pi_l and A_l: "hindsight" = phi([s_{t+h} ; s_t]) of the replayed trajectory (Eq. 12,
     as HIQL), "planner" = the slow SCP's latent for (s_t, g). Acting always uses the slow SCP."""
+    policy_encoder: Literal["own", "value"] = "own"
+    """pi_l's state features: "own" = a fresh encoder trained by Eq. 12 alone (the references: one encoder per
+    role), "value" = the value's (pretrained) state encoder enc_v(s), gradient stopped, so pi_l is an MLP over
+    [enc_v(s) ; w]. "value" is our CPU-scale choice: a fresh pixel encoder needs far more steps than a CPU run has."""
     policy_goal_rep_grad: bool = False
     """Let pi_l's gradient flow into the goal representation phi of its input w = phi([s_{t+h} ; s_t]) (HIQL's
     policy_train_rep, used on pixels; the MSCP paper trains phi by the value loss alone). Steps phi even when

@@ -140,8 +140,12 @@ class OnlineMSCP(GuardedOptimizers, nn.Module):
         with torch.random.fork_rng(devices=[]):
             if seed is not None:
                 torch.manual_seed(seed)
-            self.policy_encoder = base._encoder(1, net.encoder_proj_dim, net.mlp_encoder_dims)
-            in_dim = self.policy_encoder.out_dim + net.latent_dim
+            # online.policy_encoder: a fresh encoder of pi_l's own, or none (the value's, stop-gradient)
+            self.policy_encoder: nn.Module | None = (
+                base._encoder(1, net.encoder_proj_dim, net.mlp_encoder_dims)
+                if self.online_cfg.policy_encoder == "own" else None
+            )
+            in_dim = (self.policy_encoder.out_dim if self.policy_encoder is not None else state_dim) + net.latent_dim
             if actions.kind == "discrete":
                 self.policy_head: nn.Module = CategoricalPolicy(in_dim, actions.n, net.policy_hidden_dims)
             else:
@@ -150,12 +154,14 @@ class OnlineMSCP(GuardedOptimizers, nn.Module):
                 )
             self.fast_value = ValueEnsemble(state_dim + net.latent_dim, net.value_hidden_dims, num_heads=1)
         for m in (self.policy_encoder, self.policy_head, self.fast_value):
-            m.to(base.device)
-        if base.channels_last:
+            if m is not None:
+                m.to(base.device)
+        if base.channels_last and self.policy_encoder is not None:
             self.policy_encoder.to(memory_format=torch.channels_last)
 
+        policy_encoder_params = list(self.policy_encoder.parameters()) if self.policy_encoder is not None else []
         self._own_groups: dict[str, list[nn.Parameter]] = {
-            "policy": [*self.policy_encoder.parameters(), *self.policy_head.parameters()],
+            "policy": [*policy_encoder_params, *self.policy_head.parameters()],
             "fast_value": list(self.fast_value.parameters()),
         }
         self.optimizers: dict[str, torch.optim.Optimizer] = {
@@ -177,9 +183,17 @@ class OnlineMSCP(GuardedOptimizers, nn.Module):
 
     # ------------------------------------------------------------------ acting
 
-    def _policy_features(self, s: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
-        """[enc_pi(s) ; w], the input of pi_l (float32)."""
-        return torch.cat([self.policy_encoder(self.base._obs(s)).float(), w.float()], dim=-1)
+    def _policy_features(self, s: torch.Tensor, w: torch.Tensor, enc_v: torch.Tensor | None = None) -> torch.Tensor:
+        """[enc_pi(s) ; w], the input of pi_l (float32); enc_pi is the value's encoder, stop-gradient, when
+        ``online.policy_encoder`` is "value" (``enc_v``: those features when already computed)."""
+        if self.policy_encoder is not None:
+            enc = self.policy_encoder(self.base._obs(s)).float()
+        elif enc_v is not None:
+            enc = enc_v.detach().float()
+        else:
+            with torch.no_grad():
+                enc = self.base.value_net.state_encoder(self.base._obs(s)).float()
+        return torch.cat([enc, w.float()], dim=-1)
 
     @torch.no_grad()
     def acting_goal(self, s: torch.Tensor, g: torch.Tensor, temperature: float = 0.0) -> torch.Tensor:
@@ -336,14 +350,16 @@ class OnlineMSCP(GuardedOptimizers, nn.Module):
         return loss, (r_f - v_f).detach(), r_f
 
     def policy_loss(
-        self, tb: TorchBatch, actions: torch.Tensor, w: torch.Tensor, adv_low: torch.Tensor, adv_fast: torch.Tensor
+        self, tb: TorchBatch, actions: torch.Tensor, w: torch.Tensor, adv_low: torch.Tensor, adv_fast: torch.Tensor,
+        enc_v: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """pi_l's multiscale AWR loss (Eq. 12): -mean[min(exp(beta (A_l + C_f A_f)), 100) log pi_l(a_t | s_t, w)].
 
-        ``w`` is used as given (see :meth:`policy_input_goal`); the advantages are detached.
+        ``w`` is used as given (see :meth:`policy_input_goal`); the advantages are detached. ``enc_v``: the
+        value's state features of the batch (reused when pi_l has no encoder of its own).
         """
         cfg = self.cfg
-        log_prob = self.policy_head.log_prob(self._policy_features(tb.observations, w), actions)
+        log_prob = self.policy_head.log_prob(self._policy_features(tb.observations, w, enc_v), actions)
         loss, weights = policy_awr_loss(log_prob, adv_low, adv_fast, cfg.beta, self.fast_coef, cfg.awr_max_weight)
         info = {
             "policy_weight_mean": weights.mean().detach(),
@@ -405,7 +421,7 @@ class OnlineMSCP(GuardedOptimizers, nn.Module):
                        else torch.zeros_like(adv_fast))
             # Alg. 2 line 12 (Eq. 12)
             w_in = self.policy_input_goal(policy_tb, w)
-            losses["policy_loss"], info = self.policy_loss(policy_tb, policy_actions, w_in, adv_low, adv_fast)
+            losses["policy_loss"], info = self.policy_loss(policy_tb, policy_actions, w_in, adv_low, adv_fast, enc_s)
             metrics.update(info)
             metrics.update({"adv_low_mean": adv_low.mean(), "adv_fast_mean": adv_fast.mean(),
                             "fast_reward_mean": r_f.mean()})

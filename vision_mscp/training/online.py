@@ -232,6 +232,8 @@ def online(
     o = cfg.online
     spec = method_spec(o.method)
     device = resolve_device(cfg.train.device)
+    if cfg.data.path:  # absolute, as pretraining stores it: the run must not depend on the start directory
+        cfg.data.path = str(Path(cfg.data.path).resolve())
     _prepare_run_dir(cfg, run_dir, resume)
     info_path = run_dir / RUN_INFO_FILE
     if resume and pretrained is None and info_path.exists():
@@ -239,9 +241,6 @@ def online(
     if pretrained is None and spec.use_pretrained and spec.policy_data == "online":
         raise UserError(f"online.method={o.method} fine-tunes a pretrained agent: give --pretrained RUN "
                         "(only online_only and oracle_hiql start without one)")
-    run_dir.mkdir(parents=True, exist_ok=True)
-    save_config(cfg, run_dir / CONFIG_FILE)
-    atomic_write_json(info_path, {"pretrained": str(pretrained) if pretrained else None, "method": o.method})
 
     # ---- agent, data, env, replay
     seed = cfg.train.seed
@@ -275,6 +274,11 @@ def online(
         gamma=cfg.agent.discount, p_current=cfg.data.p_current, p_future=cfg.data.p_future,
         p_random=cfg.data.p_random, seed=seed * 1000 + 29,
     )
+    # every input checked (pretrained run, dataset, env): only now is RUN2 written
+    run_dir.mkdir(parents=True, exist_ok=True)
+    save_config(cfg, run_dir / CONFIG_FILE)
+    atomic_write_json(info_path, {"pretrained": str(Path(pretrained).resolve()) if pretrained else None,
+                                  "method": o.method})
     act_rng = np.random.default_rng([seed, 101])  # warm-up actions
     named_rngs = {"warmup_actions": act_rng}
     if offline_sampler is not None:

@@ -156,6 +156,11 @@ def pretrain(
     device = resolve_device(cfg.train.device)
     if device.type == "cuda" and "LOCAL_RANK" in os.environ:
         device = torch.device("cuda", int(os.environ["LOCAL_RANK"]))  # one GPU per torchrun rank
+    # an absolute dataset path: the run's config (read again by eval-pretrain, online, viz) must not
+    # depend on the directory the command was started from
+    cfg.data.path = str(Path(cfg.data.path).resolve())
+    dataset = open_dataset(cfg.data.path)  # bad data fails here, before RUN is created
+    observations = training_observations(dataset, cfg.data.observations)
     dinfo = init_distributed(device)
     if dinfo.is_main:
         cfg = _prepare_config(cfg, run_dir, resume)
@@ -166,8 +171,6 @@ def pretrain(
 
     # ---- data, agent, optimisers
     seed_everything(cfg.train.seed + dinfo.rank)
-    dataset = open_dataset(cfg.data.path)
-    observations = training_observations(dataset, cfg.data.observations)
     sampler = GoalSampler(
         observations, dataset.episodes, gamma=cfg.agent.discount, p_current=cfg.data.p_current,
         p_future=cfg.data.p_future, p_random=cfg.data.p_random, seed=cfg.train.seed * 1000 + dinfo.rank,

@@ -1,0 +1,26 @@
+# The paper's Table 2 at CPU scale: small Procgen-style mazes (5..9 cells), 50 training levels,
+# 64x64 frames; MSCP against passive HIQL, the "w/o slow SCP" ablation (Table 3) and online-only RL.
+#   vision-mscp experiment configs/experiments/table2_cpu.yaml --seeds 3 --out runs/table2_cpu
+# Rerun the same command to resume (finished jobs are skipped, interrupted ones continue from their
+# checkpoint). Budget: 3 seeds in at most 3 hours on 2 cores, one seed in about an hour (the step
+# counts live in the two configs below). Relative paths here resolve against this file's folder.
+
+name: table2_cpu                  # the experiment's name: the rows of the tables read table2_cpu-TRAIN / -TEST
+
+dataset:                          # collected once and shared by every seed: the passive data is fixed, seeds vary the learners
+  # arguments of `data-tools collect` (the runner adds --format dataset --out DIR/data); the command of
+  # configs/procgen_maze_cpu.yaml's header. Instead of collect, `path: DIR` names an existing dataset.
+  collect: [--env, vision_mscp/ProcgenMaze-v0, --distribution, small, --levels, "50", --episodes, "500",
+            --max-steps, "100", --policy, noisy-oracle]
+
+pretrain:                         # Algorithm 3, once a seed, shared by the methods of that seed
+  config: ../procgen_maze_cpu.yaml  # pretraining YAML (relative to this file)
+  set: []                         # extra KEY=VALUE overrides (train.seed and data.path are the runner's)
+
+online:                           # Algorithm 2, once a method and seed, on that seed's pretraining
+  config: ../online_procgen_maze_cpu.yaml  # online YAML (relative to this file)
+  set: []                         # extra KEY=VALUE overrides for every method (online.method is the runner's)
+
+methods: [mscp, hiql, mscp_no_slow, online_only]   # presets of vision_mscp/agents/presets.py
+
+method_set: {}                    # per-method overrides, e.g. {online_only: [online.update_ratio=0.5]}
