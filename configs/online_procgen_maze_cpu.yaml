@@ -3,7 +3,7 @@
 #   vision-mscp online ... --set online.method=hiql        (any preset of vision_mscp/agents/presets.py)
 # The network, the dataset (data.path) and the other agent keys come from the pretrained run; this
 # file only adds the online settings. online_only given --pretrained borrows only its architecture.
-# Scale: ~5K rounds of 8 workers and ~1.2K gradient steps, a few tens of minutes on 2 cores at 64x64;
+# Scale: 3K rounds of 8 workers and 750 gradient steps, ~10 minutes on 2 cores at 64x64 (~15 with one thread);
 # the paper's scale is configs/procgen_maze_500.yaml's online section (3M env steps, update ratio 2).
 
 agent:
@@ -22,7 +22,7 @@ online:
   frame_size: 0                   # 0 = the pretrained model's frame size
   max_episode_steps: 100          # time limit (training and evaluation); Procgen's is 500
   num_envs: 8                     # rollout workers (Table 6), one batched NumPy vector env
-  env_steps: 40000                # online env steps over all workers (paper: 3M)
+  env_steps: 24000                # online env steps over all workers (paper: 3M)
   replay_capacity: 40000          # frames (paper: 300K); 64x64 frames: 12 KB each
   update_ratio: 0.25              # gradient steps per round of 8 env steps (paper: 2)
   warmup_steps: 50                # random actions per worker before the policy acts
@@ -30,12 +30,15 @@ online:
   tune_value: true                # V fine-tuning, half online (tau 0.5) / half offline (tau 0.7)
   tune_scps: true                 # SCP fine-tuning (Table 6: true on Procgen; Table 8: needed)
   policy_subgoal: hindsight       # pi_l's training subgoal: phi([s_{t+h} ; s_t]) (Eq. 12), or "planner"
-  policy_goal_rep_grad: false     # true: pi_l's gradient also trains phi (HIQL's policy_train_rep on pixels)
-  eval_every: 10000               # a learning-curve point every N env steps (eval.csv)
+  policy_encoder: value           # pi_l = MLP([enc_v(s) ; w]) on the value's state encoder (stop-gradient): a
+                                  # fresh pixel encoder needs far more steps than a CPU run has (paper: own)
+  policy_goal_rep_grad: true      # pi_l's gradient also trains phi (HIQL's policy_train_rep on pixels); the value's
+                                  # phi alone held too little of the next move's direction for pi_l to learn fast
+  eval_every: 8000                # a learning-curve point every N env steps (eval.csv)
   eval_episodes: 50               # per split: training levels and held-out levels
   eval_random_action_prob: 0.05   # the references' 5% random moves
   eval_num_envs: 50               # evaluation episodes side by side
   eval_seed: 0                    # the same evaluation tasks for every method and seed
   log_every: 2000                 # metrics.csv row every N env steps
-  checkpoint_every: 10000         # checkpoint (with the replay) every N env steps
+  checkpoint_every: 8000          # checkpoint (with the replay) every N env steps
   save_replay: true               # exact resume; false = the replay refills after a resume

@@ -274,6 +274,32 @@ def test_policy_gradient_reaches_the_goal_representation_only_when_asked(state_a
         assert ("value" in agent.active) == (agent.tune_value or flag)
 
 
+def test_policy_on_the_value_encoder_trains_no_encoder_of_its_own(state_agent):
+    """online.policy_encoder=value: pi_l is a head over [enc_v(s) ; w]; its loss never moves enc_v, yet it learns."""
+    make, rb, offline = state_agent
+    own, shared = make("mscp"), make("mscp", policy_encoder="value", tune_value=False, tune_scps=False)
+    assert own.policy_encoder is not None and shared.policy_encoder is None
+    head_params = {id(p) for p in shared.policy_head.parameters()}
+    assert {id(p) for p in shared._own_groups["policy"]} == head_params
+    on, on_a = rb.sample(32, ks=(1, 3))
+    off = offline.sample(32, ks=(1, 3))
+    tuned = make("mscp", policy_encoder="value")  # even with V tuned, the policy loss sends no gradient into enc_v
+    losses, _ = tuned.online_losses(tuned.base.batch_to_torch(on), tuned.base.batch_to_torch(off), torch.as_tensor(on_a))
+    losses["policy_loss"].backward()
+    assert all(p.grad is None for p in tuned.base.value_net.state_encoder.parameters())
+    assert any(p.grad is not None for p in tuned.policy_head.parameters())
+    enc_before = [p.detach().clone() for p in shared.base.value_net.parameters()]
+    tb = shared.base.batch_to_torch(on)
+    w, _ = shared.policy_goal_latents(tb)
+    a = torch.as_tensor(on_a)
+    log_prob = lambda: shared.policy_head.log_prob(shared._policy_features(tb.observations, w), a).mean().item()  # noqa: E731
+    start = log_prob()
+    for _ in range(30):
+        shared.online_update(on, off, on_a)
+    assert all(torch.equal(b, p) for b, p in zip(enc_before, shared.base.value_net.parameters(), strict=True))
+    assert log_prob() > start + 0.1  # the head alone fits the batch's actions
+
+
 def test_nonfinite_updates_are_skipped_then_stop_the_run(state_agent):
     make, rb, offline = state_agent
     agent = make("mscp")

@@ -15,7 +15,8 @@ dataset:                          # collected once and shared by every seed: the
 
 pretrain:                         # Algorithm 3, once a seed, shared by the methods of that seed
   config: ../procgen_maze_cpu.yaml  # pretraining YAML (relative to this file)
-  set: []                         # extra KEY=VALUE overrides (train.seed and data.path are the runner's)
+  set: [train.steps=5000]         # 5,000 of the config's 6,000 steps: one seed in about an hour
+                                  # (train.seed and data.path are the runner's)
 
 online:                           # Algorithm 2, once a method and seed, on that seed's pretraining
   config: ../online_procgen_maze_cpu.yaml  # online YAML (relative to this file)
