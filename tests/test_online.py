@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import time
 from pathlib import Path
 
 import numpy as np
@@ -326,7 +327,9 @@ def _rows(path: Path, cols: list[str]) -> list[list[str]]:
 def test_resume_mid_run_equals_the_uninterrupted_run(maze, tmp_path):
     ds, pre = maze
     extra = ["online.env_steps=48", "online.checkpoint_every=16", "online.eval_every=24", "online.log_every=8"]
-    online(maze_cfg(pre, *extra), tmp_path / "full", pretrained=pre, progress=False)
+    t = time.perf_counter()
+    full = online(maze_cfg(pre, *extra), tmp_path / "full", pretrained=pre, progress=False)
+    assert 0 < full["seconds"] <= time.perf_counter() - t  # three checkpoints must not count their time twice
     s = online(maze_cfg(pre, *extra), tmp_path / "cut", pretrained=pre, progress=False, stop_after=13)
     assert not s["finished"] and s["env_steps"] == 26  # killed after round 13; last checkpoint at 16 env steps
     s = online(maze_cfg(pre, *extra), tmp_path / "cut", resume=True, progress=False)  # pretrained from run info

@@ -328,14 +328,14 @@ def online(
 
     def checkpoint(elapsed: float) -> None:
         st["recent_success"], st["recent_length"] = list(recent_success), list(recent_length)
-        st["elapsed"] = elapsed
+        loop = {**st, "elapsed": elapsed}  # st["elapsed"] stays the time before this call's t0
         name = None
         if o.save_replay and spec.collect_online:
             name = f"{REPLAY_PREFIX}{st['env_steps']:012d}"
             replay.save(run_dir / CHECKPOINT_DIR / name)
         save_checkpoint(run_dir, st["env_steps"], {
             "agent": agent.state_dict(), "optimizers": agent.optimizer_state_dict(),
-            "num_updates": agent.num_updates, "rng": rng_state(named_rngs), "loop": dict(st),
+            "num_updates": agent.num_updates, "rng": rng_state(named_rngs), "loop": loop,
             "replay_dir": name, "env_state": env.get_state() if env is not None else None,
             "config": config_to_dict(cfg), "obs_shape": list(obs_shape), "action_spec": agent.action_spec.to_dict(),
         }, keep=1)
