@@ -1,16 +1,19 @@
 #!/usr/bin/env bash
-# The whole pipeline that exists today, at small scale on the CPU, from a fresh machine:
+# The whole pipeline at small scale on the CPU, from a fresh machine:
 #   record frame-only maze videos -> ingest them into a passive dataset -> look at it ->
-#   pretrain MSCP (value + fast and slow SCPs) -> score it with ground truth -> pictures.
-# Everything lands in demo_out/. Pass --quick for a ~2-minute run (default: ~10 minutes).
+#   pretrain MSCP (value + fast and slow SCPs) -> score it with ground truth -> online
+#   fine-tuning (Eq. 12) -> evaluate on training and held-out levels -> pictures -> theory.
+# Everything lands in demo_out/. Pass --quick for a ~3-minute run (default: ~12 minutes).
+# The tiny network and a few minutes of CPU check the pipeline; they do not make a good agent
+# (for measured results see the README's "Measured figures").
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
 export MUJOCO_GL="${MUJOCO_GL:-egl}"
 PY=.venv/bin
 OUT=demo_out
-STEPS=1500; LEVELS=20; EPISODES=60
-if [ "${1:-}" = "--quick" ]; then STEPS=150; LEVELS=5; EPISODES=10; fi
+STEPS=1500; LEVELS=20; EPISODES=60; ONLINE_STEPS=3200
+if [ "${1:-}" = "--quick" ]; then STEPS=150; LEVELS=5; EPISODES=10; ONLINE_STEPS=800; fi
 rm -rf "$OUT"; mkdir -p "$OUT"
 t0=$(date +%s)
 
@@ -31,16 +34,26 @@ $PY/vision-mscp pretrain --config configs/tiny_cpu.yaml --dataset "$OUT/dataset"
 echo; echo "== 4. score pretraining with maze ground truth the training never saw"
 $PY/vision-mscp eval-pretrain --run "$OUT/pretrain" --test-levels 10 --pairs 1000 --scp-pairs 100
 
-echo; echo "== 5. look at what was learned: the slow/fast SCP chain on a held-out level, and V over the maze"
+echo; echo "== 5. online fine-tuning (Algorithm 2, Eq. 12): $ONLINE_STEPS env steps of full MSCP in 8 workers"
+$PY/vision-mscp online --config configs/online_procgen_maze_cpu.yaml --pretrained "$OUT/pretrain" \
+  --out "$OUT/online" --set online.num_levels="$LEVELS" --set online.env_steps="$ONLINE_STEPS" \
+  --set online.warmup_steps=20 --set online.eval_every=0 --set online.eval_episodes=20 \
+  --set online.log_every=400 --set online.checkpoint_every=1600 -q
+
+echo; echo "== 6. evaluate the policy: 20 dead-end goals on training levels and 20 on held-out ones"
+$PY/vision-mscp evaluate --run "$OUT/online" --episodes 20 --output "$OUT/online/evaluation.json"
+
+echo; echo "== 7. look at what was learned: the slow/fast SCP chain on a held-out level, and V over the maze"
 $PY/vision-mscp viz --run "$OUT/pretrain" --env vision_mscp/ProcgenMaze-v0 --level 1000000 \
   --png "$OUT/rollout.png" --mp4 "$OUT/rollout.mp4" --out "$OUT/rollout.rrd" --max-steps 12
 $PY/vision-mscp value-map --run "$OUT/pretrain" --env vision_mscp/ProcgenMaze-v0 --level 1000000 \
   --png "$OUT/value_map.png"
+$PY/vision-mscp viz --run "$OUT/online" --env vision_mscp/ProcgenMaze-v0 --level 1000000 \
+  --png "$OUT/policy_rollout.png" --max-steps 30
 
-echo; echo "== 6. the paper's theory (Section 3) on small linear MDPs"
+echo; echo "== 8. the paper's theory (Section 3) on small linear MDPs"
 $PY/vision-mscp theory --out "$OUT/theory"
 
 echo; echo "== done in $(( $(date +%s) - t0 )) s. Outputs in $OUT/:"
 ls "$OUT"
 echo "Open rollout.rrd with the rerun viewer (.venv/bin/rerun $OUT/rollout.rrd), or look at the PNGs."
-echo "Not in this demo yet: the online phase (Eq. 12) and policy evaluation; they are open issues."

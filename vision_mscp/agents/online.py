@@ -3,8 +3,9 @@
 On top of a pretrained (or fresh) :class:`~vision_mscp.agents.mscp.MSCPAgent` (V, its Polyak
 target, the slow and the fast SCP) it adds
 
-* the low-level policy pi_l(a | s, w): its own state encoder enc_pi(s), then a categorical head
-  (discrete actions) or a tanh-Gaussian head (continuous ones) over [enc_pi(s) ; w], where w is a
+* the low-level policy pi_l(a | s, w): a state encoder enc_pi(s) (its own, as the references, or with
+  ``online.policy_encoder: value`` the value's enc_v(s) with its gradient stopped), then a categorical
+  head (discrete actions) or a tanh-Gaussian head (continuous ones) over [enc_pi(s) ; w], where w is a
   latent goal in the space of phi (ALGORITHM.md: input [enc(s) ; phi([w ; s])]);
 * V_f(s, w): a single LayerNorm-MLP head over the stop-gradient features [enc_v(s) ; w] (the value's
   state encoder), freshly initialised, regressing the one-step fast-SCP reward (Eq. 11).
