@@ -126,6 +126,24 @@ def test_update_steps_every_network_and_moves_target_by_the_polyak_rate():
     assert agent.num_updates == 1
 
 
+def test_scp_update_every_k_steps_the_planners_only_every_kth_update():
+    batch, _, _ = chain_batch(one_hot)
+    agent = state_agent(scp_update_every=3)
+    changed = {"value_net": [], "slow_scp": [], "fast_scp": []}
+    for _ in range(6):
+        before = {name: clone_params(getattr(agent, name)) for name in changed}
+        out = agent.pretrain_update(batch)
+        for name, params in before.items():
+            changed[name].append(any(not torch.equal(a, b) for a, b in
+                                     zip(params, getattr(agent, name).parameters(), strict=True)))
+        assert ("slow_scp_loss" in out) == changed["slow_scp"][-1]  # figures only when the SCPs trained
+    assert changed["value_net"] == [True] * 6
+    assert changed["slow_scp"] == changed["fast_scp"] == [True, False, False, True, False, False]
+    assert agent.optimizers["slow_scp"].state_dict()["state"][0]["step"] == 2  # Adam stepped twice
+    with pytest.raises(ValueError, match="scp_update_every"):
+        AgentConfig(scp_update_every=0).validate()
+
+
 def test_scp_losses_do_not_reach_the_value_network_and_value_loss_not_the_planners():
     batch, _, _ = chain_batch(render)
     agent = pixel_agent()

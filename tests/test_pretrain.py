@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import json
 import os
 import signal
@@ -63,6 +64,23 @@ def test_resume_reaches_the_uninterrupted_state(dataset, tmp_path):
     assert [r.split(",")[:4] for r in full] == [r.split(",")[:4] for r in cut]
     agent, cfg = load_pretrained(tmp_path / "cut")
     assert cfg.train.steps == 12 and agent.obs_shape == (16, 16, 3)
+
+
+def test_resume_with_sparse_scp_updates_keeps_the_schedule_and_the_log(dataset, tmp_path):
+    extra = ("train.steps=10", "agent.scp_update_every=3")
+    pretrain(tiny_cfg(dataset, *extra), tmp_path / "full", progress=False)
+    pretrain(tiny_cfg(dataset, *extra), tmp_path / "cut", progress=False, stop_after=5)
+    pretrain(tiny_cfg(dataset, *extra), tmp_path / "cut", resume=True, progress=False)
+    assert_same_state(params(tmp_path / "full"), params(tmp_path / "cut"))
+    def rows(run):  # every figure but the timings
+        with open(tmp_path / run / "metrics.csv") as f:
+            return [{k: v for k, v in r.items() if not k.endswith("_per_s")} for r in csv.DictReader(f)]
+
+    full = rows("full")
+    assert full == rows("cut") and len(full) == 5
+    # rows of steps 1-2, 3-4, 5-6, 7-8, 9-10: the SCPs trained at updates 0, 3, 6 and 9, none in steps 5-6
+    assert [r["slow_scp_loss"] != "" for r in full] == [True, True, False, True, True]
+    assert all(r["value_loss"] != "" for r in full)
 
 
 def test_killed_process_resumes_and_loses_nothing(dataset, tmp_path):

@@ -115,6 +115,9 @@ class AgentConfig:
     """Polyak rate of the value's target network (Algorithm 3, line 8)."""
     lr: float = 3e-4
     """Adam learning rate of every network."""
+    scp_update_every: int = 1
+    """Pretraining: the SCP losses (Eq. 6) on every k-th gradient step only, the value's (Eq. 5) on every step.
+    1 is Algorithm 3; CPU configs use k > 1, as the two SCPs cost most of a step and need fewer updates."""
     max_consecutive_nonfinite: int = 5
     """Stop with an error after this many gradient steps in a row with a NaN/Inf loss or gradient."""
     fast_coef: float = 3.0
@@ -138,6 +141,8 @@ class AgentConfig:
             raise ValueError(f"agent.lr must be > 0, got {self.lr}")
         if self.awr_max_weight <= 0.0:
             raise ValueError(f"agent.awr_max_weight must be > 0, got {self.awr_max_weight}")
+        if self.scp_update_every < 1:
+            raise ValueError(f"agent.scp_update_every must be >= 1, got {self.scp_update_every}")
         if self.max_consecutive_nonfinite < 1:
             raise ValueError(f"agent.max_consecutive_nonfinite must be >= 1, got {self.max_consecutive_nonfinite}")
         if self.exploration_temperature < 0.0:

@@ -289,12 +289,14 @@ class MSCPAgent(GuardedOptimizers, nn.Module):
 
     # ------------------------------------------------------------------ pretraining
 
-    def pretrain_losses(self, tb: TorchBatch) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
+    def pretrain_losses(
+        self, tb: TorchBatch, with_scps: bool = True
+    ) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
         """The three losses of Algorithm 3 on one batch, and detached diagnostics (0-d tensors).
 
         value_loss (Eq. 5) has gradient into value_net only; slow_scp_loss and fast_scp_loss
         (Eq. 6, k = h and k = 1) into their planner only: their advantages and latent targets
-        come from value_net under no_grad.
+        come from value_net under no_grad. ``with_scps=False`` computes the value's loss alone.
         """
         cfg = self.cfg
         s, s1, g, gp = tb.observations, tb.next_observations, tb.value_goals, tb.planner_goals
@@ -310,6 +312,13 @@ class MSCPAgent(GuardedOptimizers, nn.Module):
             v_loss, v_info = value_loss(
                 v, vt[:, :b], vt[:, b:], tb.rewards, tb.masks, cfg.discount, cfg.expectile
             )
+            losses = {"value_loss": v_loss}
+            metrics = dict(v_info)
+            # per-dimension spread of phi([g ; s]) over the value goals; a fall signals a collapsing
+            # representation (ALGORITHM.md saw 0.62 -> 0.19 and back in a 32x32 prototype)
+            metrics["goal_rep_std"] = phi_g.detach().float().std(dim=0).mean()
+            if not with_scps:
+                return losses, metrics
 
             # Eq. 6: advantages V(s_{t+k}, g) - V(s_t, g) (mean of the online heads) and latent
             # targets phi([s_{t+k} ; s_t]), all stop-gradient; k = 1 and k = h in shared passes
@@ -321,8 +330,6 @@ class MSCPAgent(GuardedOptimizers, nn.Module):
                 z_fast, z_slow = z[:b], z[b:]
 
             gp_s = self._pair(gp, s)
-            losses = {"value_loss": v_loss}
-            metrics = dict(v_info)
             for name, planner, z_k, adv in (
                 ("slow", self.slow_scp, z_slow, adv_slow),
                 ("fast", self.fast_scp, z_fast, adv_fast),
@@ -337,9 +344,6 @@ class MSCPAgent(GuardedOptimizers, nn.Module):
                     metrics[f"{name}_log_std_mean"] = log_std.mean()
                     # squared distance of the re-normalised mean to the target latent
                     metrics[f"{name}_latent_mse"] = (length_normalize(mean) - z_k).pow(2).sum(-1).mean()
-            # per-dimension spread of phi([g ; s]) over the value goals; a fall signals a collapsing
-            # representation (ALGORITHM.md saw 0.62 -> 0.19 and back in a 32x32 prototype)
-            metrics["goal_rep_std"] = phi_g.detach().float().std(dim=0).mean()
         return losses, metrics
 
     def trainable_parameters(self) -> list[nn.Parameter]:
@@ -353,27 +357,29 @@ class MSCPAgent(GuardedOptimizers, nn.Module):
         rewards, masks, planner_goals, targets[k] for k in ``target_offsets``). Returns the
         losses, diagnostics, per-network gradient norms and ``skipped`` (1.0 when the step was
         dropped because a loss or gradient was NaN/Inf). Raises NonFiniteLossError after
-        ``agent.max_consecutive_nonfinite`` dropped steps in a row.
+        ``agent.max_consecutive_nonfinite`` dropped steps in a row. With ``agent.scp_update_every``
+        k > 1 the SCPs are updated (and report their figures) on every k-th step only.
         """
         tb = self.batch_to_torch(batch)
         self.train()
         for opt in self.optimizers.values():
             opt.zero_grad(set_to_none=True)
-        losses, metrics = self.pretrain_losses(tb)
-        total = losses["value_loss"] + losses["slow_scp_loss"] + losses["fast_scp_loss"]
+        with_scps = self.num_updates % self.cfg.scp_update_every == 0  # the same on every DDP rank
+        losses, metrics = self.pretrain_losses(tb, with_scps)
         # backward even on a non-finite loss: the gradients then carry the NaN, so a
         # data-parallel grad_sync makes every rank skip the same step
-        total.backward()
+        torch.stack(list(losses.values())).sum().backward()
+        groups = {k: p for k, p in self._param_groups.items() if with_scps or k == "value"}
         if self.grad_sync is not None:
-            self.grad_sync(self.trainable_parameters())
-        grad_norms = {f"grad_norm_{k}": _grad_norm(p).to(self.device) for k, p in self._param_groups.items()}
+            self.grad_sync([p for params in groups.values() for p in params])
+        grad_norms = {f"grad_norm_{k}": _grad_norm(p).to(self.device) for k, p in groups.items()}
         out = self._figures({**losses, **metrics, **grad_norms})  # one device sync for all the figures
         if self._skip_nonfinite(out, [*losses, *grad_norms], "pretraining",
                                 "lower agent.lr, check the dataset for NaN/Inf values, or try --set train.amp=false"):
             return out
 
-        for opt in self.optimizers.values():
-            opt.step()
+        for k in groups:
+            self.optimizers[k].step()
         polyak_update(self.target_value_net, self.value_net, self.cfg.target_update_rate)  # Alg. 3, line 8
         self.nonfinite_streak = 0
         self.num_updates += 1

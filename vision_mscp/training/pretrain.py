@@ -181,7 +181,8 @@ def pretrain(
     ks = agent.target_offsets
 
     # ---- resume
-    start_step, accum, accum_n, elapsed_before = 0, {}, 0, 0.0
+    # per-figure sums and counts since the last log row (SCP figures come every agent.scp_update_every steps)
+    start_step, accum, accum_n, elapsed_before = 0, {}, {}, 0.0
     ckpt_path = latest_checkpoint(run_dir) if resume else None
     if ckpt_path is not None:
         ckpt = load_checkpoint(ckpt_path, map_location=device)
@@ -191,7 +192,9 @@ def pretrain(
         rng = ckpt["rng"][dinfo.rank] if isinstance(ckpt["rng"], list) else ckpt["rng"]
         set_rng_state(rng, {"sampler": sampler.rng})
         start_step = int(ckpt["step"])
-        accum, accum_n = ckpt.get("accum", {}), ckpt.get("accum_n", 0)
+        accum, accum_n = ckpt.get("accum", {}), ckpt.get("accum_n", {})
+        if isinstance(accum_n, int):  # checkpoints of before per-figure counts
+            accum_n = dict.fromkeys(accum, accum_n)
         elapsed_before = float(ckpt.get("elapsed", 0.0))
     logger = RunLogger(run_dir, tensorboard=True, resume_step=start_step) if dinfo.is_main else None
 
@@ -224,15 +227,15 @@ def pretrain(
             step += 1
             for k, v in out.items():
                 accum[k] = accum.get(k, 0.0) + v
-            accum_n += 1
+                accum_n[k] = accum_n.get(k, 0) + 1
             bar.update(1)
             if step % cfg.train.log_every == 0 or step == end:
                 now = time.perf_counter()
-                metrics = {k: v / accum_n for k, v in accum.items()}
+                metrics = {k: v / accum_n[k] for k, v in accum.items()}
                 metrics["steps_per_s"] = (step - last_log_step) / max(now - last_log_t, 1e-9)
                 metrics["samples_per_s"] = metrics["steps_per_s"] * cfg.train.batch_size * dinfo.world_size
                 last_log_t, last_log_step = now, step
-                accum, accum_n = {}, 0
+                accum, accum_n = {}, {}
                 if logger is not None:
                     logger.log(step, metrics)
                 bar.set_postfix_str(format_metrics(metrics, BAR_KEYS + ["steps_per_s"]))
