@@ -14,11 +14,12 @@ dataset:                          # collected once and shared by every seed
 
 pretrain:                         # Algorithm 3, once a seed, shared by the methods of that seed
   config: ../pointmaze_state.yaml # pretraining YAML (relative to this file)
-  set: []                         # extra KEY=VALUE overrides (train.seed and data.path are the runner's)
+  set: [train.steps=10000]        # half of the config's 20,000: a fast check (train.seed and data.path are the runner's)
 
 online:                           # Algorithm 2, once a method and seed
   config: ../online_pointmaze_state.yaml  # online YAML (relative to this file)
-  set: []                         # extra KEY=VALUE overrides for every method (online.method is the runner's)
+  # a fast check: 48K env steps (6K rounds of 8 workers, 6K gradient steps of batch 256 at update ratio 1)
+  set: [online.env_steps=48000, online.eval_every=16000, online.checkpoint_every=16000]
 
 methods: [mscp, hiql, mscp_no_slow, online_only]   # presets of vision_mscp/agents/presets.py
 
