@@ -221,6 +221,8 @@ class FakeRunner:
             if job.kind == "data":
                 (job.out / "meta").mkdir()
                 (job.out / "meta/info.json").write_text("{}")
+            elif job.kind == "eval_pretrain":
+                (job.out / "eval_pretrain.json").write_text(json.dumps({"value_spearman_test": 0.5}))
             elif job.kind == "pretrain":
                 (job.out / "model.pt").write_bytes(b"")
                 (job.out / "summary.json").write_text(json.dumps({"finished": True, "steps": 4, "seconds": 1.0}))
@@ -240,8 +242,12 @@ def test_jobs_plan_dependencies_and_commands(tmp_path):
     jobs = plan_jobs(exp, tmp_path / "out", [0, 1], python="PY")
     by = {j.name: j for j in jobs}
     assert [j.name for j in jobs] == [
-        "data", "pretrain/seed_0", "online/online_only/seed_0", "online/hiql/seed_0", "online/oracle_hiql/seed_0",
-        "pretrain/seed_1", "online/online_only/seed_1", "online/hiql/seed_1", "online/oracle_hiql/seed_1"]
+        "data", "pretrain/seed_0", "eval_pretrain/seed_0", "online/online_only/seed_0", "online/hiql/seed_0",
+        "online/oracle_hiql/seed_0", "pretrain/seed_1", "eval_pretrain/seed_1", "online/online_only/seed_1",
+        "online/hiql/seed_1", "online/oracle_hiql/seed_1"]
+    ev = list(by["eval_pretrain/seed_1"].command)
+    assert by["eval_pretrain/seed_1"].deps == ("pretrain/seed_1",) and ev[:4] == ["PY", "-m", "vision_mscp", "eval-pretrain"]
+    assert ev[ev.index("--run") + 1] == str((tmp_path / "out/pretrain/seed_1").resolve()) and "--env" in ev
     assert by["pretrain/seed_1"].deps == ("data",) and by["online/hiql/seed_1"].deps == ("pretrain/seed_1",)
     assert by["online/online_only/seed_1"].deps == ("data",)  # no pretraining needed
     hiql = list(by["online/hiql/seed_1"].command)
@@ -261,8 +267,9 @@ def test_one_slot_runs_in_order_seed_zero_first(tmp_path, capsys):
     exp = load_experiment(write_experiment(tmp_path))
     fake = FakeRunner()
     assert run_experiment(exp, tmp_path / "out", [0, 1], jobs=1, runner=fake, cores=4, progress=False) == 0
-    assert fake.names() == ["data", "pretrain/seed_0", "online/mscp/seed_0", "online/online_only/seed_0",
-                            "pretrain/seed_1", "online/mscp/seed_1", "online/online_only/seed_1"]
+    assert fake.names() == ["data", "pretrain/seed_0", "eval_pretrain/seed_0", "online/mscp/seed_0",
+                            "online/online_only/seed_0", "pretrain/seed_1", "eval_pretrain/seed_1",
+                            "online/mscp/seed_1", "online/online_only/seed_1"]
     assert {e["OMP_NUM_THREADS"] for e in fake.envs} == {"4"} and fake.envs[0]["MKL_NUM_THREADS"] == "4"
     records = json.loads((tmp_path / "out/jobs.json").read_text())
     assert {r["state"] for r in records["jobs"].values()} == {"finished"} and records["seeds"] == [0, 1]
@@ -301,7 +308,7 @@ def test_resume_skips_finished_resumes_checkpoints_and_restarts_partial_runs(tmp
     again = FakeRunner()
     assert run_experiment(load_experiment(path), out, [0], runner=again, cores=2, progress=False) == 0
     assert again.calls == []  # everything finished
-    assert "4 of 4 jobs already finished" in capsys.readouterr().out
+    assert "5 of 5 jobs already finished" in capsys.readouterr().out
 
     (out / "online/mscp/seed_0/summary.json").unlink()  # interrupted after a checkpoint
     (out / "online/mscp/seed_0/checkpoints").mkdir()
@@ -314,6 +321,8 @@ def test_resume_skips_finished_resumes_checkpoints_and_restarts_partial_runs(tmp
     assert "--resume" not in argv["online/online_only/seed_0"]
     assert third.existed["online/online_only/seed_0"] is False  # the partial folder was removed first
     assert "data" not in argv and "pretrain/seed_0" not in argv and "pretrain/seed_1" in argv  # a new seed
+    assert "eval_pretrain/seed_0" not in argv  # its JSON exists: finished, and its folder (the pretraining) kept
+    assert (out / "pretrain/seed_0/model.pt").exists()
     records = json.loads((out / "jobs.json").read_text())
     assert records["jobs"]["online/mscp/seed_0"]["attempts"] == 2 and records["seeds"] == [0, 1]
     assert len(records["sessions"]) == 3
@@ -324,7 +333,8 @@ def test_failed_dependency_skips_dependents_and_exits_non_zero(tmp_path, capsys)
     fake = FakeRunner(fail={"pretrain/seed_0"}, no_output={"online/online_only/seed_1"})
     assert run_experiment(exp, tmp_path / "out", [0, 1], jobs=1, runner=fake, cores=2, progress=False) == 1
     assert fake.names() == ["data", "pretrain/seed_0", "online/online_only/seed_0", "pretrain/seed_1",
-                            "online/mscp/seed_1", "online/online_only/seed_1"]  # independent jobs went on
+                            "eval_pretrain/seed_1", "online/mscp/seed_1",
+                            "online/online_only/seed_1"]  # independent jobs went on
     states = {k: v["state"] for k, v in json.loads((tmp_path / "out/jobs.json").read_text())["jobs"].items()}
     assert states["pretrain/seed_0"] == "failed" and states["online/mscp/seed_0"] == "skipped"
     assert states["online/online_only/seed_1"] == "failed"  # exit 0 without a finished output
@@ -333,7 +343,7 @@ def test_failed_dependency_skips_dependents_and_exits_non_zero(tmp_path, capsys)
     log = tmp_path.resolve() / "out/logs/pretrain/seed_0.log"
     assert f"failed: pretrain/seed_0; log {log}: error: boom in the fake job" in err
     assert any(ln.startswith("failed: online/online_only/seed_1; log ") for ln in err)
-    assert "skipped (a dependency failed): online/mscp/seed_0" in err
+    assert "skipped (a dependency failed): eval_pretrain/seed_0, online/mscp/seed_0" in err
 
 
 # ----------------------------------------------------------------------------- the experiment file
@@ -446,15 +456,16 @@ def test_tiny_real_experiment_end_to_end(tmp_path, capsys):
     assert (out / "logs/pretrain/seed_0.log").read_text().count("=== exit 0") == 1
     capsys.readouterr()
     assert run_experiment(load_experiment(path), out, [0], jobs=2, cores=2, progress=False) == 0
-    assert "4 of 4 jobs already finished" in capsys.readouterr().out
+    assert "5 of 5 jobs already finished" in capsys.readouterr().out
 
 
 def test_an_existing_dataset_path_replaces_the_data_job(tmp_path):
     (tmp_path / "ds/meta").mkdir(parents=True)
     exp = load_experiment(write_experiment(tmp_path, dataset={"path": "ds"}))  # relative to the YAML's folder
     jobs = plan_jobs(exp, tmp_path / "out", [0])
-    assert [j.name for j in jobs] == ["pretrain/seed_0", "online/mscp/seed_0", "online/online_only/seed_0"]
-    assert jobs[0].deps == () and jobs[2].deps == ()
+    assert [j.name for j in jobs] == ["pretrain/seed_0", "eval_pretrain/seed_0", "online/mscp/seed_0",
+                                      "online/online_only/seed_0"]
+    assert jobs[0].deps == () and jobs[3].deps == ()
     pre = list(jobs[0].command)
     assert pre[pre.index("--dataset") + 1] == str((tmp_path / "ds").resolve())
     with pytest.raises(UserError, match="is not a dataset"):
@@ -462,4 +473,4 @@ def test_an_existing_dataset_path_replaces_the_data_job(tmp_path):
     (tmp_path / "ds/meta/info.json").write_text("{}")
     fake = FakeRunner()
     assert run_experiment(exp, tmp_path / "out", [0], runner=fake, cores=2, progress=False) == 0
-    assert "data" not in fake.names() and len(fake.calls) == 3
+    assert "data" not in fake.names() and len(fake.calls) == 4

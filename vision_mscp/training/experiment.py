@@ -58,7 +58,7 @@ from tqdm import tqdm
 
 from vision_mscp.agents.presets import method_spec
 from vision_mscp.atomic import atomic_output_file, atomic_write_json, atomic_write_text
-from vision_mscp.config import METHOD_NAMES
+from vision_mscp.config import METHOD_NAMES, OnlineConfig
 from vision_mscp.errors import UserError
 from vision_mscp.training.checkpoint import latest_checkpoint
 
@@ -322,7 +322,7 @@ def prepare_experiment_dir(exp: Experiment, out: Path) -> None:
 # ----------------------------------------------------------------------------- jobs
 
 
-JobKind = Literal["data", "pretrain", "online"]
+JobKind = Literal["data", "pretrain", "eval_pretrain", "online"]
 JobStatus = Literal["finished", "resumable", "partial", "absent"]
 
 
@@ -366,6 +366,10 @@ def plan_jobs(exp: Experiment, out: Path, seeds: Sequence[int], python: str = sy
                 python, "-m", "vision_mscp", "pretrain", "--config", str(cfg_dir / "pretrain.yaml"),
                 "--dataset", str(data), "--out", str(pre),
                 *_set_args([*exp.pretrain_set, f"train.seed={seed}"])), data_deps, seed=seed))
+            # the pretraining's quality against ground truth (RUN/eval_pretrain.json, in the report); no method waits
+            jobs.append(Job(f"eval_pretrain/seed_{seed}", "eval_pretrain", pre, (
+                python, "-m", "vision_mscp", "eval-pretrain", "--run", str(pre), "--env", _online_env_id(exp),
+                "--test-levels", "20"), (pre_name,), seed=seed))
         for m in exp.methods:
             run = out / "online" / m / f"seed_{seed}"
             sets = [*exp.online_set, *exp.method_set.get(m, ()), f"online.method={m}", f"train.seed={seed}"]
@@ -381,6 +385,12 @@ def plan_jobs(exp: Experiment, out: Path, seeds: Sequence[int], python: str = sy
     return jobs
 
 
+def _online_env_id(exp: Experiment) -> str:
+    """The env the experiment's methods run in (its online YAML's ``online.env_id``)."""
+    online = (_read_yaml(exp.online_config) or {}).get("online") or {}
+    return str(online.get("env_id", OnlineConfig().env_id))
+
+
 def _read_json(path: Path) -> dict[str, Any] | None:
     try:
         data = json.loads(path.read_text())
@@ -392,6 +402,8 @@ def _read_json(path: Path) -> dict[str, Any] | None:
 def job_status(job: Job) -> JobStatus:
     """What the job's output folder says: finished, resumable (a checkpoint), partial, or absent."""
     out = job.out
+    if job.kind == "eval_pretrain":  # its folder is the pretraining's: never "partial", never deleted
+        return "finished" if (out / PRETRAIN_EVAL_FILE).is_file() else "absent"
     if job.kind == "data":
         if (out / DATASET_MARKER).is_file():
             return "finished"
@@ -1034,7 +1046,7 @@ def run_experiment(
                 print(f"warning: report not written ({type(exc).__name__}: {exc})", file=sys.stderr)
 
         state = run_jobs(plan, out, runner=runner, max_parallel=jobs, cores=cores, progress=progress,
-                         on_finished=lambda j: report() if j.kind == "online" else None)
+                         on_finished=lambda j: report() if j.kind in ("online", "eval_pretrain") else None)
         report()
     bad = [j for j in plan if state[j.name] in ("failed", "skipped")]
     for j in plan:
