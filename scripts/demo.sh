@@ -13,7 +13,7 @@ export MUJOCO_GL="${MUJOCO_GL:-egl}"
 PY=.venv/bin
 OUT=demo_out
 STEPS=1500; LEVELS=20; EPISODES=60; ONLINE_STEPS=3200
-if [ "${1:-}" = "--quick" ]; then STEPS=150; LEVELS=5; EPISODES=10; ONLINE_STEPS=800; fi
+if [ "${1:-}" = "--quick" ]; then STEPS=150; LEVELS=5; EPISODES=10; ONLINE_STEPS=1600; fi
 rm -rf "$OUT"; mkdir -p "$OUT"
 t0=$(date +%s)
 

@@ -421,7 +421,7 @@ def online(
     finished = st["round"] >= total_rounds
     summary: dict[str, Any] = {"method": o.method, "env_id": o.env_id, "env_steps": st["env_steps"],
                                "grad_steps": st["grad_steps"], "finished": finished, "seconds": round(elapsed, 2),
-                               "pretrained": str(pretrained) if pretrained else None}
+                               "pretrained": str(Path(pretrained).resolve()) if pretrained else None}
     if finished:
         results = evaluate_now()
         summary["final_eval"] = results
