@@ -3,7 +3,7 @@
 #   vision-mscp online ... --set online.method=hiql        (any preset of vision_mscp/agents/presets.py)
 # The network, the dataset (data.path) and the other agent keys come from the pretrained run; this
 # file only adds the online settings. online_only given --pretrained borrows only its architecture.
-# Scale: 3K rounds of 8 workers and 750 gradient steps, ~10 minutes on 2 cores at 64x64 (~15 with one thread);
+# Scale: 3K rounds of 8 workers and 725 gradient steps (none in the warm-up), 9 min with 2 threads, 14 with one;
 # the paper's scale is configs/procgen_maze_500.yaml's online section (3M env steps, update ratio 2).
 
 agent:
