@@ -458,6 +458,14 @@ def config_from_dict(data: Any, overrides: list[str] | tuple[str, ...] = (), sou
     return cfg
 
 
+def deep_merge(base: dict[str, Any], top: dict[str, Any]) -> dict[str, Any]:
+    """``base`` with ``top`` on top, section by section (nested dicts merge, anything else is replaced)."""
+    out = dict(base)
+    for k, v in top.items():
+        out[k] = deep_merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
 def load_config(path: str | os.PathLike | None, overrides: list[str] | tuple[str, ...] = ()) -> PretrainConfig:
     """Load a YAML config (None = all defaults), apply ``--set key=value`` overrides, validate.
 

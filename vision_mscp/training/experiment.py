@@ -58,7 +58,7 @@ from tqdm import tqdm
 
 from vision_mscp.agents.presets import method_spec
 from vision_mscp.atomic import atomic_output_file, atomic_write_json, atomic_write_text
-from vision_mscp.config import METHOD_NAMES, OnlineConfig
+from vision_mscp.config import METHOD_NAMES, OnlineConfig, deep_merge
 from vision_mscp.errors import UserError
 from vision_mscp.training.checkpoint import latest_checkpoint
 
@@ -254,18 +254,11 @@ def _read_yaml(path: Path) -> Any:
         raise UserError(f"{path}: unreadable ({exc}); fix or delete it") from None
 
 
-def _deep_merge(base: dict[str, Any], top: dict[str, Any]) -> dict[str, Any]:
-    out = dict(base)
-    for k, v in top.items():
-        out[k] = _deep_merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
-    return out
-
-
 def _config_copies(exp: Experiment) -> dict[str, str]:
     """File name under ``DIR/configs/`` -> text, for every config the jobs read."""
     copies = {"pretrain.yaml": exp.pretrain_config.read_text(), "online.yaml": exp.online_config.read_text()}
     if "online_only" in exp.methods:
-        merged = _deep_merge(_read_yaml(exp.pretrain_config) or {}, _read_yaml(exp.online_config) or {})
+        merged = deep_merge(_read_yaml(exp.pretrain_config) or {}, _read_yaml(exp.online_config) or {})
         copies["online_only.yaml"] = (
             f"# {exp.pretrain_config.name} with {exp.online_config.name} on top, written by vision-mscp experiment:\n"
             "# online_only starts without --pretrained, so it gets the pretraining network/agent keys here.\n"

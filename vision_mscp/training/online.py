@@ -48,6 +48,7 @@ from vision_mscp.config import (
     PretrainConfig,
     config_from_dict,
     config_to_dict,
+    deep_merge,
     load_config,
     resolve_device,
     save_config,
@@ -87,13 +88,6 @@ BAR_KEYS = ["policy_loss", "value_loss", "adv_low_mean", "adv_fast_mean"]
 # ----------------------------------------------------------------------------- configuration
 
 
-def _deep_merge(base: dict[str, Any], top: dict[str, Any]) -> dict[str, Any]:
-    out = dict(base)
-    for k, v in top.items():
-        out[k] = _deep_merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
-    return out
-
-
 def _read_yaml(path: str | os.PathLike | None) -> dict[str, Any]:
     if path is None:
         return {}
@@ -126,7 +120,7 @@ def build_online_config(
         return config_from_dict(top, overrides, source=source)
     base = _pretrained_blob(pretrained)["config"]
     base_cfg = config_from_dict(base, source=f"{pretrained}")
-    cfg = config_from_dict(_deep_merge(base, top), overrides, source=source)
+    cfg = config_from_dict(deep_merge(base, top), overrides, source=source)
     want, got = config_to_dict(base_cfg)["network"], config_to_dict(cfg)["network"]
     diff = [k for k in want if want[k] != got[k]]
     if diff:
