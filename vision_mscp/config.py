@@ -474,20 +474,24 @@ def load_config(path: str | os.PathLike | None, overrides: list[str] | tuple[str
     """
     if path is None:
         return config_from_dict({}, overrides, source="defaults")
+    return config_from_dict(read_yaml(path), overrides, source=str(path))
+
+
+def read_yaml(path: str | os.PathLike, what: str = "config") -> Any:
+    """The parsed YAML of a file; a missing, unreadable or malformed file is a one-line UserError."""
     path = Path(path)
     try:
         text = path.read_text()
     except FileNotFoundError:
-        raise UserError(f"{path}: config file not found; check the path") from None
+        raise UserError(f"{path}: {what} file not found; check the path") from None
     except OSError as e:
-        raise UserError(f"{path}: cannot read the config ({e.strerror}); check permissions") from None
+        raise UserError(f"{path}: cannot read the {what} ({e.strerror}); check permissions") from None
     try:
-        data = yaml.safe_load(text)
+        return yaml.safe_load(text)
     except yaml.YAMLError as e:
         mark = getattr(e, "problem_mark", None)
         where = f" at line {mark.line + 1}" if mark is not None else ""
         raise UserError(f"{path}: invalid YAML{where}; fix the syntax") from None
-    return config_from_dict(data, overrides, source=str(path))
 
 
 def config_to_dict(cfg: PretrainConfig) -> dict[str, Any]:

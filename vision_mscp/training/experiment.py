@@ -58,7 +58,7 @@ from tqdm import tqdm
 
 from vision_mscp.agents.presets import method_spec
 from vision_mscp.atomic import atomic_output_file, atomic_write_json, atomic_write_text
-from vision_mscp.config import METHOD_NAMES, OnlineConfig, deep_merge
+from vision_mscp.config import METHOD_NAMES, OnlineConfig, deep_merge, read_yaml
 from vision_mscp.errors import UserError
 from vision_mscp.training.checkpoint import latest_checkpoint
 
@@ -169,12 +169,7 @@ def _stage(data: Any, where: str, source: Path) -> tuple[Path, tuple[str, ...]]:
 def load_experiment(path: str | os.PathLike) -> Experiment:
     """Read and validate an experiment YAML (unknown keys and methods are UserErrors naming them)."""
     source = Path(path).resolve()
-    try:
-        raw = yaml.safe_load(source.read_text())
-    except FileNotFoundError:
-        raise UserError(f"{path}: experiment file not found; check the path") from None
-    except yaml.YAMLError:
-        raise UserError(f"{path}: invalid YAML; fix the syntax") from None
+    raw = read_yaml(path, "experiment")
     raw = _check_keys(raw, _TOP_KEYS, "", source)
     for key in ("dataset", "pretrain", "online", "methods"):
         if key not in raw:
@@ -247,18 +242,11 @@ def _lookup(data: Any, dotted: str) -> Any:
     return data
 
 
-def _read_yaml(path: Path) -> Any:
-    try:
-        return yaml.safe_load(path.read_text())
-    except (OSError, yaml.YAMLError) as exc:
-        raise UserError(f"{path}: unreadable ({exc}); fix or delete it") from None
-
-
 def _config_copies(exp: Experiment) -> dict[str, str]:
     """File name under ``DIR/configs/`` -> text, for every config the jobs read."""
     copies = {"pretrain.yaml": exp.pretrain_config.read_text(), "online.yaml": exp.online_config.read_text()}
     if "online_only" in exp.methods:
-        merged = deep_merge(_read_yaml(exp.pretrain_config) or {}, _read_yaml(exp.online_config) or {})
+        merged = deep_merge(read_yaml(exp.pretrain_config) or {}, read_yaml(exp.online_config) or {})
         copies["online_only.yaml"] = (
             f"# {exp.pretrain_config.name} with {exp.online_config.name} on top, written by vision-mscp experiment:\n"
             "# online_only starts without --pretrained, so it gets the pretraining network/agent keys here.\n"
@@ -275,7 +263,7 @@ def prepare_experiment_dir(exp: Experiment, out: Path) -> None:
     stored = out / EXPERIMENT_FILE
     copies = _config_copies(exp)
     if stored.exists():
-        old = _read_yaml(stored) or {}
+        old = read_yaml(stored) or {}
         old_methods = old.get("methods") if isinstance(old.get("methods"), list) else []
         if not set(old_methods) <= set(exp.methods):
             raise UserError(
@@ -299,7 +287,7 @@ def prepare_experiment_dir(exp: Experiment, out: Path) -> None:
             if not copy.exists():
                 continue
             src = exp.pretrain_config if name == "pretrain.yaml" else exp.online_config
-            a, b = _read_yaml(copy) or {}, yaml.safe_load(text) or {}
+            a, b = read_yaml(copy) or {}, yaml.safe_load(text) or {}
             diff = first_difference(a, b)
             if diff is not None:
                 raise UserError(
@@ -380,7 +368,7 @@ def plan_jobs(exp: Experiment, out: Path, seeds: Sequence[int], python: str = sy
 
 def _online_env_id(exp: Experiment) -> str:
     """The env the experiment's methods run in (its online YAML's ``online.env_id``)."""
-    online = (_read_yaml(exp.online_config) or {}).get("online") or {}
+    online = (read_yaml(exp.online_config) or {}).get("online") or {}
     return str(online.get("env_id", OnlineConfig().env_id))
 
 

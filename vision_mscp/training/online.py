@@ -37,7 +37,6 @@ from typing import Any
 
 import numpy as np
 import torch
-import yaml
 from tqdm import tqdm
 
 from vision_mscp.agents.mscp import MSCPAgent
@@ -50,6 +49,7 @@ from vision_mscp.config import (
     config_to_dict,
     deep_merge,
     load_config,
+    read_yaml,
     resolve_device,
     save_config,
     seed_everything,
@@ -91,13 +91,7 @@ BAR_KEYS = ["policy_loss", "value_loss", "adv_low_mean", "adv_fast_mean"]
 def _read_yaml(path: str | os.PathLike | None) -> dict[str, Any]:
     if path is None:
         return {}
-    path = Path(path)
-    try:
-        data = yaml.safe_load(path.read_text())
-    except FileNotFoundError:
-        raise UserError(f"{path}: config file not found; check the path") from None
-    except yaml.YAMLError:
-        raise UserError(f"{path}: invalid YAML; fix the syntax") from None
+    data = read_yaml(path)
     if data is not None and not isinstance(data, dict):
         raise UserError(f"{path}: the top level must be a mapping of sections")
     return data or {}
