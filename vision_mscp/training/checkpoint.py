@@ -17,6 +17,7 @@ import numpy as np
 import torch
 
 from vision_mscp.atomic import atomic_output_file, atomic_write_text
+from vision_mscp.config import PretrainConfig, config_to_dict, load_config
 from vision_mscp.errors import UserError
 
 CHECKPOINT_DIR = "checkpoints"
@@ -107,3 +108,26 @@ def load_final_or_latest(run_dir: str | os.PathLike, final_name: str, kind: str,
             raise UserError(f"{run_dir}: no {final_name} and no checkpoint; is this a{'n' if kind[0] in 'aeiou' else ''} "
                             f"{kind} run directory?")
     return path, load_checkpoint(path, map_location=map_location)
+
+
+def check_run_dir(cfg: PretrainConfig, run_dir: Path, resume: bool, may_change: str,
+                  config_file: str = "config.yaml") -> None:
+    """Refuse a run directory that does not fit the request, with a one-line UserError.
+
+    ``resume``: RUN must hold ``config_file``, equal to ``cfg`` except for the dotted key ``may_change``
+    (e.g. "train.steps", which may grow). A new run: RUN must not already hold a config or a checkpoint.
+    """
+    saved = run_dir / config_file
+    if resume:
+        if not saved.exists():
+            raise UserError(f"{run_dir}: nothing to resume (no {config_file}); drop --resume to start a new run")
+        a, b = config_to_dict(load_config(saved)), config_to_dict(cfg)
+        section, key = may_change.split(".")
+        a[section].pop(key), b[section].pop(key)  # may change on resume; anything else would change the run
+        if a != b:
+            diffs = [f"{sec}.{k}" for sec in a for k in a[sec] if a[sec].get(k) != b.get(sec, {}).get(k)]
+            raise UserError(f"{saved}: the resumed run was made with different settings ({', '.join(diffs[:5])}); "
+                            f"resume with the same config (only {may_change} may change)")
+        return
+    if run_dir.exists() and (saved.exists() or latest_checkpoint(run_dir) is not None):
+        raise UserError(f"{run_dir}: already holds a run; pass --resume to continue it or choose another --out")

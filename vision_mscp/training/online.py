@@ -59,6 +59,7 @@ from vision_mscp.data.replay import ReplayBuffer
 from vision_mscp.errors import UserError
 from vision_mscp.training.checkpoint import (
     CHECKPOINT_DIR,
+    check_run_dir,
     latest_checkpoint,
     load_checkpoint,
     load_final_or_latest,
@@ -125,22 +126,6 @@ def build_online_config(
     if cfg.data.observations != base_cfg.data.observations:
         raise UserError(f"{source}: data.observations must stay {base_cfg.data.observations!r} (the pretrained model's)")
     return cfg
-
-
-def _prepare_run_dir(cfg: PretrainConfig, run_dir: Path, resume: bool) -> None:
-    saved = run_dir / CONFIG_FILE
-    if resume:
-        if not saved.exists():
-            raise UserError(f"{run_dir}: nothing to resume (no {CONFIG_FILE}); drop --resume to start a new run")
-        a, b = config_to_dict(load_config(saved)), config_to_dict(cfg)
-        a["online"].pop("env_steps"), b["online"].pop("env_steps")  # may grow on resume
-        if a != b:
-            diffs = [f"{s}.{k}" for s in a for k in a[s] if a[s].get(k) != b.get(s, {}).get(k)]
-            raise UserError(f"{saved}: the resumed run was made with different settings ({', '.join(diffs[:5])}); "
-                            "resume with the same config (only online.env_steps may change)")
-        return
-    if run_dir.exists() and (saved.exists() or latest_checkpoint(run_dir) is not None):
-        raise UserError(f"{run_dir}: already holds a run; pass --resume to continue it or choose another --out")
 
 
 # ----------------------------------------------------------------------------- agent and data
@@ -222,7 +207,7 @@ def online(
     device = resolve_device(cfg.train.device)
     if cfg.data.path:  # absolute, as pretraining stores it: the run must not depend on the start directory
         cfg.data.path = str(Path(cfg.data.path).resolve())
-    _prepare_run_dir(cfg, run_dir, resume)
+    check_run_dir(cfg, run_dir, resume, may_change="online.env_steps", config_file=CONFIG_FILE)
     info_path = run_dir / RUN_INFO_FILE
     if resume and pretrained is None and info_path.exists():
         pretrained = json.loads(info_path.read_text()).get("pretrained")

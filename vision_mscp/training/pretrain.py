@@ -42,6 +42,7 @@ from vision_mscp.config import (
 from vision_mscp.data import GoalSampler, open_dataset
 from vision_mscp.errors import UserError
 from vision_mscp.training.checkpoint import (
+    check_run_dir,
     latest_checkpoint,
     load_checkpoint,
     load_final_or_latest,
@@ -116,27 +117,6 @@ def replica_divergence(model: torch.nn.Module) -> float:
     return float(diff.item())
 
 
-def _prepare_config(cfg: PretrainConfig, run_dir: Path, resume: bool) -> PretrainConfig:
-    saved = run_dir / CONFIG_FILE
-    if resume:
-        if not saved.exists():
-            raise UserError(f"{run_dir}: nothing to resume (no {CONFIG_FILE}); drop --resume to start a new run")
-        old = load_config(saved)
-        a, b = config_to_dict(old), config_to_dict(cfg)
-        # train.steps may grow on resume (train longer); anything else would change the run
-        a["train"].pop("steps"), b["train"].pop("steps")
-        if a != b:
-            diffs = [f"{sec}.{k}" for sec in a for k in a[sec] if a[sec].get(k) != b.get(sec, {}).get(k)]
-            raise UserError(
-                f"{saved}: the resumed run was made with different settings ({', '.join(diffs[:5])}); "
-                "resume with the same config (only train.steps may change)"
-            )
-        return cfg
-    if run_dir.exists() and (saved.exists() or latest_checkpoint(run_dir) is not None):
-        raise UserError(f"{run_dir}: already holds a run; pass --resume to continue it or choose another --out")
-    return cfg
-
-
 def pretrain(
     cfg: PretrainConfig,
     run_dir: str | os.PathLike,
@@ -163,7 +143,7 @@ def pretrain(
     observations = training_observations(dataset, cfg.data.observations)
     dinfo = init_distributed(device)
     if dinfo.is_main:
-        cfg = _prepare_config(cfg, run_dir, resume)
+        check_run_dir(cfg, run_dir, resume, may_change="train.steps", config_file=CONFIG_FILE)
         run_dir.mkdir(parents=True, exist_ok=True)
         save_config(cfg, run_dir / CONFIG_FILE)
     if dinfo.world_size > 1:
