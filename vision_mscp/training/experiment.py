@@ -339,6 +339,7 @@ def plan_jobs(exp: Experiment, out: Path, seeds: Sequence[int], python: str = sy
         assert exp.dataset_path is not None
         data = exp.dataset_path
     needs_pretrain = any(method_spec(m).use_pretrained for m in exp.methods)
+    env_id = _online_env_id(exp) if needs_pretrain else ""
     for seed in seeds:
         pre = out / "pretrain" / f"seed_{seed}"
         pre_name = f"pretrain/seed_{seed}"
@@ -349,7 +350,7 @@ def plan_jobs(exp: Experiment, out: Path, seeds: Sequence[int], python: str = sy
                 *_set_args([*exp.pretrain_set, f"train.seed={seed}"])), data_deps, seed=seed))
             # the pretraining's quality against ground truth (RUN/eval_pretrain.json, in the report); no method waits
             jobs.append(Job(f"eval_pretrain/seed_{seed}", "eval_pretrain", pre, (
-                python, "-m", "vision_mscp", "eval-pretrain", "--run", str(pre), "--env", _online_env_id(exp),
+                python, "-m", "vision_mscp", "eval-pretrain", "--run", str(pre), "--env", env_id,
                 "--test-levels", "20"), (pre_name,), seed=seed))
         for m in exp.methods:
             run = out / "online" / m / f"seed_{seed}"
