@@ -350,6 +350,43 @@ def test_resume_mid_run_equals_the_uninterrupted_run(maze, tmp_path):
     assert len(_rows(tmp_path / "full" / "eval.csv", ecols)) == 2  # at 24 and at the end
 
 
+def test_sigterm_checkpoints_the_round_it_stops_at_and_resume_equals_the_uninterrupted_run(maze, tmp_path,
+                                                                                        monkeypatch):
+    import signal
+
+    ds, pre = maze
+    extra = ["online.env_steps=48", "online.checkpoint_every=1000", "online.eval_every=24", "online.log_every=8"]
+    full = online(maze_cfg(pre, *extra), tmp_path / "full", pretrained=pre, progress=False)
+    real_build = online_loop.build_agent
+
+    def build_with_a_signal(*args, **kwargs):  # SIGTERM arrives during the 2nd gradient step
+        agent = real_build(*args, **kwargs)
+        update, calls = agent.online_update, [0]
+
+        def online_update(*a, **k):
+            calls[0] += 1
+            if calls[0] == 2:
+                signal.raise_signal(signal.SIGTERM)
+            return update(*a, **k)
+
+        agent.online_update = online_update
+        return agent
+
+    monkeypatch.setattr(online_loop, "build_agent", build_with_a_signal)
+    s = online(maze_cfg(pre, *extra), tmp_path / "cut", pretrained=pre, progress=False)
+    monkeypatch.setattr(online_loop, "build_agent", real_build)
+    assert not s["finished"] and s["stopped_by"] == "SIGTERM" and s["grad_steps"] == 2
+    steps = [p.name for p in (tmp_path / "cut" / CHECKPOINT_DIR).glob("step_*.pt")]
+    assert steps == [f"step_{s['env_steps']:08d}.pt"]  # written where it stopped, off the schedule
+    s = online(maze_cfg(pre, *extra), tmp_path / "cut", resume=True, progress=False)
+    assert s["finished"] and s["grad_steps"] == full["grad_steps"]
+    a, b = state(tmp_path / "full" / "model.pt"), state(tmp_path / "cut" / "model.pt")
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=1e-5, atol=1e-6, msg=k)
+    cols = ["step", "policy_loss", "value_loss", "grad_steps", "replay_frames"]
+    assert _rows(tmp_path / "full" / "metrics.csv", cols) == _rows(tmp_path / "cut" / "metrics.csv", cols)
+
+
 def test_a_second_run_in_the_same_dir_needs_resume_and_the_network_is_the_pretrained_one(maze, tmp_path):
     ds, pre = maze
     online(maze_cfg(pre, "online.env_steps=4"), tmp_path / "r", pretrained=pre, progress=False)

@@ -169,3 +169,35 @@ def test_state_observations_from_the_sidecar(tmp_path):
         pretrain(load_config(ROOT / "configs/pointmaze_state.yaml", [f"data.path={tmp_path / 'pm'}",
                                                                      "data.observations=qpos"]),
                  tmp_path / "bad", progress=False)
+
+
+def test_sigterm_writes_a_checkpoint_where_it_stops(dataset, tmp_path):
+    """SIGTERM mid-run: exit 143 and a checkpoint at the step reached, equal to a run of that many steps."""
+    cmd = [sys.executable, "-m", "vision_mscp", "pretrain", "--config", str(ROOT / "configs/tiny_cpu.yaml"),
+           "--dataset", str(dataset), "-q"]
+    sets = [x for kv in [*TINY[:-1], "train.checkpoint_every=100000"] for x in ("--set", kv)]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    run = tmp_path / "run"
+    proc = subprocess.Popen([*cmd, "--out", str(run), *sets, "--set", "train.steps=100000"], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    metrics = run / "metrics.csv"
+    while time.time() < deadline and not (metrics.exists() and len(metrics.read_text().splitlines()) >= 4):
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGTERM)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 143, err
+    assert "--resume" in err.splitlines()[-1]
+    done = [st for st, _ in list_checkpoints(run)]
+    assert len(done) == 1 and 6 <= done[0] < 100000  # no scheduled checkpoint: this one is the stop's
+    assert json.loads(out.splitlines()[-1])["steps"] == done[0]
+    # the stopped state is exactly that of a run of done[0] steps
+    ref = tmp_path / "ref"
+    assert subprocess.run([*cmd, "--out", str(ref), *sets, "--set", f"train.steps={done[0]}"], env=env,
+                          capture_output=True).returncode == 0
+    assert_same_state(params(ref), params(run))
+    # and it resumes
+    rc = subprocess.run([*cmd, "--out", str(run), *sets, "--set", f"train.steps={done[0] + 2}", "--resume"],
+                        env=env, capture_output=True, text=True)
+    assert rc.returncode == 0, rc.stderr
+    assert [st for st, _ in list_checkpoints(run)][-1] == done[0] + 2

@@ -26,7 +26,7 @@ shaded std over seeds).
 Resume: running the same command again skips finished jobs, continues a job that left a checkpoint
 (``--resume``) and restarts one that left only a partial folder. A changed experiment (beyond more
 seeds or more methods) or a changed config file is refused. Ctrl-C or SIGTERM stops the children,
-which stay resumable (exit 130 / 143).
+which finish their step, write a checkpoint there and stay resumable, losing nothing (exit 130 / 143).
 """
 
 from __future__ import annotations
@@ -420,7 +420,10 @@ class SubprocessRunner:
         with open(log, "a") as f:
             f.write(f"\n=== {_now()} {shlex.join(argv)}\n")
             f.flush()
-            proc = subprocess.Popen(argv, stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env)
+            # its own process group: a terminal's Ctrl-C reaches the runner only, which forwards it once
+            # (a second SIGINT would make the child abort without its stop checkpoint)
+            proc = subprocess.Popen(argv, stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env,
+                                    process_group=0)
             with self._lock:
                 self._procs[job.name] = proc
             try:
@@ -431,8 +434,12 @@ class SubprocessRunner:
             f.write(f"=== exit {rc} after {time.perf_counter() - t0:.1f} s\n")
         return rc
 
-    def stop_all(self, sig: int, grace_s: float = 30.0) -> None:
-        """Send ``sig`` to every running child; kill the ones still alive after ``grace_s``."""
+    def stop_all(self, sig: int, grace_s: float = 60.0) -> None:
+        """Send ``sig`` to every running child; kill the ones still alive after ``grace_s``.
+
+        Pretraining and online runs answer SIGINT/SIGTERM by finishing the step and writing a
+        checkpoint (an online one with its replay buffer), so nothing is lost on resume.
+        """
         with self._lock:
             procs = list(self._procs.values())
         for p in procs:

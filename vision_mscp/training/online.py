@@ -30,6 +30,8 @@ import json
 import math
 import os
 import shutil
+import signal
+import sys
 import time
 from collections import deque
 from pathlib import Path
@@ -77,6 +79,7 @@ from vision_mscp.training.rollout import (
     random_actions,
     single_action_space,
 )
+from vision_mscp.training.stop import StopRequest, exit_code
 
 CONFIG_FILE = "config.yaml"
 RUN_INFO_FILE = "online_run.json"
@@ -325,70 +328,74 @@ def online(
     t0 = time.perf_counter()
     last_t, last_env, last_grad = t0, st["env_steps"], st["grad_steps"]
     metrics: dict[str, float] = {}
-    try:
-        while st["round"] < end:
-            # 1. act (Alg. 2 line 5): random warm-up, then slow SCP + pi_l at the exploration temperature
-            if env is not None:
-                obs, goal = env.current
-                if st["round"] < o.warmup_steps:
-                    actions = random_actions(action_space, act_rng, n)
-                else:
-                    actions = agent.act(obs, goal, temperature=cfg.agent.exploration_temperature)
-                res = env.step(actions)
-                replay.add(actions, res.obs, res.done, res.final_obs)  # line 6
-                for i in np.flatnonzero(res.done).tolist():
-                    recent_success.append(float(res.success[i]))
-                    recent_length.append(int(res.lengths[i]))
-                    st["episodes"] += 1
-            st["round"] += 1
-            st["env_steps"] += n
-            bar.update(n)
+    with StopRequest(f"online {o.method}") as stop:  # SIGINT/SIGTERM: checkpoint, then leave the loop
+        try:
+            while st["round"] < end:
+                # 1. act (Alg. 2 line 5): random warm-up, then slow SCP + pi_l at the exploration temperature
+                if env is not None:
+                    obs, goal = env.current
+                    if st["round"] < o.warmup_steps:
+                        actions = random_actions(action_space, act_rng, n)
+                    else:
+                        actions = agent.act(obs, goal, temperature=cfg.agent.exploration_temperature)
+                    res = env.step(actions)
+                    replay.add(actions, res.obs, res.done, res.final_obs)  # line 6
+                    for i in np.flatnonzero(res.done).tolist():
+                        recent_success.append(float(res.success[i]))
+                        recent_length.append(int(res.lengths[i]))
+                        st["episodes"] += 1
+                st["round"] += 1
+                st["env_steps"] += n
+                bar.update(n)
 
-            # 2. update at the update ratio (lines 7-16), once past the warm-up and with replay data
-            ready = (env is None) or (st["round"] > o.warmup_steps and replay.can_sample)
-            if ready:
-                st["grad_due"] += o.update_ratio
-                while st["grad_due"] >= 1.0:
-                    on_batch = on_actions = off_batch = off_actions = None
-                    if env is not None:
-                        on_batch, on_actions = replay.sample(o.batch_size, ks)  # line 8
-                    if offline_sampler is not None:
-                        off_batch = offline_sampler.sample(o.batch_size, ks)  # line 7
-                        if offline_actions is not None:
-                            off_actions = offline_actions[off_batch.idx]
-                    out = agent.online_update(on_batch, off_batch, on_actions, off_actions)
-                    st["grad_due"] -= 1.0
-                    st["grad_steps"] += 1
-                    for k, v in out.items():
-                        st["accum"][k] = st["accum"].get(k, 0.0) + v
-                    st["accum_n"] += 1
+                # 2. update at the update ratio (lines 7-16), once past the warm-up and with replay data
+                ready = (env is None) or (st["round"] > o.warmup_steps and replay.can_sample)
+                if ready:
+                    st["grad_due"] += o.update_ratio
+                    while st["grad_due"] >= 1.0:
+                        on_batch = on_actions = off_batch = off_actions = None
+                        if env is not None:
+                            on_batch, on_actions = replay.sample(o.batch_size, ks)  # line 8
+                        if offline_sampler is not None:
+                            off_batch = offline_sampler.sample(o.batch_size, ks)  # line 7
+                            if offline_actions is not None:
+                                off_actions = offline_actions[off_batch.idx]
+                        out = agent.online_update(on_batch, off_batch, on_actions, off_actions)
+                        st["grad_due"] -= 1.0
+                        st["grad_steps"] += 1
+                        for k, v in out.items():
+                            st["accum"][k] = st["accum"].get(k, 0.0) + v
+                        st["accum_n"] += 1
 
-            # 3. log
-            if _crossed(st["env_steps"], n, o.log_every) or st["round"] == total_rounds:
-                now = time.perf_counter()
-                metrics = {k: v / st["accum_n"] for k, v in st["accum"].items()} if st["accum_n"] else {}
-                dt = max(now - last_t, 1e-9)
-                metrics.update({
-                    "env_steps_per_s": (st["env_steps"] - last_env) / dt,
-                    "grad_steps_per_s": (st["grad_steps"] - last_grad) / dt,
-                    "grad_steps": st["grad_steps"], "episodes": st["episodes"],
-                    "replay_frames": replay.num_frames,
-                    "train_success_rate": float(np.mean(recent_success)) if recent_success else float("nan"),
-                    "train_episode_length": float(np.mean(recent_length)) if recent_length else float("nan"),
-                })
-                last_t, last_env, last_grad = now, st["env_steps"], st["grad_steps"]
-                st["accum"], st["accum_n"] = {}, 0
-                logger.log(st["env_steps"], metrics)
-                bar.set_postfix_str(_bar_text(metrics, st))
+                # 3. log
+                if _crossed(st["env_steps"], n, o.log_every) or st["round"] == total_rounds:
+                    now = time.perf_counter()
+                    metrics = {k: v / st["accum_n"] for k, v in st["accum"].items()} if st["accum_n"] else {}
+                    dt = max(now - last_t, 1e-9)
+                    metrics.update({
+                        "env_steps_per_s": (st["env_steps"] - last_env) / dt,
+                        "grad_steps_per_s": (st["grad_steps"] - last_grad) / dt,
+                        "grad_steps": st["grad_steps"], "episodes": st["episodes"],
+                        "replay_frames": replay.num_frames,
+                        "train_success_rate": float(np.mean(recent_success)) if recent_success else float("nan"),
+                        "train_episode_length": float(np.mean(recent_length)) if recent_length else float("nan"),
+                    })
+                    last_t, last_env, last_grad = now, st["env_steps"], st["grad_steps"]
+                    st["accum"], st["accum_n"] = {}, 0
+                    logger.log(st["env_steps"], metrics)
+                    bar.set_postfix_str(_bar_text(metrics, st))
 
-            # 4. evaluate (learning curve) and 5. checkpoint
-            if _crossed(st["env_steps"], n, o.eval_every) and st["round"] < total_rounds:
-                evaluate_now()
-                bar.set_postfix_str(_bar_text(metrics, st))
-            if _crossed(st["env_steps"], n, o.checkpoint_every) and st["round"] < total_rounds:
-                checkpoint(st["elapsed"] + time.perf_counter() - t0)
-    finally:
-        bar.close()
+                # 4. evaluate (learning curve) and 5. checkpoint
+                if _crossed(st["env_steps"], n, o.eval_every) and st["round"] < total_rounds:
+                    evaluate_now()
+                    bar.set_postfix_str(_bar_text(metrics, st))
+                stopping = stop.signal is not None and st["round"] < total_rounds
+                if (_crossed(st["env_steps"], n, o.checkpoint_every) or stopping) and st["round"] < total_rounds:
+                    checkpoint(st["elapsed"] + time.perf_counter() - t0)  # a stop loses nothing
+                if stopping:
+                    break
+        finally:
+            bar.close()
 
     elapsed = st["elapsed"] + time.perf_counter() - t0
     finished = st["round"] >= total_rounds
@@ -400,6 +407,8 @@ def online(
         summary["final_eval"] = results
         checkpoint(elapsed)
         save_online_model(agent, cfg, run_dir / MODEL_FILE)
+    if stop.signal is not None and not finished:
+        summary["stopped_by"] = stop.name
     summary["last_metrics"] = metrics
     summary["env_steps_per_s"] = round(st["env_steps"] / max(elapsed, 1e-9), 2) if env is not None else 0.0
     summary["grad_steps_per_s"] = round(st["grad_steps"] / max(elapsed, 1e-9), 3)
@@ -440,6 +449,10 @@ def cmd_online(args) -> int:
         line += "; " + format_results(summary["final_eval"])
     print(line)
     print(json.dumps({k: v for k, v in summary.items() if k != "last_metrics"}))
+    if "stopped_by" in summary:
+        print(f"{summary['stopped_by']}: checkpoint written at {summary['env_steps']} env steps; continue with "
+              f"vision-mscp online --out {args.out} --resume", file=sys.stderr)
+        return exit_code(getattr(signal, summary["stopped_by"]))
     return 0
 
 

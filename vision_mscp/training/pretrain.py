@@ -19,6 +19,8 @@ from __future__ import annotations
 
 import json
 import os
+import signal
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -51,6 +53,7 @@ from vision_mscp.training.checkpoint import (
     set_rng_state,
 )
 from vision_mscp.training.logger import RunLogger, format_metrics
+from vision_mscp.training.stop import StopRequest, exit_code
 
 CONFIG_FILE = "config.yaml"
 MODEL_FILE = "model.pt"
@@ -200,35 +203,41 @@ def pretrain(
     last_log_t, last_log_step = t0, start_step
     metrics: dict[str, float] = {}
     step = start_step
-    try:
-        while step < end:
-            batch = sampler.sample(cfg.train.batch_size, ks=ks)  # Alg. 3 line 3: goal-relabelled batch
-            out = agent.pretrain_update(batch)  # Alg. 3 lines 4-8: Eq. 5, Eq. 6 (k = h and k = 1), Polyak
-            step += 1
-            for k, v in out.items():
-                accum[k] = accum.get(k, 0.0) + v
-                accum_n[k] = accum_n.get(k, 0) + 1
-            bar.update(1)
-            if step % cfg.train.log_every == 0 or step == end:
-                now = time.perf_counter()
-                metrics = {k: v / accum_n[k] for k, v in accum.items()}
-                metrics["steps_per_s"] = (step - last_log_step) / max(now - last_log_t, 1e-9)
-                metrics["samples_per_s"] = metrics["steps_per_s"] * cfg.train.batch_size * dinfo.world_size
-                last_log_t, last_log_step = now, step
-                accum, accum_n = {}, {}
-                if logger is not None:
-                    logger.log(step, metrics)
-                bar.set_postfix_str(format_metrics(metrics, BAR_KEYS + ["steps_per_s"]))
-            if step % cfg.train.checkpoint_every == 0 and step < steps:
-                checkpoint(step, elapsed_before + time.perf_counter() - t0)
-    finally:
-        bar.close()
-        if logger is not None:
-            logger.close()
+    with StopRequest("pretraining") as stop:  # SIGINT/SIGTERM: checkpoint, then leave the loop
+        try:
+            while step < end:
+                batch = sampler.sample(cfg.train.batch_size, ks=ks)  # Alg. 3 line 3: goal-relabelled batch
+                out = agent.pretrain_update(batch)  # Alg. 3 lines 4-8: Eq. 5, Eq. 6 (k = h and k = 1), Polyak
+                step += 1
+                for k, v in out.items():
+                    accum[k] = accum.get(k, 0.0) + v
+                    accum_n[k] = accum_n.get(k, 0) + 1
+                bar.update(1)
+                if step % cfg.train.log_every == 0 or step == end:
+                    now = time.perf_counter()
+                    metrics = {k: v / accum_n[k] for k, v in accum.items()}
+                    metrics["steps_per_s"] = (step - last_log_step) / max(now - last_log_t, 1e-9)
+                    metrics["samples_per_s"] = metrics["steps_per_s"] * cfg.train.batch_size * dinfo.world_size
+                    last_log_t, last_log_step = now, step
+                    accum, accum_n = {}, {}
+                    if logger is not None:
+                        logger.log(step, metrics)
+                    bar.set_postfix_str(format_metrics(metrics, BAR_KEYS + ["steps_per_s"]))
+                stopping = step < steps and _stop_agreed(stop, dinfo.world_size, device)
+                if step < steps and (step % cfg.train.checkpoint_every == 0 or stopping):
+                    checkpoint(step, elapsed_before + time.perf_counter() - t0)  # a stop loses nothing
+                if stopping:
+                    break
+        finally:
+            bar.close()
+            if logger is not None:
+                logger.close()
 
     elapsed = elapsed_before + time.perf_counter() - t0
     summary = {"steps": step, "finished": step >= steps, "seconds": round(elapsed, 2),
                "last_metrics": metrics, "dataset": str(dataset.root), "world_size": dinfo.world_size}
+    if stop.signal is not None and step < steps:
+        summary["stopped_by"] = stop.name
     if dinfo.world_size > 1:
         summary["replica_max_abs_diff"] = replica_divergence(agent)
     if step >= steps:
@@ -239,6 +248,16 @@ def pretrain(
     if dinfo.world_size > 1:
         dist.barrier()
     return summary
+
+
+def _stop_agreed(stop: StopRequest, world_size: int, device: torch.device) -> bool:
+    """Whether any rank caught a stop signal (every rank must leave the loop at the same step)."""
+    flag = stop.signal is not None
+    if world_size > 1:
+        t = torch.tensor([float(flag)], device=device)
+        dist.all_reduce(t, op=dist.ReduceOp.MAX)
+        flag = bool(t.item())
+    return flag
 
 
 def save_model(agent: MSCPAgent, cfg: PretrainConfig, path: Path) -> None:
@@ -278,6 +297,11 @@ def cmd_pretrain(args) -> int:
     if int(os.environ.get("RANK", "0")) == 0:
         print(_summary_line(summary))
         print(json.dumps({k: v for k, v in summary.items() if k != "last_metrics"}))
+        if "stopped_by" in summary:
+            print(f"{summary['stopped_by']}: checkpoint written at step {summary['steps']}; continue with "
+                  f"vision-mscp pretrain --out {args.out} --resume", file=sys.stderr)
+    if "stopped_by" in summary:
+        return exit_code(getattr(signal, summary["stopped_by"]))
     return 0
 
 

@@ -1,0 +1,30 @@
+"""Graceful stop: the first SIGINT/SIGTERM sets a flag the loops poll; a second one aborts."""
+
+from __future__ import annotations
+
+import signal
+
+import pytest
+
+from vision_mscp.training.stop import StopRequest, exit_code
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_first_signal_is_recorded_and_the_handlers_come_back(sig, capsys):
+    before = signal.getsignal(sig)
+    with StopRequest("pretraining") as stop:
+        assert stop.signal is None
+        signal.raise_signal(sig)
+        assert stop.signal == sig and stop.name == signal.Signals(sig).name
+        assert "pretraining stops after this step" in capsys.readouterr().err
+        with pytest.raises(KeyboardInterrupt):  # the second one aborts
+            signal.raise_signal(sig)
+    assert signal.getsignal(sig) is before
+    assert exit_code(sig) == 128 + sig
+
+
+def test_the_default_handlers_rule_outside_the_block():
+    with StopRequest():
+        pass
+    with pytest.raises(KeyboardInterrupt):
+        signal.raise_signal(signal.SIGINT)
