@@ -78,9 +78,30 @@ def test_oracle_scores_perfectly_and_sabotage_scores_badly(monkeypatch):
     r = evaluate_pretraining(OracleAgent(all_levels), H, seeds, "small", test_levels=3, value_pairs=1000, scp_pairs=60)
     assert r["value_spearman_train"] == pytest.approx(1.0) and r["value_spearman_test"] == pytest.approx(1.0)
     assert 0.5 < r["manhattan_spearman_test"] < 1.0  # the wall-blind baseline is good, not perfect
+    assert r["value_wall_spearman_test"] == pytest.approx(1.0)
+    assert r["value_manhattan_spearman_test"] == pytest.approx(r["manhattan_spearman_test"])
     assert r["subgoal_progress_test"] == pytest.approx(1.0)
     assert r["subgoal_any_progress_test"] == 1.0 and r["fast_scp_next_state_acc_test"] == 1.0
     bad = evaluate_pretraining(OracleAgent(all_levels, sabotage=True), H, seeds, "small", test_levels=3,
                                value_pairs=500, scp_pairs=60)
     assert bad["subgoal_progress_test"] == 0.0 and bad["subgoal_any_progress_test"] == 0.0
     assert bad["fast_scp_next_state_acc_test"] == 0.0
+
+
+class WallBlindAgent(OracleAgent):
+    """V = -Manhattan distance between the true cells: knows where the agent is, not the walls."""
+
+    def value(self, s, g):
+        return torch.tensor([-np.abs(self.levels[a[0]].cells[a[1]] - self.levels[b[0]].cells[b[1]]).sum()
+                             for a, b in zip(self._ids(s), self._ids(g), strict=True)], dtype=torch.float32)
+
+
+def test_a_wall_blind_value_scores_the_manhattan_baseline_and_zero_on_walls(monkeypatch):
+    seeds = level_seeds("train", 3)
+    levels = [LevelStates.build(x, "small", 64) for x in [*seeds, *level_seeds("test", 3)]]
+    built = {(lv.level.seed, "small"): lv for lv in levels}
+    monkeypatch.setattr(LevelStates, "build", staticmethod(lambda seed, dist, size: built[(seed, dist)]))
+    r = evaluate_pretraining(WallBlindAgent(levels), H, seeds, "small", test_levels=3, value_pairs=1000, scp_pairs=20)
+    assert r["value_spearman_test"] == pytest.approx(r["manhattan_spearman_test"])
+    assert r["value_manhattan_spearman_test"] == pytest.approx(1.0)
+    assert r["value_wall_spearman_test"] == 0.0

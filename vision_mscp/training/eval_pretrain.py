@@ -94,7 +94,25 @@ def value_metrics(agent: MSCPAgent, levels: list[LevelStates], pairs: int, rng: 
     s, g = np.concatenate(s_frames), np.concatenate(g_frames)
     d, m = np.concatenate(true_d), np.concatenate(manhattan)
     v = _batched(agent.value, s, g)
-    return {"value_spearman": spearman(v, -d), "manhattan_spearman": spearman(-m, -d), "pairs": len(d)}
+    return {"value_spearman": spearman(v, -d), "manhattan_spearman": spearman(-m, -d), "pairs": len(d),
+            "value_manhattan_spearman": spearman(v, -m), "value_wall_spearman": wall_spearman(v, d, m)}
+
+
+def wall_spearman(v: np.ndarray, true_d: np.ndarray, manhattan: np.ndarray, min_group: int = 20) -> float:
+    """How much V sees the walls: Spearman of V and -true distance among pairs of equal Manhattan distance.
+
+    Within one Manhattan distance only detours around walls change the true distance, so a
+    wall-blind value (any function of the Manhattan distance) scores 0 and V = -distance scores 1.
+    The mean over the groups of at least ``min_group`` pairs whose true distances differ,
+    weighted by group size.
+    """
+    scores, weights = [], []
+    for m in np.unique(manhattan):
+        sel = manhattan == m
+        if sel.sum() >= min_group and np.ptp(true_d[sel]) > 0:
+            scores.append(spearman(v[sel], -true_d[sel]))
+            weights.append(sel.sum())
+    return float(np.average(scores, weights=weights)) if scores else float("nan")
 
 
 def scp_metrics(agent: MSCPAgent, levels: list[LevelStates], pairs: int, rng: np.random.Generator,
@@ -176,6 +194,8 @@ def evaluate_pretraining(
         vm = value_metrics(agent, levels, value_pairs, np.random.default_rng([seed, 1, split == "test"]))
         out[f"value_spearman_{split}"] = vm["value_spearman"]
         out[f"manhattan_spearman_{split}"] = vm["manhattan_spearman"]
+        out[f"value_manhattan_spearman_{split}"] = vm["value_manhattan_spearman"]  # near 1: V is wall-blind
+        out[f"value_wall_spearman_{split}"] = vm["value_wall_spearman"]  # 0 wall-blind, 1 exact
         out[f"value_pairs_{split}"] = vm["pairs"]
     sm = scp_metrics(agent, splits["test"], scp_pairs, np.random.default_rng([seed, 2]), horizon)
     out.update({f"{k}_test": v for k, v in sm.items()})
@@ -225,6 +245,9 @@ def format_report(r: dict[str, Any]) -> str:
     lines = [
         f"value Spearman vs -true distance: train {r['value_spearman_train']:.3f}  test {r['value_spearman_test']:.3f}"
         f"   (wall-blind Manhattan baseline: train {r['manhattan_spearman_train']:.3f}  test {r['manhattan_spearman_test']:.3f})",
+        f"does V see walls? Spearman vs -true distance among pairs of equal Manhattan distance: test "
+        f"{r['value_wall_spearman_test']:.3f} (0 wall-blind, 1 exact); V vs -Manhattan: test "
+        f"{r['value_manhattan_spearman_test']:.3f}",
         f"slow SCP subgoal progress (test): {r['subgoal_progress_test']:.3f} of min(h, d); "
         f"{100 * r['subgoal_any_progress_test']:.1f}% make progress",
         f"fast SCP next-state accuracy (test): {100 * r['fast_scp_next_state_acc_test']:.1f}%",
