@@ -129,7 +129,7 @@ def test_cli_errors_are_one_line(dataset, tmp_path, capsys):
 
 
 def test_ddp_two_cpu_processes_keep_replicas_equal(dataset, tmp_path):
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29517",
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
            "-m", "vision_mscp", "pretrain", "--config", str(ROOT / "configs/tiny_cpu.yaml"), "--dataset", str(dataset),
            "--out", str(tmp_path / "ddp"), "-q"]
     sets = [x for kv in [*TINY, "train.steps=4"] for x in ("--set", kv)]
