@@ -6,7 +6,7 @@ import signal
 
 import pytest
 
-from vision_mscp.training.stop import StopRequest, exit_code
+from vision_mscp.training.stop import StopRequest, exit_code, stopped_exit_status
 
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
@@ -28,3 +28,12 @@ def test_the_default_handlers_rule_outside_the_block():
         pass
     with pytest.raises(KeyboardInterrupt):
         signal.raise_signal(signal.SIGINT)
+
+
+def test_a_stopped_run_exits_128_plus_the_signal_and_says_how_to_go_on(capsys):
+    assert stopped_exit_status({"steps": 5}, "step 5", "vision-mscp pretrain --out R --resume") == 0
+    assert capsys.readouterr().err == ""
+    assert stopped_exit_status({"stopped_by": "SIGINT"}, "step 5", "vision-mscp pretrain --out R --resume") == 130
+    assert capsys.readouterr().err == "SIGINT: checkpoint written at step 5; continue with vision-mscp pretrain --out R --resume\n"
+    assert stopped_exit_status({"stopped_by": "SIGTERM"}, "step 5", "x", announce=False) == 143
+    assert capsys.readouterr().err == ""

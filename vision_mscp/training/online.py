@@ -30,8 +30,6 @@ import json
 import math
 import os
 import shutil
-import signal
-import sys
 import time
 from collections import deque
 from pathlib import Path
@@ -79,7 +77,7 @@ from vision_mscp.training.rollout import (
     random_actions,
     single_action_space,
 )
-from vision_mscp.training.stop import StopRequest, exit_code
+from vision_mscp.training.stop import StopRequest, stopped_exit_status
 
 CONFIG_FILE = "config.yaml"
 RUN_INFO_FILE = "online_run.json"
@@ -449,11 +447,7 @@ def cmd_online(args) -> int:
         line += "; " + format_results(summary["final_eval"])
     print(line)
     print(json.dumps({k: v for k, v in summary.items() if k != "last_metrics"}))
-    if "stopped_by" in summary:
-        print(f"{summary['stopped_by']}: checkpoint written at {summary['env_steps']} env steps; continue with "
-              f"vision-mscp online --out {args.out} --resume", file=sys.stderr)
-        return exit_code(getattr(signal, summary["stopped_by"]))
-    return 0
+    return stopped_exit_status(summary, f"{summary['env_steps']} env steps", f"vision-mscp online --out {args.out} --resume")
 
 
 def register(subparsers) -> None:

@@ -19,8 +19,6 @@ from __future__ import annotations
 
 import json
 import os
-import signal
-import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -53,7 +51,7 @@ from vision_mscp.training.checkpoint import (
     set_rng_state,
 )
 from vision_mscp.training.logger import RunLogger, format_metrics
-from vision_mscp.training.stop import StopRequest, exit_code
+from vision_mscp.training.stop import StopRequest, stopped_exit_status
 
 CONFIG_FILE = "config.yaml"
 MODEL_FILE = "model.pt"
@@ -294,15 +292,12 @@ def cmd_pretrain(args) -> int:
     else:
         cfg = load_config(args.config, overrides)
     summary = pretrain(cfg, args.out, resume=args.resume, progress=not args.quiet)
-    if int(os.environ.get("RANK", "0")) == 0:
+    main_rank = int(os.environ.get("RANK", "0")) == 0
+    if main_rank:
         print(_summary_line(summary))
         print(json.dumps({k: v for k, v in summary.items() if k != "last_metrics"}))
-        if "stopped_by" in summary:
-            print(f"{summary['stopped_by']}: checkpoint written at step {summary['steps']}; continue with "
-                  f"vision-mscp pretrain --out {args.out} --resume", file=sys.stderr)
-    if "stopped_by" in summary:
-        return exit_code(getattr(signal, summary["stopped_by"]))
-    return 0
+    return stopped_exit_status(summary, f"step {summary['steps']}", f"vision-mscp pretrain --out {args.out} --resume",
+                               announce=main_rank)
 
 
 def register(subparsers) -> None:

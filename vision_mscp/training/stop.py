@@ -28,6 +28,20 @@ def exit_code(signum: int) -> int:
     return 128 + int(signum)
 
 
+def stopped_exit_status(summary: dict, where: str, resume: str, announce: bool = True) -> int:
+    """A command's exit status for its run's ``summary``: 0 unless the run was stopped by a signal.
+
+    A stopped run (``summary["stopped_by"]``, e.g. "SIGTERM") gets 128 + the signal, and when
+    ``announce`` a line on stderr saying where its checkpoint is (``where``) and how to go on (``resume``).
+    """
+    name = summary.get("stopped_by")
+    if name is None:
+        return 0
+    if announce:
+        print(f"{name}: checkpoint written at {where}; continue with {resume}", file=sys.stderr)
+    return exit_code(signal.Signals[name])
+
+
 class StopRequest:
     """Catch SIGINT and SIGTERM while the block runs; :attr:`signal` is the first one caught.
 
