@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -201,6 +202,7 @@ def pretrain(
     last_log_t, last_log_step = t0, start_step
     metrics: dict[str, float] = {}
     step = start_step
+    stop_signal = 0  # the signal any rank caught, agreed over the ranks after every step
     with StopRequest("pretraining") as stop:  # SIGINT/SIGTERM: checkpoint, then leave the loop
         try:
             while step < end:
@@ -221,10 +223,10 @@ def pretrain(
                     if logger is not None:
                         logger.log(step, metrics)
                     bar.set_postfix_str(format_metrics(metrics, BAR_KEYS + ["steps_per_s"]))
-                stopping = step < steps and _stop_agreed(stop, dinfo.world_size, device)
-                if step < steps and (step % cfg.train.checkpoint_every == 0 or stopping):
+                stop_signal = _agreed_stop_signal(stop, dinfo.world_size, device) if step < steps else 0
+                if step < steps and (step % cfg.train.checkpoint_every == 0 or stop_signal):
                     checkpoint(step, elapsed_before + time.perf_counter() - t0)  # a stop loses nothing
-                if stopping:
+                if stop_signal:
                     break
         finally:
             bar.close()
@@ -234,8 +236,8 @@ def pretrain(
     elapsed = elapsed_before + time.perf_counter() - t0
     summary = {"steps": step, "finished": step >= steps, "seconds": round(elapsed, 2),
                "last_metrics": metrics, "dataset": str(dataset.root), "world_size": dinfo.world_size}
-    if stop.signal is not None and step < steps:
-        summary["stopped_by"] = stop.name
+    if stop_signal:
+        summary["stopped_by"] = signal.Signals(stop_signal).name
     if dinfo.world_size > 1:
         summary["replica_max_abs_diff"] = replica_divergence(agent)
     if step >= steps:
@@ -248,14 +250,15 @@ def pretrain(
     return summary
 
 
-def _stop_agreed(stop: StopRequest, world_size: int, device: torch.device) -> bool:
-    """Whether any rank caught a stop signal (every rank must leave the loop at the same step)."""
-    flag = stop.signal is not None
+def _agreed_stop_signal(stop: StopRequest, world_size: int, device: torch.device) -> int:
+    """The stop signal any rank caught, 0 for none: every rank leaves the loop at the same step and
+    reports the same signal, also a rank that did not catch it itself."""
+    signum = stop.signal or 0
     if world_size > 1:
-        t = torch.tensor([float(flag)], device=device)
+        t = torch.tensor([float(signum)], device=device)
         dist.all_reduce(t, op=dist.ReduceOp.MAX)
-        flag = bool(t.item())
-    return flag
+        signum = int(t.item())
+    return signum
 
 
 def save_model(agent: MSCPAgent, cfg: PretrainConfig, path: Path) -> None:
