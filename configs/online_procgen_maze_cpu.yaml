@@ -7,6 +7,8 @@
 # the paper's scale is configs/procgen_maze_500.yaml's online section (3M env steps, update ratio 2).
 
 agent:
+  lr: 5.0e-4                      # Adam, online fine-tuning (what the README's Table 2 ran; the CPU
+                                  # pretraining's 1e-3 is tuned for the value's early learning)
   fast_coef: 3.0                  # C_f (Table 6)
   online_expectile: 0.5           # value expectile on the online half (0.7 stays on the offline half)
   exploration_temperature: 1.0    # std scale of the slow SCP's and the policy's samples (Table 6)

@@ -25,12 +25,15 @@ agent:
   beta: 1.0                       # AWR inverse temperature (Table 6)
   slow_horizon: 3                 # h (Table 6, Procgen maze)
   target_update_rate: 0.005       # Polyak rate (as the references)
-  lr: 5.0e-4                      # a little above the paper's 3e-4: the run is 100x shorter
+  lr: 1.0e-3                      # above the paper's 3e-4: the run is 100x shorter. Value-only probes
+                                  # (benchmarks/value_probe.py): 1e-3 learned the walls fastest of 5e-4, 1e-3, 2e-3
+  scp_update_every: 8             # the SCPs (Eq. 6) on every 8th step, the value (Eq. 5) on every step:
+                                  # the value is what learns slowly, and an SCP update costs more than a value one
   fast_coef: 3.0                  # C_f (Table 6; online phase)
 
 train:
-  steps: 6000                     # ~17 minutes at ~6 steps/s (batch 32, bf16) on 2 Zen 4 cores
-  batch_size: 32                  # batch 32 is ~2.4x faster per step than 64 on these CPUs (cache)
+  steps: 5000                     # ~20 minutes at ~4 steps/s (batch 64, bf16) on 2 Zen 4 cores
+  batch_size: 64                  # the batch of the value-only prototype that issue 4 cites
   seed: 0
   device: auto                    # cpu here; a GPU if present
   amp: true                       # bf16 autocast on GPU
