@@ -35,7 +35,7 @@ from vision_mscp.agents import MSCPAgent
 from vision_mscp.config import load_config
 from vision_mscp.data import open_dataset
 from vision_mscp.data.sampler import GoalSampler
-from vision_mscp.envs.maze_core import WORLD_DIM, level_seeds
+from vision_mscp.envs.maze_core import WORLD_DIM, generate_level, level_seeds
 from vision_mscp.training.eval_pretrain import LevelStates, value_metrics
 
 
@@ -46,13 +46,14 @@ class TrueDistance:
         self.level_id = np.asarray(dataset.sidecar("level_id"))
         self.cell = np.asarray(dataset.sidecar("agent_cell")).astype(np.int64)
         world = WORLD_DIM[distribution]
-        self.levels: dict[int, LevelStates] = {}
-        self.cell_index: dict[int, np.ndarray] = {}
+        self.dist: dict[int, np.ndarray] = {}  # level seed -> (K, K) distances between its free cells
+        self.cell_index: dict[int, np.ndarray] = {}  # level seed -> (world, world) cell -> row of dist
         for seed in np.unique(self.level_id):
-            lv = LevelStates.build(int(seed), distribution, dataset.frame_shape[0])
+            level = generate_level(int(seed), distribution)
+            cells = level.free_cells()
             index = np.full((world, world), -1, dtype=np.int64)
-            index[lv.cells[:, 0], lv.cells[:, 1]] = np.arange(len(lv.cells))
-            self.levels[int(seed)], self.cell_index[int(seed)] = lv, index
+            index[cells[:, 0], cells[:, 1]] = np.arange(len(cells))
+            self.dist[int(seed)], self.cell_index[int(seed)] = level.all_pairs_distances(), index
 
     def __call__(self, i: np.ndarray, j: np.ndarray) -> np.ndarray:
         """Distances (float); -1 where the two frames come from different levels."""
@@ -61,7 +62,7 @@ class TrueDistance:
             seed = int(self.level_id[a])
             if seed == self.level_id[b]:
                 index = self.cell_index[seed]
-                out[k] = self.levels[seed].dist[index[tuple(self.cell[a])], index[tuple(self.cell[b])]]
+                out[k] = self.dist[seed][index[tuple(self.cell[a])], index[tuple(self.cell[b])]]
         return out
 
 
