@@ -102,7 +102,8 @@ def main() -> None:
     ds = open_dataset(args.data)
     distribution = ds.info.get("extra", {}).get("collect", {}).get("distribution", "easy")
     sampler = GoalSampler.from_dataset(ds, gamma=cfg.agent.discount, p_current=cfg.data.p_current,
-                                       p_future=cfg.data.p_future, p_random=cfg.data.p_random, seed=cfg.train.seed)
+                                       p_future=cfg.data.p_future, p_random=cfg.data.p_random, seed=cfg.train.seed,
+                                       value_n_step=cfg.agent.value_n_step)
     agent = MSCPAgent.from_config(cfg, obs_shape=ds.frame_shape)
     train_seeds = np.unique(np.asarray(ds.sidecar("level_id")))[:10]
     splits = {

@@ -90,6 +90,23 @@ def test_pretrain_update_fits_the_chain_value_with_distance_ordering():
     assert v_end[0] == pytest.approx(optimum, abs=1.5)
 
 
+def test_value_loss_bootstraps_from_the_batch_n_step_state_and_discount():
+    """The value loss reads value_next_observations and value_discounts where a batch has them
+    (agent.value_n_step > 1); without them it is the one-step target of next_observations."""
+    batch, t, g = chain_batch(one_hot)
+    agent = state_agent()
+    one_step = agent.pretrain_losses(agent.batch_to_torch(batch), with_scps=False)[0]["value_loss"]
+    explicit = SimpleNamespace(**vars(batch), value_next_observations=batch.next_observations.copy(),
+                               value_discounts=np.full(len(t), 0.99, np.float32))
+    same = agent.pretrain_losses(agent.batch_to_torch(explicit), with_scps=False)[0]["value_loss"]
+    torch.testing.assert_close(same, one_step)
+    m = np.minimum(np.minimum(t + 3, g), N - 1) - t  # a 3-step batch: other bootstrap states and discounts
+    three = SimpleNamespace(**vars(batch), value_next_observations=one_hot(t + m),
+                            value_discounts=(0.99 ** m).astype(np.float32))
+    other = agent.pretrain_losses(agent.batch_to_torch(three), with_scps=False)[0]["value_loss"]
+    assert abs(other.item() - one_step.item()) > 1e-4
+
+
 def test_pixel_agent_learns_value_ordering_on_rendered_chain():
     batch, t, g = chain_batch(render)
     agent = pixel_agent()

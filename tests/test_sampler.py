@@ -102,3 +102,49 @@ def test_rejects_data_without_transitions(tmp_path):
     ds = write_dataset(tmp_path / "singletons", [index_frames(1), index_frames(1, start=1)])
     with pytest.raises(ValueError, match="two or more frames"):
         GoalSampler.from_dataset(ds)
+
+
+def test_one_step_value_targets_bootstrap_from_the_next_frame(dataset):
+    b = GoalSampler.from_dataset(dataset, gamma=0.9, seed=4).sample(256)
+    np.testing.assert_array_equal(b.value_next_idx, b.next_idx)
+    assert b.value_next_observations is b.next_observations  # no second gather
+    np.testing.assert_allclose(b.value_discounts, 0.9)
+
+
+def test_n_step_value_targets_stop_at_the_goal_and_the_episode_end(dataset):
+    gamma, n = 0.9, 5
+    s = GoalSampler.from_dataset(dataset, gamma=gamma, seed=5, value_n_step=n)
+    b = s.sample(4000)
+    ep = episode_of(dataset, b.idx)
+    last = dataset.episodes.stops[ep] - 1
+    ahead = b.value_goal_idx - b.idx
+    m = b.value_next_idx - b.idx
+    goal_ahead = (ahead >= 1) & (ahead <= np.minimum(n, last - b.idx))
+    np.testing.assert_array_equal(m, np.where(goal_ahead, ahead, np.minimum(n, last - b.idx)))
+    assert np.all(episode_of(dataset, b.value_next_idx) == ep), "the bootstrap frame left the episode"
+    np.testing.assert_array_equal(frame_index(b.value_next_observations), b.value_next_idx)
+    success = b.value_goal_idx == b.idx
+    expected = np.where(success, 0.0, -sum(gamma**j * (j < m) for j in range(n)))  # m rewards of -1
+    np.testing.assert_allclose(b.rewards, expected, rtol=1e-6)
+    np.testing.assert_allclose(b.value_discounts, gamma ** m.astype(float), rtol=1e-6)
+    np.testing.assert_array_equal(b.masks, np.where(success, 0.0, 1.0))
+    # both kinds of truncation happen in this batch, and full n-step targets too
+    assert (goal_ahead & (ahead < n)).any() and ((last - b.idx < n) & ~goal_ahead).any() and (m == n).any()
+
+
+def test_n_step_target_of_the_true_value_is_the_true_value_on_a_chain(tmp_path):
+    """On one deterministic chain, V(s, g) = -(1 - gamma^d) / (1 - gamma) with d = g - s is the fixed
+    point of the n-step target r + discount * mask * V(s_{t+m}, g), for goals ahead."""
+    gamma = 0.95
+    ds = write_dataset(tmp_path / "chain", [index_frames(300)])
+    true_v = lambda s, g: -(1 - gamma ** (g - s)) / (1 - gamma)  # noqa: E731
+    for n in (1, 4, 16):
+        b = GoalSampler.from_dataset(ds, gamma=gamma, p_current=0.2, p_future=0.8, p_random=0.0, seed=n,
+                                     value_n_step=n).sample_indices(3000)
+        q = b.rewards + b.value_discounts * b.masks * true_v(b.value_next_idx, b.value_goal_idx)
+        np.testing.assert_allclose(q, true_v(b.idx, b.value_goal_idx), rtol=1e-5, atol=1e-4)
+
+
+def test_rejects_a_non_positive_n_step(dataset):
+    with pytest.raises(ValueError, match="value_n_step"):
+        GoalSampler.from_dataset(dataset, value_n_step=0)

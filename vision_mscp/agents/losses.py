@@ -36,7 +36,7 @@ def value_loss(
     v_target: torch.Tensor,
     rewards: torch.Tensor,
     masks: torch.Tensor,
-    discount: float = 0.99,
+    discount: float | torch.Tensor = 0.99,
     expectile: float = 0.7,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """GCAF-IQL value loss (Eq. 5) for an ensemble, in the form of the HIQL reference.
@@ -47,6 +47,8 @@ def value_loss(
         v_target: target-network heads at s, (H, B) (only for the expectile's sign).
         rewards: r(s, g), 0 at the goal else -1, (B,).
         masks: 0 at the goal else 1, (B,).
+        discount: gamma, or a (B,) tensor of per-sample discounts gamma^m for n-step targets (where
+            ``rewards`` then holds the m steps' discounted sum).
 
     Head i regresses to its own target q_i = r + gamma * mask * V_target_i(s'); the expectile
     weight's sign comes from adv = r + gamma * mask * min_i V_target_i(s') - mean_i V_target_i(s).

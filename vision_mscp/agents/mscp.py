@@ -80,6 +80,16 @@ class TorchBatch:
     masks: torch.Tensor
     planner_goals: torch.Tensor
     targets: dict[int, torch.Tensor]
+    value_next_observations: torch.Tensor | None = None
+    """The value target's bootstrap state (``next_observations`` for one-step targets)."""
+    value_discounts: torch.Tensor | None = None
+    """(B,) discount of that bootstrap: gamma, or gamma^m for n-step targets."""
+
+    def __post_init__(self) -> None:
+        if self.value_next_observations is None:
+            self.value_next_observations = self.next_observations
+        if self.value_discounts is None:
+            raise ValueError("TorchBatch.value_discounts is required")
 
     def __len__(self) -> int:
         return self.observations.shape[0]
@@ -242,9 +252,17 @@ class MSCPAgent(GuardedOptimizers, nn.Module):
                 f"sample with ks={self.target_offsets}"
             )
         vec = lambda x: torch.as_tensor(np.asarray(x, dtype=np.float32)).to(self.device)  # noqa: E731
+        next_obs = self._as_tensor(batch.next_observations, "batch.next_observations")
+        value_next = getattr(batch, "value_next_observations", None)
+        discounts = getattr(batch, "value_discounts", None)
+        if discounts is None:  # a one-step batch built by hand (tests, benchmarks)
+            discounts = np.full(len(batch.rewards), self.cfg.discount, np.float32)
         return TorchBatch(
             observations=self._as_tensor(batch.observations, "batch.observations"),
-            next_observations=self._as_tensor(batch.next_observations, "batch.next_observations"),
+            next_observations=next_obs,
+            value_next_observations=(next_obs if value_next is None or value_next is batch.next_observations
+                                     else self._as_tensor(value_next, "batch.value_next_observations")),
+            value_discounts=vec(discounts),
             value_goals=self._as_tensor(batch.value_goals, "batch.value_goals"),
             rewards=vec(batch.rewards),
             masks=vec(batch.masks),
@@ -299,7 +317,8 @@ class MSCPAgent(GuardedOptimizers, nn.Module):
         come from value_net under no_grad. ``with_scps=False`` computes the value's loss alone.
         """
         cfg = self.cfg
-        s, s1, g, gp = tb.observations, tb.next_observations, tb.value_goals, tb.planner_goals
+        # s1: the value target's bootstrap state, s_{t+1} (Eq. 5) or s_{t+m} (agent.value_n_step > 1)
+        s, s1, g, gp = tb.observations, tb.value_next_observations, tb.value_goals, tb.planner_goals
         x_fast, x_slow = tb.targets[1], tb.targets[cfg.slow_horizon]
         b = len(tb)
         with self._autocast():
@@ -310,7 +329,7 @@ class MSCPAgent(GuardedOptimizers, nn.Module):
             v, phi_g = self.value_net(self._obs(s), self._pair(g, s), return_goal_rep=True)
             v = v.float()
             v_loss, v_info = value_loss(
-                v, vt[:, :b], vt[:, b:], tb.rewards, tb.masks, cfg.discount, cfg.expectile
+                v, vt[:, :b], vt[:, b:], tb.rewards, tb.masks, tb.value_discounts, cfg.expectile
             )
             losses = {"value_loss": v_loss}
             metrics = dict(v_info)

@@ -97,6 +97,8 @@ def _cat(a: TorchBatch | None, b: TorchBatch | None) -> TorchBatch:
         masks=torch.cat([x.masks, y.masks]),
         planner_goals=torch.cat([x.planner_goals, y.planner_goals]),
         targets={k: torch.cat([x.targets[k], y.targets[k]]) for k in x.targets},
+        value_next_observations=torch.cat([x.value_next_observations, y.value_next_observations]),
+        value_discounts=torch.cat([x.value_discounts, y.value_discounts]),
     )
 
 
@@ -233,9 +235,9 @@ class OnlineMSCP(GuardedOptimizers, nn.Module):
         ``parts``: (name, batch, expectile), e.g. ("online", B_R, 0.5) and ("offline", B_D, 0.7). One
         pass of the online and of the target network over all rows.
         """
-        base, cfg = self.base, self.cfg
+        base = self.base
         tb = _cat(*(p[1] for p in parts)) if len(parts) == 2 else parts[0][1]
-        s, s1, g = tb.observations, tb.next_observations, tb.value_goals
+        s, s1, g = tb.observations, tb.value_next_observations, tb.value_goals  # s1: s_{t+1}, or s_{t+m} for n-step
         n = len(tb)
         with torch.no_grad():
             vt = base.target_value_net(base._obs(torch.cat([s1, s])), base._pair(torch.cat([g, g]), torch.cat([s1, s])))
@@ -247,7 +249,7 @@ class OnlineMSCP(GuardedOptimizers, nn.Module):
             start += len(part)
             loss, part_info = value_loss(
                 v[:, rows], vt[:, :n][:, rows], vt[:, n:][:, rows], tb.rewards[rows], tb.masks[rows],
-                cfg.discount, expectile,
+                tb.value_discounts[rows], expectile,
             )
             losses.append(loss)
             info[f"value_loss_{name}"] = loss.detach()

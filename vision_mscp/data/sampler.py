@@ -7,6 +7,9 @@ The scheme (ALGORITHM.md, "Notation"; paper Sec. 4 and Appendix C):
   episode w.p. 0.5 with a geometric offset (p = 1 - gamma, clipped to the episode's last
   frame), a uniformly random dataset state w.p. 0.3;
 * reward is 0 iff the value-goal index equals ``t``, else -1; the mask is 0 at the goal;
+* with ``value_n_step`` n > 1 (not the paper's Eq. 5, a CPU-run option) the value target
+  bootstraps from ``t + m``, m = min(n, last - t, goal - t if the goal lies ahead in the episode),
+  with the discounted reward -(1 - gamma^m) / (1 - gamma) and discount gamma^m; n = 1 gives m = 1;
 * **planner goals** (for the SCPs, Eq. 6): uniform over the episode's future ``(t, last]``;
 * the k-step target index is ``min(t + k, planner_goal_index)``, for every requested k.
 
@@ -35,8 +38,13 @@ class GoalBatch:
     target_idx: dict[int, np.ndarray]
     rewards: np.ndarray
     masks: np.ndarray
+    value_next_idx: np.ndarray | None = None
+    """Where the value target bootstraps: ``next_idx`` unless ``value_n_step`` > 1."""
+    value_discounts: np.ndarray | None = None
+    """gamma^m for the value target's bootstrap (gamma when ``value_n_step`` is 1)."""
     observations: np.ndarray | None = None
     next_observations: np.ndarray | None = None
+    value_next_observations: np.ndarray | None = None
     value_goals: np.ndarray | None = None
     planner_goals: np.ndarray | None = None
     targets: dict[int, np.ndarray] = field(default_factory=dict)
@@ -55,6 +63,7 @@ class GoalSampler:
         gamma: discount; the future-goal offset is Geometric(1 - gamma).
         p_current, p_future, p_random: value-goal mixture (must sum to 1).
         seed: seed of the sampler's own generator (reproducible batches).
+        value_n_step: n of the value's n-step target (1: Eq. 5's one-step target).
     """
 
     def __init__(
@@ -66,12 +75,16 @@ class GoalSampler:
         p_future: float = 0.5,
         p_random: float = 0.3,
         seed: int | None = 0,
+        value_n_step: int = 1,
     ):
         if not np.isclose(p_current + p_future + p_random, 1.0):
             raise ValueError(f"value-goal probabilities must sum to 1, got {p_current} + {p_future} + {p_random}")
         if not 0.0 <= gamma < 1.0:
             raise ValueError(f"gamma must be in [0, 1), got {gamma}")
+        if value_n_step < 1:
+            raise ValueError(f"value_n_step must be >= 1, got {value_n_step}")
         self.frames = frames
+        self.value_n_step = int(value_n_step)
         self.gamma = float(gamma)
         self.p_current, self.p_future, self.p_random = float(p_current), float(p_future), float(p_random)
         self.rng = np.random.default_rng(seed)
@@ -108,8 +121,20 @@ class GoalSampler:
             u < self.p_current, idx, np.where(u < self.p_current + self.p_future, future_goal, random_goal)
         )
         success = value_goal == idx  # index equality, not pixel equality
-        rewards = success.astype(np.float32) - 1.0  # 0 at the goal, else -1
         masks = 1.0 - success.astype(np.float32)  # no bootstrap at the goal
+        if self.value_n_step == 1:
+            rewards = success.astype(np.float32) - 1.0  # 0 at the goal, else -1 (Eq. 5)
+            value_next_idx = next_idx
+            value_discounts = np.full(batch_size, self.gamma, np.float32)
+        else:
+            # m steps of reward -1 along the episode, stopping at its end or at the goal's index
+            ahead = value_goal - idx
+            m = np.minimum(self.value_n_step, last - idx)
+            m = np.where((ahead >= 1) & (ahead < m), ahead, m)
+            discounts = self.gamma ** m.astype(np.float64)
+            rewards = np.where(success, 0.0, -(1.0 - discounts) / (1.0 - self.gamma)).astype(np.float32)
+            value_next_idx = idx + m
+            value_discounts = discounts.astype(np.float32)
 
         # Planner goals: uniform over the future (t, last].
         w = rng.random(batch_size)
@@ -126,6 +151,8 @@ class GoalSampler:
             target_idx=target_idx,
             rewards=rewards,
             masks=masks,
+            value_next_idx=value_next_idx,
+            value_discounts=value_discounts,
         )
 
     def gather(self, idx: np.ndarray) -> np.ndarray:
@@ -133,7 +160,8 @@ class GoalSampler:
         return self.frames[idx]
 
     def sample(self, batch_size: int, ks: Sequence[int] = (1,)) -> GoalBatch:
-        """A batch with s_t, s_{t+1}, g (value and planner) and s_{min(t+k, g)} for each k."""
+        """A batch with s_t, s_{t+1}, g (value and planner), s_{min(t+k, g)} for each k, and the
+        value target's bootstrap state (s_{t+1} unless ``value_n_step`` > 1)."""
         b = self.sample_indices(batch_size, ks)
         ks_sorted = sorted(b.target_idx)
         all_idx = np.concatenate(
@@ -143,4 +171,8 @@ class GoalSampler:
         parts = np.split(frames, 4 + len(ks_sorted))
         b.observations, b.next_observations, b.value_goals, b.planner_goals = parts[:4]
         b.targets = {k: parts[4 + i] for i, k in enumerate(ks_sorted)}
+        # the value's bootstrap state: s_{t+1} itself, or one more gather for n-step targets
+        b.value_next_observations = (
+            b.next_observations if self.value_n_step == 1 else self.gather(b.value_next_idx)
+        )
         return b
