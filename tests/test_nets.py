@@ -44,6 +44,35 @@ def test_impala_out_dim_matches_forward_for_any_size(size):
     assert cnn.out_dim == 8 * math.ceil(size[0] / 8) * math.ceil(size[1] / 8)
 
 
+def test_input_pool_is_the_cnn_on_block_averaged_frames():
+    pooled = ImpalaCNN(6, (64, 64), (4, 8, 8), num_blocks=1, input_pool=2)
+    plain = ImpalaCNN(6, (32, 32), (4, 8, 8), num_blocks=1)
+    plain.load_state_dict(pooled.state_dict())
+    x = torch.rand(3, 6, 64, 64)
+    blocks = x.reshape(3, 6, 32, 2, 32, 2).mean(dim=(3, 5))  # each output pixel: the mean of a 2x2 block
+    torch.testing.assert_close(pooled(x), plain(blocks))
+    assert pooled.out_dim == plain.out_dim == 8 * 4 * 4
+    assert not torch.allclose(pooled(x), plain(x[:, :, ::2, ::2]))  # averaged, not subsampled
+    with pytest.raises(ValueError, match="input_pool"):
+        ImpalaCNN(3, (8, 8), input_pool=0)
+
+
+def test_input_crop_is_the_cnn_on_the_central_pixels_then_pooled():
+    cropped = ImpalaCNN(3, (64, 64), (4, 8, 8), num_blocks=1, input_crop=40, input_pool=2)
+    plain = ImpalaCNN(3, (20, 20), (4, 8, 8), num_blocks=1)
+    plain.load_state_dict(cropped.state_dict())
+    x = torch.rand(2, 3, 64, 64)
+    centre = x[:, :, 12:52, 12:52].reshape(2, 3, 20, 2, 20, 2).mean(dim=(3, 5))
+    torch.testing.assert_close(cropped(x), plain(centre))
+    assert cropped.out_dim == 8 * 3 * 3
+    y = x.clone()
+    y[:, :, :12] = 0.0  # the border does not reach the output
+    y[:, :, :, 52:] = 1.0
+    torch.testing.assert_close(cropped(y), cropped(x))
+    with pytest.raises(ValueError, match="input_crop"):
+        ImpalaCNN(3, (16, 16), input_crop=17)
+
+
 def test_impala_variants_residual_block_counts():
     full = make_encoder((16, 16, 3), pixel_encoder="impala", proj_dim=0)
     small = make_encoder((16, 16, 3), pixel_encoder="impala_small", proj_dim=0)

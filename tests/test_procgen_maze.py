@@ -410,3 +410,19 @@ def test_batched_env_partial_reset_and_level_seed_options():
     _, info = venv.reset(options={"reset_mask": [False, True, False], "level_seeds": [None, 9, None]})
     assert info["level_seed"].tolist() == [before[0], 9, before[2]]
     assert info["elapsed_steps"].tolist() == [1, 0, 1]
+
+
+def test_small_mazes_change_only_the_central_40x40_pixels():
+    """configs/procgen_maze_cpu.yaml crops 64x64 frames to their central 40x40 (network.frame_crop):
+    outside it, every small-maze frame is wall."""
+    size, crop = 64, 40
+    lo, hi = (size - crop) // 2, (size + crop) // 2
+    outside = np.ones((size, size), bool)
+    outside[lo:hi, lo:hi] = False
+    levels = [generate_level(seed, "small") for seed in (*range(40), TEST_LEVEL_START, TEST_LEVEL_START + 1)]
+    assert {lv.maze_dim for lv in levels} == {5, 7, 9}  # the largest small maze is among them
+    for level in levels:
+        cells = level.free_cells()
+        for cell in cells[:: max(1, len(cells) // 6)]:
+            frame = level.render_agent_at(cell, size)
+            assert (frame[outside] == WALL_RGB).all()

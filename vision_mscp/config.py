@@ -61,6 +61,13 @@ class NetworkConfig:
     """CNN for frames: "impala" (16, 32, 32 channels, 2 residual blocks a stack) or "impala_small" (1 block)."""
     encoder_proj_dim: int = 512
     """Width of the dense layer after the CNN flatten in the state/planner encoders (0 = raw flatten)."""
+    frame_crop: int = 0
+    """Frames only: keep the central c x c pixels before every CNN (0: the whole frame). For scenes whose
+    border never changes: the small mazes (5..9 tiles) fill only the central 40x40 px of a 64x64 world
+    view. 0 is the references' network; c > 0 is a CPU-run option."""
+    frame_pool: int = 1
+    """Frames only: average k x k pixel blocks before every CNN (2: 64x64 frames seen at 32x32, ~3x
+    cheaper steps). 1 is the references' network; k > 1 is a CPU-run option."""
     channels_last: bool = True
     """Run the CNNs in torch.channels_last memory layout (same numbers, ~1.9x faster on CPU)."""
     mlp_encoder_dims: tuple[int, ...] = ()
@@ -87,6 +94,10 @@ class NetworkConfig:
             raise ValueError(f"network.encoder_proj_dim must be >= 0, got {self.encoder_proj_dim}")
         if self.latent_dim < 1:
             raise ValueError(f"network.latent_dim must be >= 1, got {self.latent_dim}")
+        if self.frame_crop < 0:
+            raise ValueError(f"network.frame_crop must be >= 0, got {self.frame_crop}")
+        if self.frame_pool < 1:
+            raise ValueError(f"network.frame_pool must be >= 1, got {self.frame_pool}")
         if self.value_num_heads < 1:
             raise ValueError(f"network.value_num_heads must be >= 1, got {self.value_num_heads}")
         for name in ("mlp_encoder_dims", "goal_rep_mlp_dims", "value_hidden_dims", "scp_hidden_dims",

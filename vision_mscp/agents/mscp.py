@@ -195,7 +195,7 @@ class MSCPAgent(GuardedOptimizers, nn.Module):
         n = self.net_cfg
         return make_encoder(
             self.obs_shape, num_inputs=num_inputs, pixel_encoder=n.pixel_encoder, proj_dim=proj_dim,
-            mlp_dims=mlp_dims,
+            mlp_dims=mlp_dims, input_pool=n.frame_pool, input_crop=n.frame_crop,
         )
 
     def _build_value(self) -> GoalConditionedValue:

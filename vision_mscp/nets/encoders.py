@@ -85,6 +85,10 @@ class ImpalaCNN(nn.Module):
 
     Input: float (B, C, H, W) in [0, 1]. Output: the flattened features after a final relu,
     ``out_dim`` = channels[-1] * ceil(H / 8) * ceil(W / 8) (2048 for 64x64 with 32 channels).
+    Two CPU-run options, not the references' network, each cutting the convolutions' cost:
+    ``input_crop`` c > 0 first keeps the central c x c pixels (for scenes whose border never
+    changes, such as small mazes in a larger world), then ``input_pool`` k > 1 averages k x k
+    pixel blocks (H and W become H // k, W // k).
     """
 
     def __init__(
@@ -93,9 +97,19 @@ class ImpalaCNN(nn.Module):
         image_size: tuple[int, int] = (64, 64),
         channels: Sequence[int] = (16, 32, 32),
         num_blocks: int = 2,
+        input_pool: int = 1,
+        input_crop: int = 0,
     ):
         super().__init__()
-        stacks, c, (h, w) = [], in_channels, image_size
+        if not 0 <= input_crop <= min(image_size):
+            raise ValueError(f"input_crop must be in [0, {min(image_size)}] for {image_size} images, got {input_crop}")
+        self.input_crop = int(input_crop)
+        self.image_size = (input_crop, input_crop) if input_crop else tuple(image_size)
+        if input_pool < 1 or input_pool > min(self.image_size):
+            raise ValueError(f"input_pool must be in [1, {min(self.image_size)}] for {self.image_size} images, "
+                             f"got {input_pool}")
+        self.input_pool = int(input_pool)
+        stacks, c, (h, w) = [], in_channels, (self.image_size[0] // input_pool, self.image_size[1] // input_pool)
         for out_c in channels:
             stacks.append(ImpalaStack(c, out_c, num_blocks))
             c, h, w = out_c, (h + 1) // 2, (w + 1) // 2
@@ -105,6 +119,11 @@ class ImpalaCNN(nn.Module):
         init_weights(self)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.input_crop:
+            top, left = (x.shape[-2] - self.input_crop) // 2, (x.shape[-1] - self.input_crop) // 2
+            x = x[..., top : top + self.input_crop, left : left + self.input_crop]
+        if self.input_pool > 1:
+            x = F.avg_pool2d(x, self.input_pool)
         x = F.relu(self.stacks(x))
         # flatten in logical (C, H, W) order whatever the memory layout, so that weights after
         # the CNN mean the same thing in both layouts
@@ -166,6 +185,8 @@ def make_encoder(
     pixel_encoder: str = "impala",
     proj_dim: int = 512,
     mlp_dims: Sequence[int] = (),
+    input_pool: int = 1,
+    input_crop: int = 0,
 ) -> nn.Module:
     """Build one role's encoder for ``num_inputs`` observations concatenated on the last axis.
 
@@ -175,6 +196,8 @@ def make_encoder(
         pixel_encoder: a key of :data:`IMPALA_VARIANTS` (frames only).
         proj_dim: width of the dense layer after the CNN; 0 keeps the raw flatten (frames only).
         mlp_dims: hidden sizes of the MLP encoder (state vectors only; empty = identity).
+        input_pool: average-pool frames by this factor before the CNN (frames only; 1 = none).
+        input_crop: keep the central c x c pixels before the CNN (frames only; 0 = whole frame).
 
     The result has an ``out_dim`` attribute.
     """
@@ -182,7 +205,8 @@ def make_encoder(
         if pixel_encoder not in IMPALA_VARIANTS:
             raise ValueError(f"unknown pixel encoder {pixel_encoder!r}; choose one of {sorted(IMPALA_VARIANTS)}")
         h, w, c = obs_shape
-        trunk = ImpalaCNN(c * num_inputs, (h, w), **IMPALA_VARIANTS[pixel_encoder])
+        trunk = ImpalaCNN(c * num_inputs, (h, w), **IMPALA_VARIANTS[pixel_encoder], input_pool=input_pool,
+                         input_crop=input_crop)
         return ProjectedEncoder(trunk, proj_dim) if proj_dim > 0 else trunk
     if len(obs_shape) == 1:
         return MLPEncoder(obs_shape[0] * num_inputs, mlp_dims)
