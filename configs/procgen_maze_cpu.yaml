@@ -11,6 +11,8 @@ data:
 
 network:
   pixel_encoder: impala_small     # IMPALA (16, 32, 32) with 1 residual block a stack: ~2x cheaper
+  frame_crop: 40                  # the small mazes fill only the central 40x40 px of the 64x64 frame (the rest is
+                                  # always wall, tests/test_procgen_maze.py): the CNNs see those, ~1.8x faster steps
   encoder_proj_dim: 256           # dense layer after the CNN flatten (paper-scale: 512)
   channels_last: true             # NHWC convolutions, ~1.9x faster on these CPUs
   latent_dim: 10                  # phi in R^10, as the paper
@@ -29,10 +31,13 @@ agent:
                                   # (benchmarks/value_probe.py): 1e-3 learned the walls fastest of 5e-4, 1e-3, 2e-3
   scp_update_every: 8             # the SCPs (Eq. 6) on every 8th step, the value (Eq. 5) on every step:
                                   # the value is what learns slowly, and an SCP update costs more than a value one
+  max_grad_norm: 20.0             # clip each network's gradient norm (usual: 8-15): without it this recipe's value
+                                  # blew up at step ~9,400 (loss 1.5 -> 112, phi's spread 0.96 -> 0.29), and with it the
+                                  # value learned faster (test Spearman 0.898 against 0.851 at step 9,000). The references do not clip
   fast_coef: 3.0                  # C_f (Table 6; online phase)
 
 train:
-  steps: 5000                     # ~20 minutes at ~4 steps/s (batch 64, bf16) on 2 Zen 4 cores
+  steps: 8000                     # 16-19 minutes at 7-9 steps/s (batch 64, bf16, 40x40 crop) on 2 Zen 4 cores
   batch_size: 64                  # the batch of the value-only prototype that issue 4 cites
   seed: 0
   device: auto                    # cpu here; a GPU if present

@@ -143,6 +143,26 @@ def test_update_steps_every_network_and_moves_target_by_the_polyak_rate():
     assert agent.num_updates == 1
 
 
+@pytest.mark.parametrize("limit", [0.0, 1e-2, 1e6])
+def test_max_grad_norm_clips_what_each_optimizer_steps_and_logs_the_raw_norm(limit):
+    batch, _, _ = chain_batch(one_hot)
+    agent = state_agent(max_grad_norm=limit)
+    seen = {}
+    for name, opt in agent.optimizers.items():
+        def spy(*args, _name=name, _opt=opt, _step=opt.step, **kwargs):
+            grads = [p.grad for group in _opt.param_groups for p in group["params"] if p.grad is not None]
+            seen[_name] = torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g) for g in grads])).item()
+            return _step(*args, **kwargs)
+        opt.step = spy
+    out = agent.pretrain_update(batch)
+    assert set(seen) == set(agent.optimizers)
+    for name, norm in seen.items():
+        raw = out[f"grad_norm_{name}"]
+        assert raw > 1e-2  # the small limit does clip every network
+        expected = raw if limit == 0 or raw <= limit else limit
+        assert norm == pytest.approx(expected, rel=1e-3), name
+
+
 def test_scp_update_every_k_steps_the_planners_only_every_kth_update():
     batch, _, _ = chain_batch(one_hot)
     agent = state_agent(scp_update_every=3)

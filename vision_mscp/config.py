@@ -129,6 +129,9 @@ class AgentConfig:
     scp_update_every: int = 1
     """Pretraining: the SCP losses (Eq. 6) on every k-th gradient step only, the value's (Eq. 5) on every step.
     1 is Algorithm 3; CPU configs use k > 1, as the two SCPs cost most of a step and need fewer updates."""
+    max_grad_norm: float = 0.0
+    """Clip each network's gradient to this L2 norm before its optimiser step (0: no clipping, as the
+    references). The logged ``grad_norm_*`` figures are the norms before clipping."""
     value_n_step: int = 1
     """Value targets (Eq. 5) bootstrap from V(s_{t+n}, g) after n dataset steps of reward -1, stopping
     early at the goal's index or the episode's end. 1 is Eq. 5; n > 1 is our deviation for short CPU
@@ -158,6 +161,8 @@ class AgentConfig:
             raise ValueError(f"agent.awr_max_weight must be > 0, got {self.awr_max_weight}")
         if self.scp_update_every < 1:
             raise ValueError(f"agent.scp_update_every must be >= 1, got {self.scp_update_every}")
+        if self.max_grad_norm < 0:
+            raise ValueError(f"agent.max_grad_norm must be >= 0, got {self.max_grad_norm}")
         if self.value_n_step < 1:
             raise ValueError(f"agent.value_n_step must be >= 1, got {self.value_n_step}")
         if self.max_consecutive_nonfinite < 1:

@@ -16,8 +16,10 @@ dataset:                          # collected once and shared by every seed: the
 pretrain:                         # Algorithm 3, once a seed, shared by the methods of that seed
   config: ../procgen_maze_cpu.yaml  # pretraining YAML (relative to this file)
   # the settings the README's Table 2 was measured with (5,000 steps of batch 32 at lr 5e-4, both
-  # SCPs every step: the CPU config's defaults of then): one seed in about an hour
-  set: [train.steps=5000, train.batch_size=32, agent.lr=5.0e-4, agent.scp_update_every=1]
+  # SCPs every step, whole 64x64 frames, no gradient clipping: the CPU config's defaults of then): one
+  # seed in about an hour
+  set: [train.steps=5000, train.batch_size=32, agent.lr=5.0e-4, agent.scp_update_every=1, network.frame_crop=0,
+        agent.max_grad_norm=0.0]
                                   # (train.seed and data.path are the runner's)
 
 online:                           # Algorithm 2, once a method and seed, on that seed's pretraining

@@ -58,6 +58,21 @@ class GuardedOptimizers:
         )
         return True
 
+    def _clip_gradients(self, groups: dict[str, list[torch.nn.Parameter]], norms: dict[str, float]) -> None:
+        """Scale each group's gradients down to an L2 norm of ``agent.max_grad_norm`` (0: off).
+
+        ``norms`` are the groups' norms already measured for the logs ("grad_norm_<group>", before
+        clipping), so clipping costs one multiply per gradient of a group above the limit.
+        """
+        limit = self.cfg.max_grad_norm
+        if limit <= 0:
+            return
+        for name, params in groups.items():
+            norm = norms[f"grad_norm_{name}"]
+            if norm > limit:
+                grads = [p.grad for p in params if p.grad is not None]
+                torch._foreach_mul_(grads, limit / (norm + 1e-6))
+
     def optimizer_state_dict(self) -> dict[str, dict]:
         """{name: optimizer.state_dict()} for every optimizer."""
         return {name: opt.state_dict() for name, opt in self.optimizers.items()}

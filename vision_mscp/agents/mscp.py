@@ -397,6 +397,7 @@ class MSCPAgent(GuardedOptimizers, nn.Module):
                                 "lower agent.lr, check the dataset for NaN/Inf values, or try --set train.amp=false"):
             return out
 
+        self._clip_gradients(groups, out)
         for k in groups:
             self.optimizers[k].step()
         polyak_update(self.target_value_net, self.value_net, self.cfg.target_update_rate)  # Alg. 3, line 8

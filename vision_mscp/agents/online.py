@@ -471,6 +471,7 @@ class OnlineMSCP(GuardedOptimizers, nn.Module):
                                 "lower agent.lr or check the data for NaN/Inf values"):
             return out
 
+        self._clip_gradients({k: groups[k] for k in self.active}, out)
         for k in self.active:
             self.optimizers[k].step()
         if self.tune_value:  # Alg. 2 line 13
