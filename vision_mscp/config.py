@@ -66,8 +66,8 @@ class NetworkConfig:
     border never changes: the small mazes (5..9 tiles) fill only the central 40x40 px of a 64x64 world
     view. 0 is the references' network; c > 0 is a CPU-run option."""
     frame_pool: int = 1
-    """Frames only: average k x k pixel blocks before every CNN (2: 64x64 frames seen at 32x32, ~3x
-    cheaper steps). 1 is the references' network; k > 1 is a CPU-run option."""
+    """Frames only: average k x k pixel blocks before every CNN (2: 64x64 frames seen at 32x32, ~2.2x
+    faster value steps here, but the maze's one-pixel walls blur). 1 is the references' network."""
     channels_last: bool = True
     """Run the CNNs in torch.channels_last memory layout (same numbers, ~1.9x faster on CPU)."""
     mlp_encoder_dims: tuple[int, ...] = ()
@@ -134,8 +134,8 @@ class AgentConfig:
     references). The logged ``grad_norm_*`` figures are the norms before clipping."""
     value_n_step: int = 1
     """Value targets (Eq. 5) bootstrap from V(s_{t+n}, g) after n dataset steps of reward -1, stopping
-    early at the goal's index or the episode's end. 1 is Eq. 5; n > 1 is our deviation for short CPU
-    runs, where one-step bootstrapping propagates distances slowly (benchmarks/value_probe.py)."""
+    early at the goal's index or the episode's end. 1 is Eq. 5; n > 1 is not the paper's. On the CPU
+    maze config 4-step targets learned more slowly than 1-step ones (README, value-only probes)."""
     max_consecutive_nonfinite: int = 5
     """Stop with an error after this many gradient steps in a row with a NaN/Inf loss or gradient."""
     fast_coef: float = 3.0

@@ -70,8 +70,7 @@ class GuardedOptimizers:
         for name, params in groups.items():
             norm = norms[f"grad_norm_{name}"]
             if norm > limit:
-                grads = [p.grad for p in params if p.grad is not None]
-                torch._foreach_mul_(grads, limit / (norm + 1e-6))
+                torch.nn.utils.clip_grads_with_norm_(params, limit, torch.tensor(norm))
 
     def optimizer_state_dict(self) -> dict[str, dict]:
         """{name: optimizer.state_dict()} for every optimizer."""
