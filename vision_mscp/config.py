@@ -131,7 +131,7 @@ class AgentConfig:
     1 is Algorithm 3; CPU configs use k > 1, as the two SCPs cost most of a step and need fewer updates."""
     max_grad_norm: float = 0.0
     """Clip each network's gradient to this L2 norm before its optimiser step (0: no clipping, as the
-    references). The logged ``grad_norm_*`` figures are the norms before clipping."""
+    paper). The logged ``grad_norm_*`` figures are the norms before clipping."""
     value_n_step: int = 1
     """Value targets (Eq. 5) bootstrap from V(s_{t+n}, g) after n dataset steps of reward -1, stopping
     early at the goal's index or the episode's end. 1 is Eq. 5; n > 1 is not the paper's. On the CPU
