@@ -48,7 +48,7 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=300, help="frames per video")
     ap.add_argument("--size", type=int, default=256, help="source video side in pixels")
     ap.add_argument("--workers", type=int, nargs="+", default=[1, 2])
-    ap.add_argument("--repeats", type=int, default=2, help="best of N for each measurement")
+    ap.add_argument("--repeats", type=int, default=3, help="rounds; each measurement keeps its best")
     args = ap.parse_args()
 
     cv2.setNumThreads(1)  # one decoder thread, as in each ingest worker
@@ -58,32 +58,38 @@ def main() -> None:
         clip = smooth_frames(args.frames, args.size, args.size)
         paths = [write_video(tmp / f"v{i:02d}.mp4", np.roll(clip, i * 7, axis=2), fps=30) for i in range(args.files)]
         decode_only(paths[:1])  # warm the page cache and codec
-        n, t = min((decode_only(paths) for _ in range(args.repeats)), key=lambda r: r[1])
-        base = n / t
-        print(f"{'decode only (cv2, 1 process)':34s} {base:10,.0f} frames/s   1.00x")
-        # one worker with the per-worker threading of a pool (1 decoder thread, no overlap): the base
-        # of the parallel speed-up
         import data_tools.readers as readers
 
-        out = tmp / "ds-single"
-        t0 = time.perf_counter()
-        job_frames = 0
-        for i, p in enumerate(paths):
-            src = readers.Source("video", p)
-            job_frames += readers.decode_source(src, DecodeOptions(size=64), tmp / f"part{i}.npy", overlap=False,
-                                                decoder_threads=1).num_frames
-        single = job_frames / (time.perf_counter() - t0)
+        def single_thread() -> tuple[int, float]:
+            # one worker with the per-worker threading of a 2-worker pool on 2 cores (1 decoder
+            # thread, no overlap): the base of the parallel speed-up
+            t0, n = time.perf_counter(), 0
+            for i, p in enumerate(paths):
+                n += readers.decode_source(readers.Source("video", p), DecodeOptions(size=64), tmp / f"part{i}.npy",
+                                           overlap=False, decoder_threads=1).num_frames
+            return n, time.perf_counter() - t0
+
+        def run_ingest(w: int) -> tuple[int, float]:
+            out = tmp / f"ds-{w}"
+            shutil.rmtree(out, ignore_errors=True)
+            t0 = time.perf_counter()
+            s = ingest(paths, out, DecodeOptions(size=64), workers=w, progress=False)
+            return s.frames, time.perf_counter() - t0
+
+        # the measurements take turns, round after round, and each keeps its best round: the speed of
+        # shared cores drifts over seconds, and a drift then reaches every measurement alike
+        tasks = {"decode": lambda: decode_only(paths), "single": single_thread,
+                 **{f"w{w}": (lambda w=w: run_ingest(w)) for w in args.workers}}
+        best: dict[str, float] = {}
+        for _ in range(args.repeats):
+            for name, fn in tasks.items():
+                n, t = fn()
+                best[name] = max(best.get(name, 0.0), n / t)
+        base, single = best["decode"], best["single"]
+        print(f"{'decode only (cv2, 1 process)':34s} {base:10,.0f} frames/s   1.00x")
         print(f"{'decode+process, 1 thread (no write)':34s} {single:10,.0f} frames/s   {single / base:.2f}x")
         for w in args.workers:
-            best = None
-            for _ in range(args.repeats):
-                out = tmp / f"ds-{w}"
-                shutil.rmtree(out, ignore_errors=True)
-                t0 = time.perf_counter()
-                s = ingest(paths, out, DecodeOptions(size=64), workers=w, progress=False)
-                dt = time.perf_counter() - t0
-                best = dt if best is None else min(best, dt)
-            fps = s.frames / best
+            fps = best[f"w{w}"]
             print(f"{f'ingest --workers {w}':34s} {fps:10,.0f} frames/s   {fps / base:.2f}x of decode-only"
                   + (f", {fps / single:.2f}x of one single-threaded worker" if w > 1 else ""))
     finally:

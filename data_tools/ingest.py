@@ -84,11 +84,35 @@ class IngestSummary:
         }
 
 
-def _decode_job(args: tuple[Source, DecodeOptions, Path]) -> SourceResult:
+def available_cpus() -> int:
+    """CPUs this process may run on (its affinity mask where the OS has one)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def thread_plan(workers: int, cpus: int) -> tuple[bool, int]:
+    """(overlap, decoder_threads) for each of ``workers`` decoding processes on ``cpus`` cores.
+
+    A worker with two or more cores to itself decodes in a background thread while its main thread
+    processes frames (overlap), with FFmpeg on the cores left after the processing thread's; with
+    fewer, it does both in one thread. Measured on 2 cores (MPEG-4, 480x480 -> 64x64): one
+    worker decoded with one FFmpeg thread plus the processing thread ran ~15% faster than with
+    FFmpeg's default threads, which competed with the processing thread for the same two cores.
+    """
+    per_worker = max(1, cpus // max(1, workers))
+    if per_worker >= 2:
+        return True, per_worker - 1
+    return False, 1
+
+
+def _decode_job(args: tuple[Source, DecodeOptions, Path, bool, int]) -> SourceResult:
     import cv2
 
-    cv2.setNumThreads(1)  # one decoder per process; the pool provides the parallelism
-    return decode_source(*args, overlap=False, decoder_threads=1)
+    source, options, part, overlap, decoder_threads = args
+    cv2.setNumThreads(1)  # OpenCV's own pool (resize) off: the workers provide the parallelism
+    return decode_source(source, options, part, overlap=overlap, decoder_threads=decoder_threads)
 
 
 def _strip_message(exc: BaseException) -> str:
@@ -159,12 +183,14 @@ def ingest(
 
         try:
             if workers <= 1 or len(jobs) <= 1:
+                overlap, decoder_threads = thread_plan(1, available_cpus())
                 for i, job in enumerate(jobs):
-                    handle(i, lambda job=job: decode_source(*job))
+                    handle(i, lambda job=job: decode_source(*job, overlap=overlap, decoder_threads=decoder_threads))
             else:
+                overlap, decoder_threads = thread_plan(min(workers, len(jobs)), available_cpus())
                 ctx = mp.get_context("forkserver")
                 with cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
-                    futures = {pool.submit(_decode_job, job): i for i, job in enumerate(jobs)}
+                    futures = {pool.submit(_decode_job, (*job, overlap, decoder_threads)): i for i, job in enumerate(jobs)}
                     try:
                         for fut in cf.as_completed(futures):
                             handle(futures[fut], fut.result)

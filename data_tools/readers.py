@@ -337,8 +337,8 @@ def decode_source(source: Source, options: DecodeOptions, part_path: Path, overl
     """Decode and process one source into ``part_path`` (a .npy of uint8 (T, S, S, 3)).
 
     ``overlap`` decodes videos in a background thread while frames are processed, and FFmpeg's
-    decoder uses its own threads unless ``decoder_threads`` says how many: one worker keeps every
-    core busy that way. Parallel workers use one thread each instead (no overlap, 1 decoder thread).
+    decoder uses ``decoder_threads`` threads (None: FFmpeg's default). ``data_tools.ingest.thread_plan``
+    chooses both from the cores each worker has.
     """
     meta = _Meta()
     if source.kind == "video":

@@ -342,3 +342,13 @@ def test_preview_png_and_mp4(tmp_path):
     assert run_cli("preview", tmp_path / "ds", "--out", tmp_path / "v.mp4") == 0
     cap = cv2.VideoCapture(str(tmp_path / "v.mp4"))
     assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 40
+
+
+def test_thread_plan_overlaps_decoding_only_with_a_core_to_spare():
+    from data_tools.ingest import thread_plan
+
+    assert thread_plan(1, 2) == (True, 1)  # FFmpeg on one core, frame processing on the other
+    assert thread_plan(1, 16) == (True, 15)
+    assert thread_plan(2, 2) == (False, 1)  # each worker does both in one thread: no oversubscription
+    assert thread_plan(4, 8) == (True, 1)
+    assert thread_plan(8, 2) == (False, 1)
