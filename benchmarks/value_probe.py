@@ -101,9 +101,7 @@ def main() -> None:
     cfg = load_config(args.config, [*args.set, "agent.scp_update_every=1000000000"])
     ds = open_dataset(args.data)
     distribution = ds.info.get("extra", {}).get("collect", {}).get("distribution", "easy")
-    sampler = GoalSampler.from_dataset(ds, gamma=cfg.agent.discount, p_current=cfg.data.p_current,
-                                       p_future=cfg.data.p_future, p_random=cfg.data.p_random, seed=cfg.train.seed,
-                                       value_n_step=cfg.agent.value_n_step)
+    sampler = GoalSampler.from_dataset(ds, **cfg.goal_sampler_kwargs(), seed=cfg.train.seed)
     agent = MSCPAgent.from_config(cfg, obs_shape=ds.frame_shape)
     train_seeds = np.unique(np.asarray(ds.sidecar("level_id")))[:10]
     splits = {

@@ -327,6 +327,12 @@ class PretrainConfig:
         for f in dataclasses.fields(self):
             getattr(self, f.name).validate()
 
+    def goal_sampler_kwargs(self) -> dict[str, Any]:
+        """The goal-relabelling settings of ``GoalSampler`` and ``ReplayBuffer`` (all but the seed)."""
+        d, a = self.data, self.agent
+        return dict(gamma=a.discount, p_current=d.p_current, p_future=d.p_future, p_random=d.p_random,
+                    value_n_step=a.value_n_step)
+
 
 # ----------------------------------------------------------------------------- parsing
 

@@ -80,16 +80,14 @@ class TorchBatch:
     masks: torch.Tensor
     planner_goals: torch.Tensor
     targets: dict[int, torch.Tensor]
+    value_discounts: torch.Tensor
+    """(B,) discount of the value target's bootstrap: gamma, or gamma^m for n-step targets."""
     value_next_observations: torch.Tensor | None = None
-    """The value target's bootstrap state (``next_observations`` for one-step targets)."""
-    value_discounts: torch.Tensor | None = None
-    """(B,) discount of that bootstrap: gamma, or gamma^m for n-step targets."""
+    """The value target's bootstrap state (None: ``next_observations``, the one-step target's)."""
 
     def __post_init__(self) -> None:
         if self.value_next_observations is None:
             self.value_next_observations = self.next_observations
-        if self.value_discounts is None:
-            raise ValueError("TorchBatch.value_discounts is required")
 
     def __len__(self) -> int:
         return self.observations.shape[0]

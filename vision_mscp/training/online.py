@@ -234,10 +234,8 @@ def online(
         observations = training_observations(dataset, cfg.data.observations)
         if tuple(observations.shape[1:]) != obs_shape:
             raise UserError(f"{dataset.root}: observations {observations.shape[1:]} differ from the agent's {obs_shape}")
-        offline_sampler = GoalSampler(observations, dataset.episodes, gamma=cfg.agent.discount,
-                                      p_current=cfg.data.p_current, p_future=cfg.data.p_future,
-                                      p_random=cfg.data.p_random, seed=seed * 1000 + 17,
-                                      value_n_step=cfg.agent.value_n_step)
+        offline_sampler = GoalSampler(observations, dataset.episodes, **cfg.goal_sampler_kwargs(),
+                                      seed=seed * 1000 + 17)
         if spec.policy_data == "offline":  # the oracle: the ONLY reader of ground-truth actions
             offline_actions = np.asarray(dataset.sidecar("actions"))
 
@@ -246,8 +244,7 @@ def online(
     replay = ReplayBuffer(
         o.replay_capacity, obs_shape, o.num_envs, obs_dtype=np.uint8 if len(obs_shape) == 3 else np.float32,
         action_shape=action_shape, action_dtype=np.int64 if not action_shape else np.float32,
-        gamma=cfg.agent.discount, p_current=cfg.data.p_current, p_future=cfg.data.p_future,
-        p_random=cfg.data.p_random, seed=seed * 1000 + 29, value_n_step=cfg.agent.value_n_step,
+        **cfg.goal_sampler_kwargs(), seed=seed * 1000 + 29,
     )
     # every input checked (pretrained run, dataset, env): only now is RUN2 written
     run_dir.mkdir(parents=True, exist_ok=True)

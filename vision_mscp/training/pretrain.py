@@ -154,9 +154,7 @@ def pretrain(
     # ---- data, agent, optimisers
     seed_everything(cfg.train.seed + dinfo.rank)
     sampler = GoalSampler(
-        observations, dataset.episodes, gamma=cfg.agent.discount, p_current=cfg.data.p_current,
-        p_future=cfg.data.p_future, p_random=cfg.data.p_random, seed=cfg.train.seed * 1000 + dinfo.rank,
-        value_n_step=cfg.agent.value_n_step,
+        observations, dataset.episodes, **cfg.goal_sampler_kwargs(), seed=cfg.train.seed * 1000 + dinfo.rank
     )
     agent = MSCPAgent.from_config(cfg, observations.shape[1:], device=device)
     if dinfo.world_size > 1:
