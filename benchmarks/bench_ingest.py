@@ -2,16 +2,24 @@
 
     .venv/bin/python benchmarks/bench_ingest.py [--files 8] [--frames 300] [--size 256] [--workers 1 2]
 
-Prints decode-only frames/s (cv2.VideoCapture.read in a loop, one process), ingest frames/s
-(decode + colour conversion + area resize to 64x64 + write + sha256) for each worker count, and
-their ratios. Target (issue 2): ingest with 1 worker >= 0.8x decode-only; near-linear speed-up
-with workers (up to the number of cores).
+Prints, in frames/s:
+- decode only: cv2.VideoCapture.read in a loop, one process, OpenCV's defaults (the issue's base);
+- decode only in N processes at once, each on its share of the files with one decoder thread,
+  against one such process: what these cores allow, so that a shortfall of ingest can be told
+  apart from a machine that does not scale;
+- ingest on one core (``ingest(..., workers=1, cpus=1)``: decode and process in one thread, then
+  write and sha256): the base of the speed-up with workers, the same work as every run below;
+- ingest --workers N: the whole command (decode, crop, area resize to 64x64, write, sha256);
+- where one frame's time goes (one thread): decoding it, each resize step, and the serial tail
+  of an ingest (copying the decoded parts into frames.npy and hashing it, after the last file).
+Target (issue 2): ingest with 1 worker >= 0.8x decode-only; near-linear speed-up with workers
+(up to the number of cores).
 """
 
 from __future__ import annotations
 
 import argparse
-import os
+import multiprocessing as mp
 import shutil
 import sys
 import tempfile
@@ -24,22 +32,64 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from synthetic import smooth_frames, write_video  # noqa: E402
 
-from data_tools.ingest import ingest  # noqa: E402
+import data_tools.ingest as ingest_mod  # noqa: E402
+from data_tools.frames import process_frame  # noqa: E402
+from data_tools.ingest import available_cpus, ingest  # noqa: E402
 from data_tools.readers import DecodeOptions  # noqa: E402
 
 
-def decode_only(paths: list[Path]) -> tuple[int, float]:
-    t0 = time.perf_counter()
+def decode_only(paths: list[Path]) -> int:
+    """Frames decoded by plain OpenCV (the issue's baseline)."""
     n = 0
     for p in paths:
         cap = cv2.VideoCapture(str(p), cv2.CAP_FFMPEG)
-        while True:
-            ok, _ = cap.read()
-            if not ok:
-                break
+        while cap.read()[0]:
             n += 1
         cap.release()
-    return n, time.perf_counter() - t0
+    return n
+
+
+def _decode_one_thread(paths: list[Path]) -> int:
+    cv2.setNumThreads(1)
+    n = 0
+    for p in paths:
+        cap = cv2.VideoCapture(str(p), cv2.CAP_FFMPEG, [cv2.CAP_PROP_N_THREADS, 1])
+        while cap.read()[0]:
+            n += 1
+        cap.release()
+    return n
+
+
+def timed(fn) -> float:
+    """frames/s of one call of ``fn`` (which returns its frame count)."""
+    t0 = time.perf_counter()
+    n = fn()
+    return n / (time.perf_counter() - t0)
+
+
+def per_call_us(fn, n: int = 200) -> float:
+    fn()
+    t0 = time.perf_counter()
+    for _ in range(n):
+        fn()
+    return (time.perf_counter() - t0) / n * 1e6
+
+
+def frame_costs(frame: np.ndarray, size: int = 64) -> list[tuple[str, float]]:
+    """us per call of each resize step of data_tools.frames for one BGR frame, OpenCV on one thread."""
+    r = cv2.resize
+    steps, f = [], frame
+    while f.shape[0] >= 2 * size and f.shape[0] % 2 == 0:
+        half = f.shape[0] // 2
+        steps.append((f"halve {f.shape[0]}->{half} (INTER_LINEAR at exactly 1/2)",
+                      per_call_us(lambda f=f, half=half: r(f, (half, half), interpolation=cv2.INTER_LINEAR))))
+        f = r(f, (half, half), interpolation=cv2.INTER_LINEAR)
+    if f.shape[0] != size:
+        steps.append((f"INTER_AREA {f.shape[0]}->{size}", per_call_us(lambda: r(f, (size, size), interpolation=cv2.INTER_AREA))))
+    steps.append(("process_frame (all of it)", per_call_us(lambda: process_frame(frame, size, bgr=True))))
+    steps.append((f"one INTER_AREA {frame.shape[0]}->{size}, for comparison",
+                  per_call_us(lambda: r(frame, (size, size), interpolation=cv2.INTER_AREA), n=30)))
+    return steps
 
 
 def main() -> None:
@@ -51,48 +101,70 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3, help="rounds; each measurement keeps its best")
     args = ap.parse_args()
 
-    cv2.setNumThreads(1)  # one decoder thread, as in each ingest worker
     tmp = Path(tempfile.mkdtemp(prefix="bench-ingest-"))
+    parallel = sorted({w for w in args.workers if w > 1})
+    pools = {w: mp.get_context("forkserver").Pool(w) for w in parallel}  # started before any timing
     try:
-        print(f"machine: {os.cpu_count()} cores; {args.files} mp4 files x {args.frames} frames at {args.size}x{args.size}")
+        print(f"machine: {available_cpus()} cores; {args.files} mp4 files x {args.frames} frames at {args.size}x{args.size}")
         clip = smooth_frames(args.frames, args.size, args.size)
         paths = [write_video(tmp / f"v{i:02d}.mp4", np.roll(clip, i * 7, axis=2), fps=30) for i in range(args.files)]
         decode_only(paths[:1])  # warm the page cache and codec
-        import data_tools.readers as readers
+        for w, pool in pools.items():
+            pool.map(_decode_one_thread, [paths[:1]] * w)  # and the pools' imports
 
-        def single_thread() -> tuple[int, float]:
-            # one worker with the per-worker threading of a 2-worker pool on 2 cores (1 decoder
-            # thread, no overlap): the base of the parallel speed-up
-            t0, n = time.perf_counter(), 0
-            for i, p in enumerate(paths):
-                n += readers.decode_source(readers.Source("video", p), DecodeOptions(size=64), tmp / f"part{i}.npy",
-                                           overlap=False, decoder_threads=1).num_frames
-            return n, time.perf_counter() - t0
-
-        def run_ingest(w: int) -> tuple[int, float]:
-            out = tmp / f"ds-{w}"
+        def run_ingest(w: int, cpus: int | None = None) -> int:
+            out = tmp / f"ds-{w}-{cpus}"
             shutil.rmtree(out, ignore_errors=True)
-            t0 = time.perf_counter()
-            s = ingest(paths, out, DecodeOptions(size=64), workers=w, progress=False)
-            return s.frames, time.perf_counter() - t0
+            return ingest(paths, out, DecodeOptions(size=64), workers=w, progress=False, cpus=cpus).frames
 
         # the measurements take turns, round after round, and each keeps its best round: the speed of
         # shared cores drifts over seconds, and a drift then reaches every measurement alike
-        tasks = {"decode": lambda: decode_only(paths), "single": single_thread,
-                 **{f"w{w}": (lambda w=w: run_ingest(w)) for w in args.workers}}
+        tasks = {"decode": lambda: decode_only(paths), "decode 1t": lambda: _decode_one_thread(paths),
+                 "one core": lambda: run_ingest(1, cpus=1)}
+        for w, pool in pools.items():
+            tasks[f"decode x{w}"] = lambda w=w, pool=pool: sum(pool.map(_decode_one_thread, [paths[i::w] for i in range(w)]))
+        for w in args.workers:
+            tasks[f"w{w}"] = lambda w=w: run_ingest(w)
         best: dict[str, float] = {}
         for _ in range(args.repeats):
             for name, fn in tasks.items():
-                n, t = fn()
-                best[name] = max(best.get(name, 0.0), n / t)
-        base, single = best["decode"], best["single"]
-        print(f"{'decode only (cv2, 1 process)':34s} {base:10,.0f} frames/s   1.00x")
-        print(f"{'decode+process, 1 thread (no write)':34s} {single:10,.0f} frames/s   {single / base:.2f}x")
+                best[name] = max(best.get(name, 0.0), timed(fn))
+        base, one_core = best["decode"], best["one core"]
+        print(f"{'decode only, 1 process, 1 decoder thread':40s} {best['decode 1t']:10,.0f} frames/s   {best['decode 1t'] / base:.2f}x")
+        print(f"{'decode only (cv2, 1 process)':40s} {base:10,.0f} frames/s   1.00x")
+        for w in parallel:
+            fps = best[f"decode x{w}"]
+            print(f"{f'decode only, {w} processes at once':40s} {fps:10,.0f} frames/s   {fps / base:.2f}x"
+                  f" ({fps / best['decode 1t']:.2f}x of one process with one decoder thread)")
+        print(f"{'ingest on one core (1 thread)':40s} {one_core:10,.0f} frames/s   {one_core / base:.2f}x")
         for w in args.workers:
             fps = best[f"w{w}"]
-            print(f"{f'ingest --workers {w}':34s} {fps:10,.0f} frames/s   {fps / base:.2f}x of decode-only"
-                  + (f", {fps / single:.2f}x of one single-threaded worker" if w > 1 else ""))
+            print(f"{f'ingest --workers {w}':40s} {fps:10,.0f} frames/s   {fps / base:.2f}x of decode-only"
+                  + (f", {fps / one_core:.2f}x of ingest on one core" if w > 1 else ""))
+        cv2.setNumThreads(1)
+        first = cv2.VideoCapture(str(paths[0]), cv2.CAP_FFMPEG).read()[1]
+        print(f"one {args.size}x{args.size} frame, one thread: decode {1e6 / best['decode 1t']:.0f} us")
+        for name, us in frame_costs(first):
+            print(f"  {name:52s} {us:6.0f} us")
+        tail, real_write = [], ingest_mod._write
+
+        def timed_write(*a, **k):
+            t0 = time.perf_counter()
+            try:
+                return real_write(*a, **k)
+            finally:
+                tail.append(time.perf_counter() - t0)
+
+        ingest_mod._write = timed_write
+        t0 = time.perf_counter()
+        run_ingest(max(args.workers))
+        total = time.perf_counter() - t0
+        ingest_mod._write = real_write
+        print(f"serial tail of one ingest --workers {max(args.workers)} (parts -> frames.npy, sha256, fsync): "
+              f"{tail[0]:.2f} s of {total:.2f} s")
     finally:
+        for pool in pools.values():
+            pool.terminate()
         shutil.rmtree(tmp, ignore_errors=True)
 
 

@@ -122,7 +122,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="frame rate of image folders and arrays (videos carry their own)")
     p.add_argument("--max-episode-len", type=_positive_int, default=None, metavar="L",
                    help="split episodes longer than L frames")
-    p.add_argument("--workers", type=_positive_int, default=1, metavar="N", help="decode N files in parallel (default 1)")
+    p.add_argument("--workers", type=_positive_int, default=1, metavar="N",
+                   help="decode N files at once, in threads (default 1); with cores to spare, each file is "
+                        "decoded in a thread of its own while its frames are processed, so one worker already "
+                        "keeps 2 cores busy")
     p.add_argument("--append", action="store_true", help="add the recordings to the existing dataset DIR (atomically)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing dataset DIR")
     p.add_argument("--skip-bad", action="store_true",

@@ -1,6 +1,7 @@
 """``data-tools ingest``: recordings in, one passive dataset out, atomically.
 
-Sources are decoded (in parallel with ``workers > 1``) into part files in a hidden temporary
+Sources are decoded (in parallel with ``workers > 1``: threads of this process, since OpenCV,
+FFmpeg, Pillow and hashlib release the GIL while they work) into part files in a hidden temporary
 folder beside the output; the parts are then streamed, in source order, into a
 :class:`~vision_mscp.data.DatasetWriter`, which moves the finished dataset into place. Any
 failure removes the temporaries and leaves an existing dataset untouched.
@@ -10,14 +11,15 @@ from __future__ import annotations
 
 import concurrent.futures as cf
 import errno
-import multiprocessing as mp
 import os
 import shutil
+import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cv2
 import numpy as np
 from tqdm import tqdm
 
@@ -93,9 +95,9 @@ def available_cpus() -> int:
 
 
 def thread_plan(workers: int, cpus: int) -> tuple[bool, int]:
-    """(overlap, decoder_threads) for each of ``workers`` decoding processes on ``cpus`` cores.
+    """(overlap, decoder_threads) for each of ``workers`` decoding threads on ``cpus`` cores.
 
-    A worker with two or more cores to itself decodes in a background thread while its main thread
+    A worker with two or more cores to itself decodes in a background thread while its own thread
     processes frames (overlap), with FFmpeg on the cores left after the processing thread's; with
     fewer, it does both in one thread. Measured on 2 cores (MPEG-4, 480x480 -> 64x64): one
     worker decoded with one FFmpeg thread plus the processing thread ran ~15% faster than with
@@ -105,14 +107,6 @@ def thread_plan(workers: int, cpus: int) -> tuple[bool, int]:
     if per_worker >= 2:
         return True, per_worker - 1
     return False, 1
-
-
-def _decode_job(args: tuple[Source, DecodeOptions, Path, bool, int]) -> SourceResult:
-    import cv2
-
-    source, options, part, overlap, decoder_threads = args
-    cv2.setNumThreads(1)  # OpenCV's own pool (resize) off: the workers provide the parallelism
-    return decode_source(source, options, part, overlap=overlap, decoder_threads=decoder_threads)
 
 
 def _strip_message(exc: BaseException) -> str:
@@ -130,9 +124,13 @@ def ingest(
     skip_bad: bool = False,
     progress: bool = True,
     on_result: Callable[[SourceResult], None] | None = None,
+    cpus: int | None = None,
 ) -> IngestSummary:
     """Ingest recordings into the dataset directory ``out``; returns a summary.
 
+    ``workers`` files are decoded at once, each in a thread of this process, on ``cpus`` cores
+    (default: the cores this process may run on; :func:`thread_plan` shares them out). OpenCV's
+    own thread pool is off (``cv2.setNumThreads(1)``) while ingest runs and is restored after.
     Raises :class:`UserError` (one line naming the file) on bad input unless ``skip_bad``.
     """
     t0 = time.perf_counter()
@@ -181,24 +179,32 @@ def ingest(
             bar.update(1)
             bar.set_postfix(frames=frames_done, skipped=len(summary.skipped))
 
+        parallel = max(1, min(workers, len(jobs)))
+        overlap, decoder_threads = thread_plan(parallel, available_cpus() if cpus is None else max(1, cpus))
+        cancel = threading.Event()  # set on the first failure: the other threads stop at their next frame
+
+        def decode(job: tuple[Source, DecodeOptions, Path]) -> SourceResult:
+            return decode_source(*job, overlap=overlap, decoder_threads=decoder_threads, cancel=cancel)
+
+        cv2_threads = cv2.getNumThreads()
+        cv2.setNumThreads(1)  # OpenCV's own pool (resize) off: thread_plan has already shared out the cores
         try:
-            if workers <= 1 or len(jobs) <= 1:
-                overlap, decoder_threads = thread_plan(1, available_cpus())
+            if parallel == 1:
                 for i, job in enumerate(jobs):
-                    handle(i, lambda job=job: decode_source(*job, overlap=overlap, decoder_threads=decoder_threads))
+                    handle(i, lambda job=job: decode(job))
             else:
-                overlap, decoder_threads = thread_plan(min(workers, len(jobs)), available_cpus())
-                ctx = mp.get_context("forkserver")
-                with cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
-                    futures = {pool.submit(_decode_job, (*job, overlap, decoder_threads)): i for i, job in enumerate(jobs)}
+                with cf.ThreadPoolExecutor(max_workers=parallel, thread_name_prefix="ingest") as pool:
+                    futures = {pool.submit(decode, job): i for i, job in enumerate(jobs)}
                     try:
                         for fut in cf.as_completed(futures):
                             handle(futures[fut], fut.result)
                     except BaseException:
+                        cancel.set()
                         for f in futures:
                             f.cancel()
                         raise
         finally:
+            cv2.setNumThreads(cv2_threads)
             bar.close()
 
         good = [r for r in results if r is not None]

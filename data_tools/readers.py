@@ -40,6 +40,10 @@ class BadSourceError(UserError):
     """One recording cannot be read; the message names the file and the problem."""
 
 
+class DecodeCancelled(Exception):
+    """Raised inside :func:`decode_source` when its ``cancel`` event is set (another file failed)."""
+
+
 @dataclass(frozen=True)
 class Source:
     """One recording: a video file, an image folder or an array file."""
@@ -333,12 +337,13 @@ def _split_lengths(total: int, boundaries: Sequence[int], max_len: int | None) -
 
 
 def decode_source(source: Source, options: DecodeOptions, part_path: Path, overlap: bool = True,
-                  decoder_threads: int | None = None) -> SourceResult:
+                  decoder_threads: int | None = None, cancel: threading.Event | None = None) -> SourceResult:
     """Decode and process one source into ``part_path`` (a .npy of uint8 (T, S, S, 3)).
 
     ``overlap`` decodes videos in a background thread while frames are processed, and FFmpeg's
     decoder uses ``decoder_threads`` threads (None: FFmpeg's default). ``data_tools.ingest.thread_plan``
-    chooses both from the cores each worker has.
+    chooses both from the cores each worker has. Once ``cancel`` is set, the next frame raises
+    :class:`DecodeCancelled` and the part file is removed.
     """
     meta = _Meta()
     if source.kind == "video":
@@ -358,6 +363,8 @@ def decode_source(source: Source, options: DecodeOptions, part_path: Path, overl
     try:
         batch: list[np.ndarray] = []
         for i, raw in enumerate(frames):
+            if cancel is not None and cancel.is_set():
+                raise DecodeCancelled(f"{where}: cancelled")
             if selector is None:
                 src_fps = meta.source_fps or options.source_fps
                 try:

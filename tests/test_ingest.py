@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import errno
 import json
+import time
 
 import cv2
 import numpy as np
@@ -172,6 +173,69 @@ def test_workers_give_the_same_dataset(tmp_path):
     two = open_dataset(ingest([tmp_path / "rec"], tmp_path / "two", workers=2, progress=False).out)
     np.testing.assert_array_equal(one.frames[:], two.frames[:])
     assert [s["path"] for s in one.info["sources"]] == [s["path"] for s in two.info["sources"]]
+
+
+
+def test_a_failure_stops_the_other_workers_and_leaves_nothing(tmp_path, monkeypatch):
+    """With two workers, the first bad file cancels the file still decoding in the other thread."""
+    from data_tools import readers
+
+    np.save(tmp_path / "a_slow.npy", index_frames(400, size=8))
+    (tmp_path / "b_bad.npy").write_bytes(b"corrupt")
+    real_process = readers.process_frame
+
+    def slow_process(*a, **k):  # 400 frames at 10 ms: 4 s unless the failure stops it
+        time.sleep(0.01)
+        return real_process(*a, **k)
+
+    ended: list[str] = []
+    real_decode = readers.decode_source
+
+    def spy_decode(source, *a, **k):
+        try:
+            res = real_decode(source, *a, **k)
+        except readers.DecodeCancelled:
+            ended.append(f"{source.path.name} cancelled")
+            raise
+        except readers.BadSourceError:
+            ended.append(f"{source.path.name} bad")
+            raise
+        ended.append(f"{source.path.name} done")
+        return res
+
+    monkeypatch.setattr(readers, "process_frame", slow_process)
+    monkeypatch.setattr(ingest_mod, "decode_source", spy_decode)
+    with pytest.raises(UserError, match="b_bad.npy"):
+        ingest([tmp_path / "a_slow.npy", tmp_path / "b_bad.npy"], tmp_path / "ds", DecodeOptions(size=8),
+               workers=2, progress=False)
+    assert sorted(ended) == ["a_slow.npy cancelled", "b_bad.npy bad"]  # the slow file never finished
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a_slow.npy", "b_bad.npy"]  # no parts, no dataset
+
+
+def test_decode_source_stops_when_cancelled_and_removes_its_part(tmp_path):
+    import threading
+
+    from data_tools.readers import DecodeCancelled, Source, decode_source
+
+    np.save(tmp_path / "a.npy", index_frames(5, size=8))
+    cancel = threading.Event()
+    part = tmp_path / "part.npy"
+    assert decode_source(Source("array", tmp_path / "a.npy"), DecodeOptions(size=8), part, cancel=cancel).num_frames == 5
+    cancel.set()
+    with pytest.raises(DecodeCancelled):
+        decode_source(Source("array", tmp_path / "a.npy"), DecodeOptions(size=8), part, cancel=cancel)
+    assert not part.exists()
+
+
+def test_ingest_restores_opencv_threads(tmp_path):
+    np.save(tmp_path / "a.npy", index_frames(5, size=8))
+    before = cv2.getNumThreads()
+    cv2.setNumThreads(2)
+    try:
+        ingest([tmp_path / "a.npy"], tmp_path / "ds", DecodeOptions(size=8), progress=False)
+        assert cv2.getNumThreads() == 2
+    finally:
+        cv2.setNumThreads(before)
 
 
 # ---------------------------------------------------------------- bad input: one line, non-zero exit, nothing written
