@@ -9,6 +9,8 @@ Prints, in frames/s:
   apart from a machine that does not scale;
 - ingest on one core (``ingest(..., workers=1, cpus=1)``: decode and process in one thread, then
   write and sha256): the base of the speed-up with workers, the same work as every run below;
+- decode and process in one thread without the write (``decode_source`` in a loop): the base
+  this script used before, for comparison with earlier figures;
 - ingest --workers N: the whole command (decode, crop, area resize to 64x64, write, sha256);
 - where one frame's time goes (one thread): decoding it, each resize step, and the serial tail
   of an ingest (copying the decoded parts into frames.npy and hashing it, after the last file).
@@ -35,7 +37,7 @@ from synthetic import smooth_frames, write_video  # noqa: E402
 import data_tools.ingest as ingest_mod  # noqa: E402
 from data_tools.frames import process_frame  # noqa: E402
 from data_tools.ingest import available_cpus, ingest  # noqa: E402
-from data_tools.readers import DecodeOptions  # noqa: E402
+from data_tools.readers import DecodeOptions, Source, decode_source  # noqa: E402
 
 
 def decode_only(paths: list[Path]) -> int:
@@ -67,12 +69,16 @@ def timed(fn) -> float:
     return n / (time.perf_counter() - t0)
 
 
-def per_call_us(fn, n: int = 200) -> float:
+def per_call_us(fn, n: int = 200, rounds: int = 5) -> float:
+    """us per call of ``fn``: the best of ``rounds`` rounds of ``n // rounds`` calls (shared cores drift)."""
     fn()
-    t0 = time.perf_counter()
-    for _ in range(n):
-        fn()
-    return (time.perf_counter() - t0) / n * 1e6
+    best = float("inf")
+    for _ in range(rounds):
+        t0 = time.perf_counter()
+        for _ in range(max(1, n // rounds)):
+            fn()
+        best = min(best, (time.perf_counter() - t0) / max(1, n // rounds))
+    return best * 1e6
 
 
 def frame_costs(frame: np.ndarray, size: int = 64) -> list[tuple[str, float]]:
@@ -117,10 +123,15 @@ def main() -> None:
             shutil.rmtree(out, ignore_errors=True)
             return ingest(paths, out, DecodeOptions(size=64), workers=w, progress=False, cpus=cpus).frames
 
+        def decode_and_process() -> int:
+            cv2.setNumThreads(1)
+            return sum(decode_source(Source("video", p), DecodeOptions(size=64), tmp / f"part{i}.npy",
+                                     overlap=False, decoder_threads=1).num_frames for i, p in enumerate(paths))
+
         # the measurements take turns, round after round, and each keeps its best round: the speed of
         # shared cores drifts over seconds, and a drift then reaches every measurement alike
         tasks = {"decode": lambda: decode_only(paths), "decode 1t": lambda: _decode_one_thread(paths),
-                 "one core": lambda: run_ingest(1, cpus=1)}
+                 "one core": lambda: run_ingest(1, cpus=1), "no write": decode_and_process}
         for w, pool in pools.items():
             tasks[f"decode x{w}"] = lambda w=w, pool=pool: sum(pool.map(_decode_one_thread, [paths[i::w] for i in range(w)]))
         for w in args.workers:
@@ -137,10 +148,12 @@ def main() -> None:
             print(f"{f'decode only, {w} processes at once':40s} {fps:10,.0f} frames/s   {fps / base:.2f}x"
                   f" ({fps / best['decode 1t']:.2f}x of one process with one decoder thread)")
         print(f"{'ingest on one core (1 thread)':40s} {one_core:10,.0f} frames/s   {one_core / base:.2f}x")
+        print(f"{'decode+process in 1 thread, no write':40s} {best['no write']:10,.0f} frames/s   {best['no write'] / base:.2f}x")
         for w in args.workers:
             fps = best[f"w{w}"]
             print(f"{f'ingest --workers {w}':40s} {fps:10,.0f} frames/s   {fps / base:.2f}x of decode-only"
-                  + (f", {fps / one_core:.2f}x of ingest on one core" if w > 1 else ""))
+                  + (f", {fps / one_core:.2f}x of ingest on one core ({fps / best['no write']:.2f}x of the no-write loop)"
+                     if w > 1 else ""))
         cv2.setNumThreads(1)
         first = cv2.VideoCapture(str(paths[0]), cv2.CAP_FFMPEG).read()[1]
         print(f"one {args.size}x{args.size} frame, one thread: decode {1e6 / best['decode 1t']:.0f} us")
