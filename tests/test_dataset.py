@@ -116,3 +116,36 @@ def test_episode_boundaries_must_tile_frames(tmp_path):
     np.save(ds.root / "episodes.npy", np.array([[0, 5], [6, 13]], np.int64))
     with pytest.raises(DatasetError, match="do not tile"):
         open_dataset(ds.root)
+
+
+def dead_pid() -> int:
+    """The pid of a process that has ended (and been reaped)."""
+    import subprocess
+    import sys
+
+    proc = subprocess.Popen([sys.executable, "-c", "pass"])
+    proc.wait()
+    return proc.pid
+
+
+def test_the_next_write_removes_temporaries_of_ended_processes_only(tmp_path):
+    import os
+
+    from vision_mscp.atomic import _host_tag, atomic_write_text, make_temp_dir_beside
+
+    host, dead = _host_tag(), dead_pid()
+    stale_dir = tmp_path / f".tmp-ds.{host}-{dead}.abc123"
+    stale_dir.mkdir()
+    (stale_dir / "frames.npy").write_bytes(b"x" * 100)
+    stale_file = tmp_path / f".tmp-info.json.{host}-{dead}.zz9"
+    stale_file.write_text("{")
+    alive = tmp_path / f".tmp-ds.{host}-{os.getpid()}.live01"  # a write in progress in a live process
+    other_host = tmp_path / f".tmp-ds.otherhost-{dead}.abc123"  # another machine on a shared disk
+    other_name = tmp_path / f".tmp-ds2.{host}-{dead}.abc123"  # another output's: left to its own writes
+    for d in (alive, other_host, other_name):
+        d.mkdir()
+    new = make_temp_dir_beside(tmp_path / "ds")
+    assert not stale_dir.exists() and stale_file.exists()
+    assert alive.exists() and other_host.exists() and other_name.exists() and new.exists()
+    atomic_write_text(tmp_path / "info.json", "{}")
+    assert not stale_file.exists() and (tmp_path / "info.json").read_text() == "{}"

@@ -212,6 +212,33 @@ def test_a_failure_stops_the_other_workers_and_leaves_nothing(tmp_path, monkeypa
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a_slow.npy", "b_bad.npy"]  # no parts, no dataset
 
 
+def test_a_killed_ingest_leaves_no_dataset_and_the_next_run_cleans_up(tmp_path):
+    """SIGKILL mid-ingest: no dataset appears; the rerun removes the killed run's temporaries."""
+    import signal
+    import subprocess
+    import sys
+
+    np.save(tmp_path / "a.npy", index_frames(400, size=8))
+    slow = ("import sys, time, data_tools.readers as r; f = r.process_frame; "
+            "r.process_frame = lambda *a, **k: (time.sleep(0.05), f(*a, **k))[1]; "
+            "from data_tools.cli import main; sys.exit(main(sys.argv[1:]))")
+    proc = subprocess.Popen([sys.executable, "-c", slow, "ingest", str(tmp_path / "a.npy"), "--out",
+                             str(tmp_path / "ds"), "--size", "8", "-q"])
+    try:
+        deadline = time.monotonic() + 60
+        while not any((p / "000000.npy").exists() for p in tmp_path.glob(".tmp-ds-parts.*")):
+            assert proc.poll() is None and time.monotonic() < deadline, "the ingest never started decoding"
+            time.sleep(0.05)
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+    assert not (tmp_path / "ds").exists()
+    assert [p.name for p in tmp_path.glob(".tmp-*")]  # what the killed run left behind
+    ingest([tmp_path / "a.npy"], tmp_path / "ds", DecodeOptions(size=8), progress=False)
+    assert open_dataset(tmp_path / "ds").num_frames == 400
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.npy", "ds"]
+
+
 def test_decode_source_stops_when_cancelled_and_removes_its_part(tmp_path):
     import threading
 

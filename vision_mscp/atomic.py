@@ -1,7 +1,9 @@
 """Atomic file and directory writes: write to a temporary path in the same folder, then rename.
 
 A reader never sees a half-written file, and a process killed mid-write leaves the previous
-version in place (plus, at worst, a hidden temporary that the next write cleans up).
+version in place, plus, at worst, a hidden temporary. Each temporary's name carries the host and
+process that made it (``.tmp-NAME.HOST-PID.RANDOM``), and the next write of ``NAME`` in the same
+folder removes those whose process has ended (:func:`remove_stale_temporaries`).
 """
 
 from __future__ import annotations
@@ -11,13 +13,62 @@ import ctypes
 import ctypes.util
 import json
 import os
+import re
 import shutil
+import socket
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 _TMP_PREFIX = ".tmp-"
+
+
+def _host_tag() -> str:
+    return re.sub(r"[^A-Za-z0-9_]", "_", socket.gethostname()) or "host"
+
+
+def _temp_prefix(name: str) -> str:
+    """Prefix of this process's temporaries for ``name``: ``.tmp-NAME.HOST-PID.``."""
+    return f"{_TMP_PREFIX}{name}.{_host_tag()}-{os.getpid()}."
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # alive, owned by another user
+        return True
+    return True
+
+
+def remove_stale_temporaries(path: str | os.PathLike) -> list[Path]:
+    """Remove the temporaries for ``path`` left in its folder by processes of this host that ended.
+
+    Returns what was removed. Temporaries of live processes (this one included) and of other
+    hosts (a shared filesystem) are left alone.
+    """
+    path = Path(path)
+    pattern = re.compile(rf"^{re.escape(_TMP_PREFIX + path.name)}\.(?P<host>[A-Za-z0-9_]+)-(?P<pid>\d+)\.[A-Za-z0-9_]+(\.[A-Za-z0-9_]+)?$")
+    removed = []
+    host = _host_tag()
+    try:
+        entries = list(os.scandir(path.parent))
+    except FileNotFoundError:
+        return removed
+    for entry in entries:
+        m = pattern.match(entry.name)
+        if not m or m["host"] != host or _pid_alive(int(m["pid"])):
+            continue
+        target = Path(entry.path)
+        with contextlib.suppress(FileNotFoundError):
+            if entry.is_dir(follow_symlinks=False):
+                shutil.rmtree(target)
+            else:
+                target.unlink()
+            removed.append(target)
+    return removed
 
 
 def _default_mode(directory: bool = False) -> int:
@@ -31,7 +82,8 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
     """Write ``data`` to ``path`` atomically (fsync, then rename over the old file)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=_TMP_PREFIX + path.name + ".", dir=path.parent)
+    remove_stale_temporaries(path)
+    fd, tmp = tempfile.mkstemp(prefix=_temp_prefix(path.name), dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data)
@@ -64,7 +116,8 @@ def atomic_output_file(path: str | os.PathLike) -> Iterator[Path]:
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.parent / f"{_TMP_PREFIX}{os.getpid()}-{path.name}"
+    remove_stale_temporaries(path)
+    tmp = path.parent / f"{_temp_prefix(path.name)}{os.urandom(4).hex()}{path.suffix}"  # keeps the suffix writers look at
     try:
         yield tmp
         os.replace(tmp, path)
@@ -78,7 +131,8 @@ def make_temp_dir_beside(path: str | os.PathLike) -> Path:
     """A fresh hidden directory in the same parent as ``path`` (same filesystem, so renames are atomic)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    return Path(tempfile.mkdtemp(prefix=f"{_TMP_PREFIX}{path.name}.", dir=path.parent))
+    remove_stale_temporaries(path)
+    return Path(tempfile.mkdtemp(prefix=_temp_prefix(path.name), dir=path.parent))
 
 
 _RENAME_EXCHANGE = 2
@@ -110,7 +164,7 @@ def replace_dir(new_dir: str | os.PathLike, target: str | os.PathLike) -> None:
     if _renameat2_exchange(new_dir, target):
         shutil.rmtree(new_dir)  # new_dir now holds the old contents
         return
-    aside = Path(tempfile.mkdtemp(prefix=f"{_TMP_PREFIX}old-{target.name}.", dir=target.parent))
+    aside = Path(tempfile.mkdtemp(prefix=_temp_prefix(target.name), dir=target.parent))
     os.rmdir(aside)
     os.rename(target, aside)
     os.rename(new_dir, target)
