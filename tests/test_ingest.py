@@ -239,6 +239,31 @@ def test_a_killed_ingest_leaves_no_dataset_and_the_next_run_cleans_up(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.npy", "ds"]
 
 
+def test_ctrl_c_stops_every_worker_and_leaves_nothing(tmp_path):
+    """SIGINT during a two-worker ingest: exit 130 soon, and no dataset, parts or temporaries."""
+    import signal
+    import subprocess
+    import sys
+
+    for name in ("a", "b"):
+        np.save(tmp_path / f"{name}.npy", index_frames(400, size=8))
+    slow = ("import sys, time, data_tools.readers as r; f = r.process_frame; "  # 400 frames x 50 ms: 20 s each
+            "r.process_frame = lambda *a, **k: (time.sleep(0.05), f(*a, **k))[1]; "
+            "from data_tools.cli import main; sys.exit(main(sys.argv[1:]))")
+    proc = subprocess.Popen([sys.executable, "-c", slow, "ingest", str(tmp_path / "a.npy"), str(tmp_path / "b.npy"),
+                             "--out", str(tmp_path / "ds"), "--size", "8", "--workers", "2", "-q"])
+    try:
+        deadline = time.monotonic() + 60
+        while len(list(tmp_path.glob(".tmp-ds-parts.*/*.npy"))) < 2:  # both workers are decoding
+            assert proc.poll() is None and time.monotonic() < deadline, "the ingest never started decoding"
+            time.sleep(0.05)
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(timeout=15) == 130  # far less than the 20 s a worker would need to finish
+    finally:
+        proc.kill()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.npy", "b.npy"]
+
+
 def test_decode_source_stops_when_cancelled_and_removes_its_part(tmp_path):
     import threading
 
