@@ -16,6 +16,11 @@ Prints, in frames/s:
   of an ingest (copying the decoded parts into frames.npy and hashing it, after the last file).
 Target (issue 2): ingest with 1 worker >= 0.8x decode-only; near-linear speed-up with workers
 (up to the number of cores).
+
+``--gil-share`` (needs ``pip install py-spy``) also samples one single-threaded decode loop and
+prints the share of its busy time that holds the GIL. Workers are threads of one process, so that
+share is what limits them on a machine with many cores: n workers keep the GIL busy for about
+n times that share.
 """
 
 from __future__ import annotations
@@ -23,6 +28,7 @@ from __future__ import annotations
 import argparse
 import multiprocessing as mp
 import shutil
+import subprocess
 import sys
 import tempfile
 import time
@@ -98,6 +104,41 @@ def frame_costs(frame: np.ndarray, size: int = 64) -> list[tuple[str, float]]:
     return steps
 
 
+_DECODE_LOOP = """
+import sys, time
+from pathlib import Path
+import cv2
+from data_tools.readers import DecodeOptions, Source, decode_source
+cv2.setNumThreads(1)
+paths, tmp, seconds = [Path(p) for p in sys.argv[3:]], Path(sys.argv[1]), float(sys.argv[2])
+print("ready", flush=True)
+t0 = time.time()
+while time.time() - t0 < seconds:
+    for i, p in enumerate(paths):
+        decode_source(Source("video", p), DecodeOptions(size=64), tmp / f"gil{i}.npy", overlap=False, decoder_threads=1)
+"""
+
+
+def gil_share(paths: list[Path], tmp: Path, seconds: float = 5.0) -> float:
+    """Share of py-spy samples of a busy single-threaded decode loop that hold the GIL."""
+    counts = []
+    for gil in (False, True):
+        proc = subprocess.Popen([sys.executable, "-c", _DECODE_LOOP, str(tmp), str(seconds + 3), *map(str, paths)],
+                                stdout=subprocess.PIPE, text=True)
+        try:
+            assert proc.stdout.readline().strip() == "ready"
+            time.sleep(0.5)
+            raw = tmp / f"spy-{gil}.txt"
+            subprocess.run(["py-spy", "record", "-p", str(proc.pid), "-d", str(int(seconds)), "-r", "200", "-f", "raw",
+                            "--nonblocking", "-o", str(raw), *(["--gil"] if gil else [])],
+                           check=True, capture_output=True)
+            counts.append(sum(int(line.rsplit(" ", 1)[1]) for line in raw.read_text().splitlines() if line.strip()))
+        finally:
+            proc.kill()
+            proc.wait()
+    return counts[1] / max(1, counts[0])
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--files", type=int, default=8)
@@ -105,7 +146,10 @@ def main() -> None:
     ap.add_argument("--size", type=int, default=256, help="source video side in pixels")
     ap.add_argument("--workers", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--repeats", type=int, default=3, help="rounds; each measurement keeps its best")
+    ap.add_argument("--gil-share", action="store_true", help="also measure the GIL share of decoding (needs py-spy)")
     args = ap.parse_args()
+    if args.gil_share and shutil.which("py-spy") is None:
+        sys.exit("bench_ingest.py: --gil-share needs py-spy on PATH; run: .venv/bin/pip install py-spy")
 
     tmp = Path(tempfile.mkdtemp(prefix="bench-ingest-"))
     parallel = sorted({w for w in args.workers if w > 1})
@@ -175,6 +219,10 @@ def main() -> None:
         ingest_mod._write = real_write
         print(f"serial tail of one ingest --workers {max(args.workers)} (parts -> frames.npy, sha256, fsync): "
               f"{tail[0]:.2f} s of {total:.2f} s")
+        if args.gil_share:
+            share = gil_share(paths, tmp)
+            print(f"GIL held in {share:.1%} of a decoding thread's busy samples (py-spy): about "
+                  f"{1 / max(share, 1e-9):.0f} worker threads would keep it busy all the time, a ceiling on their speed-up")
     finally:
         for pool in pools.values():
             pool.terminate()
