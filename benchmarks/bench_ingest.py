@@ -119,9 +119,10 @@ while time.time() - t0 < seconds:
 """
 
 
-def gil_share(paths: list[Path], tmp: Path, seconds: float = 5.0) -> float:
-    """Share of py-spy samples of a busy single-threaded decode loop that hold the GIL."""
-    counts = []
+def gil_share(paths: list[Path], tmp: Path, seconds: float = 5.0) -> tuple[float, dict[str, float]]:
+    """Share of py-spy samples of a busy single-threaded decode loop that hold the GIL, and how
+    that share splits over the functions ``decode_source`` calls."""
+    counts, where = [], {}
     for gil in (False, True):
         proc = subprocess.Popen([sys.executable, "-c", _DECODE_LOOP, str(tmp), str(seconds + 3), *map(str, paths)],
                                 stdout=subprocess.PIPE, text=True)
@@ -132,11 +133,20 @@ def gil_share(paths: list[Path], tmp: Path, seconds: float = 5.0) -> float:
             subprocess.run(["py-spy", "record", "-p", str(proc.pid), "-d", str(int(seconds)), "-r", "200", "-f", "raw",
                             "--nonblocking", "-o", str(raw), *(["--gil"] if gil else [])],
                            check=True, capture_output=True)
-            counts.append(sum(int(line.rsplit(" ", 1)[1]) for line in raw.read_text().splitlines() if line.strip()))
+            total = 0
+            for line in raw.read_text().splitlines():
+                if not line.strip():
+                    continue
+                stack, n = line.rsplit(" ", 1)
+                total += int(n)
+                frames = [f.split(" ")[0] for f in stack.split(";")]
+                callee = frames[frames.index("decode_source") + 1] if "decode_source" in frames[:-1] else "other"
+                where[callee] = where.get(callee, 0) + int(n) * gil
+            counts.append(total)
         finally:
             proc.kill()
             proc.wait()
-    return counts[1] / max(1, counts[0])
+    return counts[1] / max(1, counts[0]), {k: v / max(1, counts[1]) for k, v in where.items() if v}
 
 
 def main() -> None:
@@ -220,9 +230,10 @@ def main() -> None:
         print(f"serial tail of one ingest --workers {max(args.workers)} (parts -> frames.npy, sha256, fsync): "
               f"{tail[0]:.2f} s of {total:.2f} s")
         if args.gil_share:
-            share = gil_share(paths, tmp)
+            share, where = gil_share(paths, tmp)
             print(f"GIL held in {share:.1%} of a decoding thread's busy samples (py-spy): about "
                   f"{1 / max(share, 1e-9):.0f} worker threads would keep it busy all the time, a ceiling on their speed-up")
+            print("  of which: " + ", ".join(f"{k} {v:.0%}" for k, v in sorted(where.items(), key=lambda kv: -kv[1])))
     finally:
         for pool in pools.values():
             pool.terminate()
