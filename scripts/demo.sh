@@ -3,16 +3,17 @@
 #   record frame-only maze videos -> ingest them into a passive dataset -> look at it ->
 #   pretrain MSCP (value + fast and slow SCPs) -> score it with ground truth -> online
 #   fine-tuning (Eq. 12) -> evaluate on training and held-out levels -> pictures -> theory.
-# Everything lands in demo_out/. Pass --quick for a ~3-minute run (default: ~12 minutes).
-# The tiny network and a few minutes of CPU check the pipeline; they do not make a good agent
-# (for measured results see the README's "Measured figures").
+# Everything lands in demo_out/. Pass --quick for a smoke run of a few minutes (default: ~10 minutes
+# after the set-up). Five minutes of pretraining with the CPU recipe (configs/procgen_maze_cpu.yaml)
+# and a minute online check the pipeline; they do not make a good agent (the README's "Measured
+# figures" has the results of longer runs).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
 export MUJOCO_GL="${MUJOCO_GL:-egl}"
 PY=.venv/bin
 OUT=demo_out
-STEPS=1500; LEVELS=20; EPISODES=60; ONLINE_STEPS=3200
+STEPS=3000; LEVELS=20; EPISODES=60; ONLINE_STEPS=3200
 if [ "${1:-}" = "--quick" ]; then STEPS=150; LEVELS=5; EPISODES=10; ONLINE_STEPS=1600; fi
 rm -rf "$OUT"; mkdir -p "$OUT"
 t0=$(date +%s)
@@ -27,9 +28,9 @@ $PY/data-tools check "$OUT/dataset"
 $PY/data-tools inspect "$OUT/dataset"
 $PY/data-tools preview "$OUT/dataset" --out "$OUT/dataset_preview.png"
 
-echo; echo "== 3. pretrain MSCP on the frames ($STEPS steps, configs/tiny_cpu.yaml)"
-$PY/vision-mscp pretrain --config configs/tiny_cpu.yaml --dataset "$OUT/dataset" --out "$OUT/pretrain" \
-  --set train.steps="$STEPS" --set train.log_every=50 --set train.checkpoint_every=500
+echo; echo "== 3. pretrain MSCP on the frames ($STEPS steps of the CPU recipe, configs/procgen_maze_cpu.yaml)"
+$PY/vision-mscp pretrain --config configs/procgen_maze_cpu.yaml --dataset "$OUT/dataset" --out "$OUT/pretrain" \
+  --set train.steps="$STEPS" --set train.log_every=250 --set train.checkpoint_every=1000
 
 echo; echo "== 4. score pretraining with maze ground truth the training never saw"
 $PY/vision-mscp eval-pretrain --run "$OUT/pretrain" --test-levels 10 --pairs 1000 --scp-pairs 100
