@@ -3,7 +3,7 @@
 #   record frame-only maze videos -> ingest them into a passive dataset -> look at it ->
 #   pretrain MSCP (value + fast and slow SCPs) -> score it with ground truth -> online
 #   fine-tuning (Eq. 12) -> evaluate on training and held-out levels -> pictures -> theory.
-# Everything lands in demo_out/. Pass --quick for a smoke run of a few minutes (default: ~10 minutes
+# Everything lands in demo_out/. Pass --quick for a smoke run of about a minute (default: ~10 minutes
 # after the set-up). Five minutes of pretraining with the CPU recipe (configs/procgen_maze_cpu.yaml)
 # and a minute online check the pipeline; they do not make a good agent (the README's "Measured
 # figures" has the results of longer runs).
