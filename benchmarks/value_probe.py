@@ -76,9 +76,7 @@ def supervised_update(agent: MSCPAgent, batch, true_distance: TrueDistance) -> f
     s, g = tb.observations[keep], tb.value_goals[keep]
     opt = agent.optimizers["value"]
     opt.zero_grad(set_to_none=True)
-    with agent._autocast():
-        v = agent.value_net(agent._obs(s), agent._pair(g, s))
-    loss = (v.float() - target).pow(2).mean()
+    loss = (agent.value_heads(s, g) - target).pow(2).mean()
     loss.backward()
     opt.step()
     return loss.item()

@@ -216,6 +216,28 @@ def test_plan_returns_renormalised_latents():
     torch.testing.assert_close(torch.linalg.vector_norm(phi, dim=-1), torch.full((5,), math.sqrt(10)))
 
 
+def test_value_heads_give_every_head_with_gradients_into_the_value_network_only():
+    batch, t, g = chain_batch(render)
+    agent = pixel_agent()
+    heads = agent.value_heads(batch.observations, batch.value_goals)
+    assert heads.shape == (NetworkConfig().value_num_heads, len(t))
+    assert heads.requires_grad and not torch.allclose(heads[0], heads[1])  # the heads are initialised apart
+    torch.testing.assert_close(agent.value(batch.observations, batch.value_goals), heads.detach().mean(dim=0))
+    # A supervised loss of one's own trains the value through them: V regressed onto minus the distance.
+    target = torch.as_tensor(-(g - t), dtype=torch.float32)
+    opt = agent.optimizers["value"]
+    losses = []
+    for _ in range(60):
+        opt.zero_grad(set_to_none=True)
+        loss = (agent.value_heads(batch.observations, batch.value_goals) - target).pow(2).mean()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    assert losses[-1] < 0.2 * losses[0]
+    assert all(p.grad is None for p in agent.slow_scp.parameters())
+    assert all(p.grad is None for p in agent.fast_scp.parameters())
+
+
 def test_channels_last_agent_computes_the_same_as_default_layout():
     batch, _, _ = chain_batch(render)
     a_cl, a_default = pixel_agent(seed=1, channels_last=True), pixel_agent(seed=1, channels_last=False)

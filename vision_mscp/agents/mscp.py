@@ -270,13 +270,20 @@ class MSCPAgent(GuardedOptimizers, nn.Module):
 
     # ------------------------------------------------------------------ inference
 
-    @torch.no_grad()
-    def value(self, s: Any, g: Any) -> torch.Tensor:
-        """V(s, g), the mean of the value heads: (B,) float32. No gradient."""
+    def value_heads(self, s: Any, g: Any) -> torch.Tensor:
+        """V_k(s, g) of every value head: (heads, B) float32, with gradients (for losses of your own).
+
+        ``s`` and ``g`` are raw observations (uint8 NHWC frames or float vectors), numpy or torch.
+        """
         s, g = self._as_tensor(s, "s"), self._as_tensor(g, "g")
         with self._autocast():
             v = self.value_net(self._obs(s), self._pair(g, s))
-        return v.float().mean(dim=0)
+        return v.float()
+
+    @torch.no_grad()
+    def value(self, s: Any, g: Any) -> torch.Tensor:
+        """V(s, g), the mean of the value heads: (B,) float32. No gradient."""
+        return self.value_heads(s, g).mean(dim=0)
 
     @torch.no_grad()
     def goal_rep(self, g: Any, s: Any) -> torch.Tensor:
