@@ -143,10 +143,10 @@ def test_update_steps_every_network_and_moves_target_by_the_polyak_rate():
     assert agent.num_updates == 1
 
 
-@pytest.mark.parametrize("limit", [0.0, 1e-2, 1e6])
-def test_max_grad_norm_clips_what_each_optimizer_steps_and_logs_the_raw_norm(limit):
+@pytest.mark.parametrize(("limit", "scp_limit"), [(0.0, -1.0), (1e-2, -1.0), (1e6, -1.0), (1e-2, 0.0), (0.0, 1e-2)])
+def test_max_grad_norm_clips_what_each_optimizer_steps_and_logs_the_raw_norm(limit, scp_limit):
     batch, _, _ = chain_batch(one_hot)
-    agent = state_agent(max_grad_norm=limit)
+    agent = state_agent(max_grad_norm=limit, scp_max_grad_norm=scp_limit)
     seen = {}
     for name, opt in agent.optimizers.items():
         def spy(*args, _name=name, _opt=opt, _step=opt.step, **kwargs):
@@ -159,7 +159,8 @@ def test_max_grad_norm_clips_what_each_optimizer_steps_and_logs_the_raw_norm(lim
     for name, norm in seen.items():
         raw = out[f"grad_norm_{name}"]
         assert raw > 1e-2  # the small limit does clip every network
-        expected = raw if limit == 0 or raw <= limit else limit
+        own = scp_limit if name.endswith("_scp") and scp_limit >= 0 else limit  # negative: as the value's
+        expected = raw if own == 0 or raw <= own else own
         assert norm == pytest.approx(expected, rel=1e-3), name
 
 

@@ -59,17 +59,18 @@ class GuardedOptimizers:
         return True
 
     def _clip_gradients(self, groups: dict[str, list[torch.nn.Parameter]], norms: dict[str, float]) -> None:
-        """Scale each group's gradients down to an L2 norm of ``agent.max_grad_norm`` (0: off).
+        """Scale each group's gradients down to an L2 norm of ``agent.max_grad_norm`` (0: off), or of
+        ``agent.scp_max_grad_norm`` for the SCPs' groups when that is not negative.
 
         ``norms`` are the groups' norms already measured for the logs ("grad_norm_<group>", before
         clipping), so clipping costs one multiply per gradient of a group above the limit.
         """
-        limit = self.cfg.max_grad_norm
-        if limit <= 0:
-            return
         for name, params in groups.items():
+            limit = self.cfg.max_grad_norm
+            if name in ("slow_scp", "fast_scp") and self.cfg.scp_max_grad_norm >= 0:
+                limit = self.cfg.scp_max_grad_norm
             norm = norms[f"grad_norm_{name}"]
-            if norm > limit:
+            if limit > 0 and norm > limit:
                 torch.nn.utils.clip_grads_with_norm_(params, limit, torch.tensor(norm))
 
     def optimizer_state_dict(self) -> dict[str, dict]:
