@@ -134,7 +134,8 @@ class AgentConfig:
     paper). The logged ``grad_norm_*`` figures are the norms before clipping."""
     scp_max_grad_norm: float = -1.0
     """The same clip for the slow and fast SCPs only (0: no clipping; negative: ``max_grad_norm``).
-    The SCPs' gradients (norms of 20-150 on the CPU maze config) are larger than the value's."""
+    The SCPs' gradients (norms of 20-150 on the CPU maze config) are larger than the value's; leaving
+    them unclipped there changed the SCPs' metrics little (README, "Pretraining quality")."""
     value_n_step: int = 1
     """Value targets (Eq. 5) bootstrap from V(s_{t+n}, g) after n dataset steps of reward -1, stopping
     early at the goal's index or the episode's end. 1 is Eq. 5; n > 1 is not the paper's. On the CPU
