@@ -242,7 +242,7 @@ class OnlineMSCP(GuardedOptimizers, nn.Module):
         with torch.no_grad():
             vt = base.target_value_net(base._obs(torch.cat([s1, s])), base._pair(torch.cat([g, g]), torch.cat([s1, s])))
         vt = vt.float()
-        v = base.value_net(base._obs(s), base._pair(g, s)).float()
+        v = base.value_heads(s, g)  # under the caller's autocast, as every online loss
         losses, info, start = [], {}, 0
         for name, part, expectile in parts:
             rows = slice(start, start + len(part))
