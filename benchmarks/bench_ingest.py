@@ -12,8 +12,11 @@ Prints, in frames/s:
 - decode and process in one thread without the write (``decode_source`` in a loop): the base
   this script used before, for comparison with earlier figures;
 - ingest --workers N: the whole command (decode, crop, area resize to 64x64, write, sha256);
-- where one frame's time goes (one thread): decoding it, each resize step, and the serial tail
-  of an ingest (copying the decoded parts into frames.npy and hashing it, after the last file).
+- where one frame's time goes (one thread): OpenCV's decode with and without its BGR conversion,
+  PyAV's decode, ingest's fit in FFmpeg's filter graph, and the old OpenCV fit; then the serial
+  tail of an ingest (copying the decoded parts into frames.npy and hashing it, after the last file).
+Ingest decodes with PyAV (FFmpeg) and fits frames in FFmpeg's filter graph; the base stays plain
+OpenCV decoding, as the issue asks.
 Target (issue 2): ingest with 1 worker >= 0.8x decode-only; near-linear speed-up with workers
 (up to the number of cores).
 
@@ -87,21 +90,64 @@ def per_call_us(fn, n: int = 200, rounds: int = 5) -> float:
     return best * 1e6
 
 
-def frame_costs(frame: np.ndarray, size: int = 64) -> list[tuple[str, float]]:
-    """us per call of each resize step of data_tools.frames for one BGR frame, OpenCV on one thread."""
-    r = cv2.resize
-    steps, f = [], frame
-    while f.shape[0] >= 2 * size and f.shape[0] % 2 == 0:
-        half = f.shape[0] // 2
-        steps.append((f"halve {f.shape[0]}->{half} (INTER_LINEAR at exactly 1/2)",
-                      per_call_us(lambda f=f, half=half: r(f, (half, half), interpolation=cv2.INTER_LINEAR))))
-        f = r(f, (half, half), interpolation=cv2.INTER_LINEAR)
-    if f.shape[0] != size:
-        steps.append((f"INTER_AREA {f.shape[0]}->{size}", per_call_us(lambda: r(f, (size, size), interpolation=cv2.INTER_AREA))))
-    steps.append(("process_frame (all of it)", per_call_us(lambda: process_frame(frame, size, bgr=True))))
-    steps.append((f"one INTER_AREA {frame.shape[0]}->{size}, for comparison",
-                  per_call_us(lambda: r(frame, (size, size), interpolation=cv2.INTER_AREA), n=30)))
-    return steps
+def frame_costs(path: Path, size: int = 64) -> list[tuple[str, float]]:
+    """us per frame of each step, one thread: OpenCV's decode (and its BGR conversion), PyAV's
+    decode, ingest's fit in FFmpeg's filter graph, and the old cv2 fit it replaced."""
+    import av
+
+    from data_tools.frames import VideoFrameFitter
+
+    def opencv(grab_only: bool) -> float:
+        cap = cv2.VideoCapture(str(path), cv2.CAP_FFMPEG, [cv2.CAP_PROP_N_THREADS, 1])
+        t0, n = time.perf_counter(), 0
+        while cap.grab() if grab_only else cap.read()[0]:
+            n += 1
+        return (time.perf_counter() - t0) / max(1, n) * 1e6
+
+    def pyav(fit: bool) -> float:
+        fitter = VideoFrameFitter(size)
+        with av.open(str(path)) as container:
+            stream = container.streams.video[0]
+            stream.codec_context.thread_count = 1
+            t0, n = time.perf_counter(), 0
+            for frame in container.decode(stream):
+                if fit:
+                    fitter(frame)
+                n += 1
+        return (time.perf_counter() - t0) / max(1, n) * 1e6
+
+    bgr = cv2.VideoCapture(str(path), cv2.CAP_FFMPEG).read()[1]
+    best = {k: min(fn() for _ in range(3)) for k, fn in
+            {"cv grab": lambda: opencv(True), "cv read": lambda: opencv(False),
+             "av": lambda: pyav(False), "av fit": lambda: pyav(True)}.items()}
+    return [
+        ("OpenCV: decode (grab)", best["cv grab"]),
+        ("OpenCV: decode + BGR conversion (read)", best["cv read"]),
+        ("PyAV: decode", best["av"]),
+        ("PyAV: decode + ingest's fit (FFmpeg filter graph)", best["av fit"]),
+        ("  so the fit alone", best["av fit"] - best["av"]),
+        ("old fit of OpenCV's BGR frame (process_frame, cached frame)",
+         per_call_us(lambda: process_frame(bgr, size, bgr=True))),
+    ]
+
+
+def decode_and_fit(paths: list[Path], threads: int, size: int = 64) -> int:
+    """Frames decoded by PyAV on ``threads`` FFmpeg threads and fitted as ingest fits them."""
+    import av
+
+    from data_tools.frames import VideoFrameFitter
+
+    n = 0
+    for p in paths:
+        fitter = VideoFrameFitter(size)
+        with av.open(str(p)) as container:
+            stream = container.streams.video[0]
+            stream.codec_context.thread_count = threads
+            stream.codec_context.thread_type = "AUTO" if threads > 1 else "SLICE"
+            for frame in container.decode(stream):
+                fitter(frame)
+                n += 1
+    return n
 
 
 _DECODE_LOOP = """
@@ -115,7 +161,7 @@ print("ready", flush=True)
 t0 = time.time()
 while time.time() - t0 < seconds:
     for i, p in enumerate(paths):
-        decode_source(Source("video", p), DecodeOptions(size=64), tmp / f"gil{i}.npy", overlap=False, decoder_threads=1)
+        decode_source(Source("video", p), DecodeOptions(size=64), tmp / f"gil{i}.npy", decoder_threads=1)
 """
 
 
@@ -156,6 +202,8 @@ def main() -> None:
     ap.add_argument("--size", type=int, default=256, help="source video side in pixels")
     ap.add_argument("--workers", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--repeats", type=int, default=3, help="rounds; each measurement keeps its best")
+    ap.add_argument("--thread-sweep", type=int, nargs="*", metavar="T",
+                    help="also time decode + fit in one worker on T FFmpeg threads (default 1 2 3 4 5)")
     ap.add_argument("--gil-share", action="store_true", help="also measure the GIL share of decoding (needs py-spy)")
     args = ap.parse_args()
     if args.gil_share and shutil.which("py-spy") is None:
@@ -180,7 +228,7 @@ def main() -> None:
         def decode_and_process() -> int:
             cv2.setNumThreads(1)
             return sum(decode_source(Source("video", p), DecodeOptions(size=64), tmp / f"part{i}.npy",
-                                     overlap=False, decoder_threads=1).num_frames for i, p in enumerate(paths))
+                                     decoder_threads=1).num_frames for i, p in enumerate(paths))
 
         # the measurements take turns, round after round, and each keeps its best round: the speed of
         # shared cores drifts over seconds, and a drift then reaches every measurement alike
@@ -190,6 +238,9 @@ def main() -> None:
             tasks[f"decode x{w}"] = lambda w=w, pool=pool: sum(pool.map(_decode_one_thread, [paths[i::w] for i in range(w)]))
         for w in args.workers:
             tasks[f"w{w}"] = lambda w=w: run_ingest(w)
+        sweep = (args.thread_sweep or [1, 2, 3, 4, 5]) if args.thread_sweep is not None else []
+        for t in sweep:
+            tasks[f"t{t}"] = lambda t=t: decode_and_fit(paths, t)
         best: dict[str, float] = {}
         for _ in range(args.repeats):
             for name, fn in tasks.items():
@@ -208,11 +259,13 @@ def main() -> None:
             print(f"{f'ingest --workers {w}':40s} {fps:10,.0f} frames/s   {fps / base:.2f}x of decode-only"
                   + (f", {fps / one_core:.2f}x of ingest on one core ({fps / best['no write']:.2f}x of the no-write loop)"
                      if w > 1 else ""))
+        for t in sweep:
+            print(f"{f'decode + fit, one worker, {t} FFmpeg thread(s)':40s} {best[f't{t}']:10,.0f} frames/s   "
+                  f"{best[f't{t}'] / base:.2f}x of decode-only")
         cv2.setNumThreads(1)
-        first = cv2.VideoCapture(str(paths[0]), cv2.CAP_FFMPEG).read()[1]
-        print(f"one {args.size}x{args.size} frame, one thread: decode {1e6 / best['decode 1t']:.0f} us")
-        for name, us in frame_costs(first):
-            print(f"  {name:52s} {us:6.0f} us")
+        print(f"one {args.size}x{args.size} frame, one thread, in a loop over one file:")
+        for name, us in frame_costs(paths[0]):
+            print(f"  {name:62s} {us:6.0f} us")
         tail, real_write = [], ingest_mod._write
 
         def timed_write(*a, **k):

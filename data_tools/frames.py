@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from fractions import Fraction
+
 import cv2
 import numpy as np
 
@@ -140,3 +142,114 @@ class TimeSelector:
         if source_fps is None:
             return None
         return source_fps / self.ratio if self.ratio else source_fps / self.stride
+
+
+class VideoFrameFitter:
+    """Decoded video frames (``av.VideoFrame``) -> (size, size, 3) RGB uint8, inside FFmpeg.
+
+    An FFmpeg filter graph turns the frame upright (its display-matrix rotation, as players and
+    OpenCV do), centre-crops or pads it to a square (like :func:`fit_square`), area-resizes it
+    (libswscale's ``area``) and converts it to RGB, all in one pass over the decoder's own YUV
+    planes and without the GIL. With ``size=None`` it only turns the frame upright and converts
+    it, at native size. Where OpenCV takes ~115 us to convert a 480x480 frame to BGR and
+    :func:`process_frame` ~145 us more to fit it, this takes ~70-130 us for both
+    (``benchmarks/bench_ingest.py``). It is also closer to the recorded frames (see
+    ``tests/test_ingest.py::test_video_frames_are_as_close_to_the_recording_as_opencv_decoding``).
+    The graph is built for the first frame and rebuilt when the size, pixel format or rotation
+    changes.
+    """
+
+    def __init__(self, size: int | None, fit: str = "crop"):
+        if fit not in FIT_MODES:
+            raise ValueError(f"fit must be one of {FIT_MODES}, got {fit!r}")
+        self.size, self.fit = size, fit
+        self._key: tuple | None = None
+        self._graph = None
+
+    def filters(self, width: int, height: int, rotation: int) -> list[tuple[str, str]]:
+        """The filter chain, as (filter, arguments) pairs, for a frame of this geometry."""
+        chain: list[tuple[str, str]] = []
+        turn = round(rotation) % 360  # the display matrix's angle, counter-clockwise
+        if turn == 90:
+            chain.append(("transpose", "cclock"))
+        elif turn == 270:
+            chain.append(("transpose", "clock"))
+        elif turn == 180:
+            chain += [("hflip", ""), ("vflip", "")]
+        if turn in (90, 270):
+            width, height = height, width
+        if self.size is None or self.needs_numpy_fit(width, height):
+            chain.append(("format", "rgb24"))
+            return chain
+        side = min(width, height) if self.fit == "crop" else max(width, height)
+        # Area averaging over full-resolution chroma: closer to the recorded frames than OpenCV's
+        # BGR frames through process_frame (43 dB against 40 dB on our maze videos).
+        flags = "area+full_chroma_int+accurate_rnd"
+        if self.fit == "crop":
+            if width != height:
+                chain.append(("crop", f"w={side}:h={side}"))  # centred by default
+            chain += [("scale", f"w={self.size}:h={self.size}:flags={flags}"), ("format", "rgb24")]
+        else:  # shrink the whole frame, then pad it with black bars in RGB
+            w, h = (max(1, round(v * self.size / side)) for v in (width, height))
+            chain += [("scale", f"w={w}:h={h}:flags={flags}"), ("format", "rgb24")]
+            if (w, h) != (self.size, self.size):
+                chain.append(("pad", f"w={self.size}:h={self.size}:x=(ow-iw)/2:y=(oh-ih)/2:color=black"))
+        return chain
+        side = min(width, height) if self.fit == "crop" else max(width, height)
+        # Shrinking: area averaging over full-resolution chroma, closer to the recorded frames than
+        # OpenCV's BGR frames through process_frame (43 dB against 40 dB on our maze videos). At the
+        # same size: the bicubic chroma OpenCV converts with (the same pixels); larger: bilinear,
+        # as cv2.INTER_AREA enlarges.
+        flags = ("area+full_chroma_int+accurate_rnd" if side > self.size
+                 else "bicubic" if side == self.size else "bilinear")
+        if self.fit == "crop":
+            if width != height:
+                chain.append(("crop", f"w={side}:h={side}"))  # centred by default
+            chain += [("scale", f"w={self.size}:h={self.size}:flags={flags}"), ("format", "rgb24")]
+        else:  # shrink the whole frame, then pad it with black bars in RGB
+            w, h = (max(1, round(v * self.size / side)) for v in (width, height))
+            chain += [("scale", f"w={w}:h={h}:flags={flags}"), ("format", "rgb24")]
+            if (w, h) != (self.size, self.size):
+                chain.append(("pad", f"w={self.size}:h={self.size}:x=(ow-iw)/2:y=(oh-ih)/2:color=black"))
+        return chain
+
+    def needs_numpy_fit(self, width: int, height: int) -> bool:
+        """Frames no larger than ``size`` (after the square fit) are only converted in FFmpeg, with
+        the bicubic chroma OpenCV converts with, and fitted by :func:`fit_square` as before."""
+        side = min(width, height) if self.fit == "crop" else max(width, height)
+        return self.size is not None and side <= self.size
+
+    def _build(self, frame) -> None:
+        import av
+
+        graph = av.filter.Graph()
+        # One thread: FFmpeg's default (one per core) slices each small scale across threads and
+        # waits on them; on 2 cores, decoding + fitting a 480x480 frame took 348 us that way and
+        # 243 us with one (one FFmpeg decoding thread). Ingest's workers share out the cores.
+        graph.threads = 1
+        nodes = [graph.add_buffer(width=frame.width, height=frame.height, format=frame.format.name,
+                                  time_base=frame.time_base or Fraction(1, 1000))]
+        for name, args in self.filters(frame.width, frame.height, frame.rotation):
+            nodes.append(graph.add(name, args) if args else graph.add(name))
+        nodes.append(graph.add("buffersink"))
+        for a, b in zip(nodes[:-1], nodes[1:], strict=True):
+            a.link_to(b)
+        graph.configure()
+        self._graph = graph
+
+    def __call__(self, frame) -> np.ndarray:
+        import av
+
+        key = (frame.width, frame.height, frame.format.name, round(frame.rotation) % 360)
+        try:
+            if key != self._key:
+                self._build(frame)
+                self._key = key
+            self._graph.push(frame)
+            rgb = self._graph.pull().to_ndarray()
+        except av.FFmpegError as exc:
+            self._key = None
+            raise FrameFormatError(f"cannot convert a {frame.width}x{frame.height} {frame.format.name} frame ({exc})") from None
+        if self.size is not None and rgb.shape[:2] != (self.size, self.size):
+            return fit_square(rgb, self.size, self.fit)
+        return rgb

@@ -1,7 +1,7 @@
 """``data-tools ingest``: recordings in, one passive dataset out, atomically.
 
-Sources are decoded (in parallel with ``workers > 1``: threads of this process, since OpenCV,
-FFmpeg, Pillow and hashlib release the GIL while they work) into part files in a hidden temporary
+Sources are decoded (in parallel with ``workers > 1``: threads of this process, since FFmpeg,
+OpenCV, Pillow and hashlib release the GIL while they work) into part files in a hidden temporary
 folder beside the output; the parts are then streamed, in source order, into a
 :class:`~vision_mscp.data.DatasetWriter`, which moves the finished dataset into place. Any
 failure removes the temporaries and leaves an existing dataset untouched.
@@ -94,19 +94,18 @@ def available_cpus() -> int:
         return max(1, os.cpu_count() or 1)
 
 
-def thread_plan(workers: int, cpus: int) -> tuple[bool, int]:
-    """(overlap, decoder_threads) for each of ``workers`` decoding threads on ``cpus`` cores.
+def decoder_threads(workers: int, cpus: int) -> int:
+    """FFmpeg decoding threads for each of ``workers`` files decoded at once on ``cpus`` cores.
 
-    A worker with two or more cores to itself decodes in a background thread while its own thread
-    processes frames (overlap), with FFmpeg on the cores left after the processing thread's; with
-    fewer, it does both in one thread. Measured on 2 cores (MPEG-4, 480x480 -> 64x64): one
-    worker decoded with one FFmpeg thread plus the processing thread ran ~15% faster than with
-    FFmpeg's default threads, which competed with the processing thread for the same two cores.
+    A worker with a core to itself decodes on one thread and fits frames in the same thread.
+    A worker with more cores gets one FFmpeg thread more than its cores: its own thread fits the
+    frames (FFmpeg's filter graph, one thread) beside them. Measured on 2 cores, one worker
+    decoding and fitting 480x480 MPEG-4 (``benchmarks/bench_ingest.py --thread-sweep``): against
+    plain OpenCV decoding, 1 FFmpeg thread ran 1.14x as fast, 2 threads 1.27x, 3 threads 1.35x,
+    4 or 5 threads 1.32-1.34x.
     """
     per_worker = max(1, cpus // max(1, workers))
-    if per_worker >= 2:
-        return True, per_worker - 1
-    return False, 1
+    return 1 if per_worker == 1 else per_worker + 1
 
 
 def _strip_message(exc: BaseException) -> str:
@@ -129,7 +128,7 @@ def ingest(
     """Ingest recordings into the dataset directory ``out``; returns a summary.
 
     ``workers`` files are decoded at once, each in a thread of this process, on ``cpus`` cores
-    (default: the cores this process may run on; :func:`thread_plan` shares them out). OpenCV's
+    (default: the cores this process may run on; :func:`decoder_threads` shares them out). OpenCV's
     own thread pool is off (``cv2.setNumThreads(1)``) while ingest runs and is restored after.
     Raises :class:`UserError` (one line naming the file) on bad input unless ``skip_bad``.
     """
@@ -180,14 +179,14 @@ def ingest(
             bar.set_postfix(frames=frames_done, skipped=len(summary.skipped))
 
         parallel = max(1, min(workers, len(jobs)))
-        overlap, decoder_threads = thread_plan(parallel, available_cpus() if cpus is None else max(1, cpus))
+        threads = decoder_threads(parallel, available_cpus() if cpus is None else max(1, cpus))
         cancel = threading.Event()  # set on the first failure: the other threads stop at their next frame
 
         def decode(job: tuple[Source, DecodeOptions, Path]) -> SourceResult:
-            return decode_source(*job, overlap=overlap, decoder_threads=decoder_threads, cancel=cancel)
+            return decode_source(*job, decoder_threads=threads, cancel=cancel)
 
         cv2_threads = cv2.getNumThreads()
-        cv2.setNumThreads(1)  # OpenCV's own pool (resize) off: thread_plan has already shared out the cores
+        cv2.setNumThreads(1)  # OpenCV's own pool (resize) off: the workers already share out the cores
         try:
             if parallel == 1:
                 for i, job in enumerate(jobs):

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import hashlib
 import os
-import queue
 import re
 import threading
 from collections.abc import Iterator, Sequence
@@ -21,7 +20,7 @@ import cv2
 import numpy as np
 
 from data_tools.collect import COLLECTION_MARKER, read_collection_truth
-from data_tools.frames import FrameFormatError, TimeSelector, process_frame, to_rgb
+from data_tools.frames import FrameFormatError, TimeSelector, VideoFrameFitter, process_frame, to_rgb
 from vision_mscp.data.dataset import NpyAppender, sha256_file
 from vision_mscp.errors import UserError
 
@@ -164,29 +163,47 @@ class _Meta:
         self.bgr = False
 
 
-def _iter_video(path: Path, meta: _Meta, threads: int | None = None) -> Iterator[np.ndarray]:
+def _iter_video(path: Path, meta: _Meta, threads: int = 1) -> Iterator:
+    """Decoded frames of a video file: ``av.VideoFrame`` s (PIL arrays for a GIF).
+
+    FFmpeg (through PyAV) decodes on ``threads`` threads of its own (frame and slice threading)
+    and releases the GIL while it works. The frames stay in the decoder's pixel format;
+    :class:`~data_tools.frames.VideoFrameFitter` turns them into small RGB frames.
+    """
     if path.suffix.lower() == ".gif":
         yield from _iter_gif(path, meta)
         return
     if path.stat().st_size == 0:
         raise BadSourceError(f"{path}: the file is empty (zero frames); remove it")
-    params = [] if threads is None else [cv2.CAP_PROP_N_THREADS, int(threads)]
-    cap = cv2.VideoCapture(str(path), cv2.CAP_FFMPEG, params)
+    import av
+
     try:
-        if not cap.isOpened():
-            raise BadSourceError(f"{path}: cannot open the video (unreadable, corrupt or truncated); re-encode or remove it")
-        fps = cap.get(cv2.CAP_PROP_FPS)
-        meta.source_fps = float(fps) if fps and np.isfinite(fps) and 0 < fps < 1000 else None
-        count = int(cap.get(cv2.CAP_PROP_FRAME_COUNT) or 0)
-        meta.reported_frames = count if count > 0 else None
-        meta.bgr = True
-        while True:
-            ok, frame = cap.read()
-            if not ok:
-                break
-            yield frame
-    finally:
-        cap.release()
+        container = av.open(str(path), mode="r")
+    except (av.FFmpegError, OSError, ValueError) as exc:
+        raise BadSourceError(
+            f"{path}: cannot open the video (unreadable, corrupt or truncated: {exc}); re-encode or remove it"
+        ) from None
+    with container:
+        if not container.streams.video:
+            raise BadSourceError(f"{path}: the file holds no video stream; give a video file")
+        stream = container.streams.video[0]
+        ctx = stream.codec_context
+        ctx.thread_count = max(1, int(threads))
+        ctx.thread_type = "AUTO" if threads > 1 else "SLICE"
+        rate = stream.average_rate or stream.guessed_rate
+        fps = float(rate) if rate else None
+        meta.source_fps = fps if fps and np.isfinite(fps) and 0 < fps < 1000 else None
+        meta.reported_frames = int(stream.frames) if stream.frames and stream.frames > 0 else None
+        decoded = 0
+        try:
+            for frame in container.decode(stream):
+                decoded += 1
+                yield frame
+        except av.FFmpegError as exc:
+            raise BadSourceError(
+                f"{path}: corrupt or truncated video (decoding failed after {decoded} frames: {exc}); "
+                "re-encode or remove it"
+            ) from None
 
 
 def _iter_gif(path: Path, meta: _Meta) -> Iterator[np.ndarray]:
@@ -269,47 +286,6 @@ def _iter_array(path: Path, meta: _Meta) -> Iterator[np.ndarray]:
 # ---------------------------------------------------------------------------------------------
 
 
-_END = object()
-
-
-def prefetch(frames: Iterator[np.ndarray], depth: int = 32) -> Iterator[np.ndarray]:
-    """Run a frame iterator in a background thread, ``depth`` frames ahead.
-
-    OpenCV releases the GIL while decoding and resizing, so decoding the next frames overlaps
-    with processing the current one. Exceptions from the decoder are re-raised here.
-    """
-    q: queue.Queue = queue.Queue(maxsize=depth)
-    stop = threading.Event()
-
-    def produce() -> None:
-        try:
-            for f in frames:
-                if stop.is_set():
-                    return
-                q.put(f)
-            q.put(_END)
-        except BaseException as exc:  # handed to the consumer
-            q.put(exc)
-
-    thread = threading.Thread(target=produce, name="frame-prefetch", daemon=True)
-    thread.start()
-    try:
-        while True:
-            item = q.get()
-            if item is _END:
-                return
-            if isinstance(item, BaseException):
-                raise item
-            yield item
-    finally:
-        stop.set()
-        while thread.is_alive():  # unblock a producer waiting on a full queue
-            try:
-                q.get_nowait()
-            except queue.Empty:
-                thread.join(timeout=0.01)
-
-
 def source_sha256(source: Source) -> str:
     """sha256 of the file, or for an image folder the sha256 of its (name, sha256) manifest."""
     if source.kind != "images":
@@ -336,20 +312,22 @@ def _split_lengths(total: int, boundaries: Sequence[int], max_len: int | None) -
     return lengths
 
 
-def decode_source(source: Source, options: DecodeOptions, part_path: Path, overlap: bool = True,
-                  decoder_threads: int | None = None, cancel: threading.Event | None = None) -> SourceResult:
+def decode_source(source: Source, options: DecodeOptions, part_path: Path, decoder_threads: int = 1,
+                  cancel: threading.Event | None = None) -> SourceResult:
     """Decode and process one source into ``part_path`` (a .npy of uint8 (T, S, S, 3)).
 
-    ``overlap`` decodes videos in a background thread while frames are processed, and FFmpeg's
-    decoder uses ``decoder_threads`` threads (None: FFmpeg's default). ``data_tools.ingest.thread_plan``
-    chooses both from the cores each worker has. Once ``cancel`` is set, the next frame raises
+    Videos decode on ``decoder_threads`` FFmpeg threads (``data_tools.ingest.decoder_threads``
+    shares out the cores) and are fitted in FFmpeg's filter graph; GIFs, image folders and arrays
+    go through :func:`~data_tools.frames.process_frame`. Only the frames kept by ``--stride`` or
+    ``--fps`` are processed. Once ``cancel`` is set, the next frame raises
     :class:`DecodeCancelled` and the part file is removed.
     """
     meta = _Meta()
+    fitter: VideoFrameFitter | None = None
     if source.kind == "video":
         frames = _iter_video(source.path, meta, decoder_threads)
-        if overlap:
-            frames = prefetch(frames)
+        if source.path.suffix.lower() != ".gif":
+            fitter = VideoFrameFitter(options.size, options.fit)
     elif source.kind == "images":
         frames = _iter_images(source, meta)
     else:
@@ -371,12 +349,12 @@ def decode_source(source: Source, options: DecodeOptions, part_path: Path, overl
                     selector = TimeSelector(options.stride, options.fps, src_fps)
                 except ValueError as exc:
                     raise BadSourceError(f"{where}: {exc}") from None
-                original_size = tuple(int(v) for v in np.shape(raw)[:2])
+                original_size = (raw.height, raw.width) if fitter else tuple(int(v) for v in np.shape(raw)[:2])
             decoded += 1
             if not selector.keep(i):
                 continue
             try:
-                batch.append(process_frame(raw, options.size, options.fit, bgr=meta.bgr))
+                batch.append(fitter(raw) if fitter else process_frame(raw, options.size, options.fit, bgr=meta.bgr))
             except FrameFormatError as exc:
                 raise BadSourceError(f"{where}: frame {i}: {exc}") from None
             kept.append(i)
@@ -438,9 +416,9 @@ def decode_source(source: Source, options: DecodeOptions, part_path: Path, overl
 
 
 def read_frames_rgb(path: str | os.PathLike) -> np.ndarray:
-    """Every frame of one video file, RGB uint8 at native size (for tests and tools)."""
-    meta = _Meta()
-    frames = [to_rgb(f, bgr=meta.bgr) for f in _iter_video(Path(path), meta)]
+    """Every frame of one video file, RGB uint8 at native size and upright (for tests and tools)."""
+    meta, upright = _Meta(), VideoFrameFitter(None)
+    frames = [to_rgb(f) if isinstance(f, np.ndarray) else upright(f) for f in _iter_video(Path(path), meta)]
     if not frames:
         raise BadSourceError(f"{path}: the recording has zero frames")
     return np.stack(frames)

@@ -79,6 +79,85 @@ def test_video_round_trip_within_codec_loss(tmp_path, ext, fourcc):
     assert src["kind"] == "video" and src["frames"] == [0, 24] and len(src["sha256"]) == 64
 
 
+def _opencv_reference(path, size: int = 64, fit: str = "crop") -> np.ndarray:
+    """What ingest made of a video before PyAV: OpenCV's BGR frames through process_frame."""
+    from data_tools.frames import process_frame
+
+    cap, out = cv2.VideoCapture(str(path), cv2.CAP_FFMPEG), []
+    while True:
+        ok, frame = cap.read()
+        if not ok:
+            return np.stack(out)
+        out.append(process_frame(frame, size, fit, bgr=True))
+
+
+def _exact_area(frames: np.ndarray, size: int, fit: str) -> np.ndarray:
+    """The recorded frames, centre-cropped or padded to a square and area-resized in one step."""
+    out = []
+    for f in frames:
+        h, w = f.shape[:2]
+        s = min(h, w) if fit == "crop" else max(h, w)
+        if fit == "crop":
+            f = f[(h - s) // 2 : (h - s) // 2 + s, (w - s) // 2 : (w - s) // 2 + s]
+        else:
+            f = np.pad(f, (((s - h) // 2, s - h - (s - h) // 2), ((s - w) // 2, s - w - (s - w) // 2), (0, 0)))
+        out.append(cv2.resize(np.ascontiguousarray(f), (size, size), interpolation=cv2.INTER_AREA))
+    return np.stack(out)
+
+
+@pytest.mark.parametrize("shape", [(96, 96), (48, 96), (96, 48), (64, 64)])
+def test_video_frames_are_as_close_to_the_recording_as_opencv_decoding(tmp_path, shape):
+    """The FFmpeg filter graph (crop or pad, area resize, RGB) gives what OpenCV's BGR frames
+    through process_frame give, to about a level, and is no further from the recorded frames:
+    channels in RGB order, crops centred, bars black."""
+    h, w = shape
+    frames = smooth_frames(12, h, w, seed=3)
+    frames[:, : h // 4, : w // 4] = (230, 20, 20)  # a red corner: a BGR/RGB swap would turn it blue
+    path = write_video(tmp_path / "clip.mp4", frames, fps=10)
+    for size in (32, 64):
+        for fit in ("crop", "pad"):
+            ds = open_dataset(ingest([path], tmp_path / f"{fit}{size}", DecodeOptions(size=size, fit=fit),
+                                     progress=False).out)
+            ref, truth = _opencv_reference(path, size, fit), _exact_area(frames, size, fit)
+            assert ds.frames.shape == ref.shape == (12, size, size, 3)
+            assert psnr(ds.frames[:], ref) >= 38.0, (fit, size)
+            assert psnr(ds.frames[:], truth) >= psnr(ref, truth) - 0.3, (fit, size)
+    assert ds.info["sources"][0]["original_size"] == [h, w]
+
+
+def test_rotated_video_is_turned_upright_like_opencv_does(tmp_path):
+    """A phone-style recording: 64x32 pixels stored, with a display matrix of 90 degrees."""
+    import av
+
+    frames = smooth_frames(6, 32, 64, seed=1)
+    frames[:, :, :16] = 250  # the stored frame's left edge, which is the bottom once upright
+    path = tmp_path / "rotated.mp4"
+    with av.open(str(path), "w") as container:
+        stream = container.add_stream("mpeg4", rate=10)
+        stream.width, stream.height, stream.pix_fmt = 64, 32, "yuv420p"
+        stream.set_display_rotation(90)
+        for f in frames:
+            container.mux(stream.encode(av.VideoFrame.from_ndarray(f, format="rgb24")))
+        container.mux(stream.encode())
+    ds = open_dataset(ingest([path], tmp_path / "ds", DecodeOptions(size=32, fit="pad"), progress=False).out)
+    ref = _opencv_reference(path, 32, "pad")  # OpenCV applies the display matrix by default
+    assert psnr(ds.frames[:], ref) >= 35.0
+    rows = ds.frames[0][:, 8:24].mean(axis=(1, 2))  # the upright frame, between the black bars
+    assert rows[-6:].mean() > 200 and rows[:6].mean() < 150  # bright along the bottom
+    from data_tools.readers import read_frames_rgb
+
+    assert read_frames_rgb(path).shape == (6, 64, 32, 3)
+
+
+def test_video_stride_keeps_every_kth_frame(tmp_path):
+    frames = np.repeat(np.repeat(index_frames(30, size=2) * 8, 16, axis=1), 16, axis=2)  # 32x32 flat blocks
+    path = write_video(tmp_path / "idx.avi", frames, fps=30, fourcc="MJPG")
+    ds = open_dataset(ingest([path], tmp_path / "ds", DecodeOptions(size=32, stride=4), progress=False).out)
+    assert ds.num_frames == 8
+    np.testing.assert_allclose(ds.frames[:, 16, 16, 0], np.arange(0, 30, 4) * 8, atol=3)
+    assert ds.fps == pytest.approx(7.5)
+
+
 @pytest.mark.parametrize("shape_kind", ["rgb", "gray1", "gray", "rgba", "uint16"])
 def test_npy_layouts(tmp_path, shape_kind):
     rgb = smooth_frames(6, 32, 32)
@@ -460,11 +539,12 @@ def test_preview_png_and_mp4(tmp_path):
     assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 40
 
 
-def test_thread_plan_overlaps_decoding_only_with_a_core_to_spare():
-    from data_tools.ingest import thread_plan
+def test_decoder_threads_share_out_the_cores_without_oversubscribing_a_lone_core():
+    from data_tools.ingest import decoder_threads
 
-    assert thread_plan(1, 2) == (True, 1)  # FFmpeg on one core, frame processing on the other
-    assert thread_plan(1, 16) == (True, 15)
-    assert thread_plan(2, 2) == (False, 1)  # each worker does both in one thread: no oversubscription
-    assert thread_plan(4, 8) == (True, 1)
-    assert thread_plan(8, 2) == (False, 1)
+    assert decoder_threads(1, 1) == 1  # decode and fit in one thread
+    assert decoder_threads(1, 2) == 3  # FFmpeg on both cores, one thread more for the fitting thread's gaps
+    assert decoder_threads(2, 2) == 1  # each worker on its own core
+    assert decoder_threads(8, 2) == 1
+    assert decoder_threads(4, 8) == 3
+    assert decoder_threads(1, 16) == 17
