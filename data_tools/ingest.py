@@ -244,8 +244,10 @@ def _write(out: Path, results: list[SourceResult], base: PassiveDataset | None, 
         from data_tools.collect import load_collection_info
 
         extra["collect"] = load_collection_info(collections.pop()).get("config", {})
+    total = sum(r.num_frames for r in results) + (base.num_frames if base is not None else 0)
     with DatasetWriter(out, size, size, overwrite=overwrite or base is not None, base=base, fps=fps,
-                       base_sidecars=sorted(common) if base is not None else None, extra_info=extra) as writer:
+                       base_sidecars=sorted(common) if base is not None else None, extra_info=extra,
+                       expected_frames=total) as writer:
         start_frames, start_eps = writer.num_frames, writer.num_episodes
         for r in results:
             frames = np.load(r.part_path, mmap_mode="r")

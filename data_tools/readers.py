@@ -27,8 +27,9 @@ from vision_mscp.errors import UserError
 VIDEO_EXTS = {".mp4", ".webm", ".avi", ".mkv", ".mov", ".gif"}
 IMAGE_EXTS = {".png", ".jpg", ".jpeg", ".bmp", ".webp"}
 ARRAY_EXTS = {".npy", ".npz"}
-# Containers whose frame count is stored in the file, so a short decode means truncation.
-_COUNTED_CONTAINERS = {".mp4", ".mov", ".avi"}
+# Containers whose frame count is stored in the file (for Matroska/WebM: the DURATION tag its muxer
+# writes on closing), so a short decode means truncation.
+_COUNTED_CONTAINERS = {".mp4", ".mov", ".avi", ".mkv", ".webm"}
 # npz keys read as frames, in order of preference, when there is no OGBench 'observations'.
 _FRAME_KEYS = ("observations", "frames", "images", "obs", "pixels")
 # npz keys that never become sidecars.
@@ -181,7 +182,7 @@ def _iter_video(path: Path, meta: _Meta, threads: int = 1) -> Iterator:
         container = av.open(str(path), mode="r")
     except (av.FFmpegError, OSError, ValueError) as exc:
         raise BadSourceError(
-            f"{path}: cannot open the video (unreadable, corrupt or truncated: {exc}); re-encode or remove it"
+            f"{path}: cannot open the video (unreadable, corrupt or truncated: {_reason(exc)}); re-encode or remove it"
         ) from None
     with container:
         if not container.streams.video:
@@ -194,6 +195,8 @@ def _iter_video(path: Path, meta: _Meta, threads: int = 1) -> Iterator:
         fps = float(rate) if rate else None
         meta.source_fps = fps if fps and np.isfinite(fps) and 0 < fps < 1000 else None
         meta.reported_frames = int(stream.frames) if stream.frames and stream.frames > 0 else None
+        if meta.reported_frames is None and meta.source_fps:
+            meta.reported_frames = _frames_from_duration_tag(stream.metadata.get("DURATION"), meta.source_fps)
         decoded = 0
         try:
             for frame in container.decode(stream):
@@ -201,9 +204,23 @@ def _iter_video(path: Path, meta: _Meta, threads: int = 1) -> Iterator:
                 yield frame
         except av.FFmpegError as exc:
             raise BadSourceError(
-                f"{path}: corrupt or truncated video (decoding failed after {decoded} frames: {exc}); "
+                f"{path}: corrupt or truncated video (decoding failed after {decoded} frames: {_reason(exc)}); "
                 "re-encode or remove it"
             ) from None
+
+
+def _reason(exc: BaseException) -> str:
+    """FFmpeg's words for an error, without PyAV's errno and file name."""
+    return str(getattr(exc, "strerror", None) or exc).rstrip(".").lower()
+
+
+def _frames_from_duration_tag(tag: str | None, fps: float) -> int | None:
+    """Frames that a Matroska/WebM stream's DURATION tag ("HH:MM:SS.nnnnnnnnn") promises at ``fps``."""
+    m = re.fullmatch(r"(\d+):(\d\d):(\d\d(?:\.\d+)?)", (tag or "").strip())
+    if not m:
+        return None
+    seconds = int(m[1]) * 3600 + int(m[2]) * 60 + float(m[3])
+    return round(seconds * fps) if seconds > 0 else None
 
 
 def _iter_gif(path: Path, meta: _Meta) -> Iterator[np.ndarray]:

@@ -46,6 +46,31 @@ def test_npy_appender_writes_a_standard_npy(tmp_path):
     np.testing.assert_array_equal(np.load(tmp_path / "a.npy"), rows)
 
 
+@pytest.mark.parametrize("written", [11, 9])  # as expected, and fewer rows than expected
+def test_npy_appender_hashes_while_writing_when_it_knows_the_row_count(tmp_path, written):
+    from vision_mscp.data.dataset import sha256_file
+
+    rows = np.random.default_rng(1).integers(0, 255, (written, 3, 4, 2), dtype=np.uint8)
+    w = NpyAppender(tmp_path / "a.npy", (3, 4, 2), np.uint8, expected_rows=11)
+    for i in range(0, written, 2):  # many small appends: the hash must keep their order
+        w.append(rows[i : i + 2])
+    w.close()
+    np.testing.assert_array_equal(np.load(tmp_path / "a.npy"), rows)
+    assert w.sha256 == (sha256_file(tmp_path / "a.npy") if written == 11 else None)
+
+
+def test_a_dataset_written_with_its_frame_count_known_checks_clean(tmp_path):
+    frames = np.random.default_rng(2).integers(0, 255, (30, 8, 8, 3), dtype=np.uint8)
+    with DatasetWriter(tmp_path / "ds", 8, 8, expected_frames=30) as w:
+        w.add_episode(frames[:12])
+        w.add_episode(frames[12:])
+    assert verify_dataset(tmp_path / "ds") == []
+    with DatasetWriter(tmp_path / "short", 8, 8, expected_frames=40) as w:  # a wrong count costs a re-read
+        w.add_episode(frames)
+    assert verify_dataset(tmp_path / "short") == []
+    np.testing.assert_array_equal(open_dataset(tmp_path / "short").frames[:], frames)
+
+
 def test_unknown_schema_version_is_a_clear_error(tmp_path):
     ds = make(tmp_path)
     info_path = ds.root / "meta/info.json"

@@ -398,6 +398,15 @@ def test_bad_inputs_each_give_one_line(tmp_path, capsys):
     truncated = tmp_path / "truncated.avi"
     truncated.write_bytes(full.read_bytes()[: full.stat().st_size // 2])
     expect_cli_error(capsys, ["ingest", truncated, "--out", out], "truncated.avi", "truncated")
+    for ext, fourcc in (("mkv", "mp4v"), ("webm", "VP80")):  # counted by the DURATION tag of Matroska
+        full = write_video(tmp_path / f"full.{ext}", smooth_frames(60), fourcc=fourcc)
+        truncated = tmp_path / f"truncated.{ext}"
+        truncated.write_bytes(full.read_bytes()[: full.stat().st_size // 2])
+        expect_cli_error(capsys, ["ingest", truncated, "--out", out], f"truncated.{ext}", "truncated")
+    moov_lost = tmp_path / "moov_lost.mp4"  # an MP4 cut before its index
+    full = write_video(tmp_path / "full.mp4", smooth_frames(30))
+    moov_lost.write_bytes(full.read_bytes()[: full.stat().st_size // 2])
+    expect_cli_error(capsys, ["ingest", moov_lost, "--out", out], "moov_lost.mp4", "cannot open")
 
     folder = write_image_folder(tmp_path / "imgs", smooth_frames(3))
     (folder / "notes.txt").write_text("not a frame")
@@ -416,6 +425,23 @@ def test_bad_inputs_each_give_one_line(tmp_path, capsys):
 
     assert not out.exists()
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".tmp-")]
+
+
+def test_a_webm_written_live_without_a_duration_is_not_called_truncated(tmp_path):
+    import av
+
+    path = tmp_path / "live.webm"
+    with av.open(str(path), "w", options={"live": "1"}) as container:
+        stream = container.add_stream("libvpx", rate=10)
+        stream.width, stream.height, stream.pix_fmt = 64, 64, "yuv420p"
+        for f in smooth_frames(20):
+            container.mux(stream.encode(av.VideoFrame.from_ndarray(f, format="rgb24")))
+        container.mux(stream.encode())
+    with av.open(str(path)) as container:
+        assert "DURATION" not in container.streams.video[0].metadata
+    ds = open_dataset(ingest([path], tmp_path / "ds", progress=False).out)
+    assert ds.num_frames == 20
+    assert psnr(ds.frames[:], smooth_frames(20)) >= 30.0
 
 
 def test_same_aspect_different_sizes_are_resized_equal(tmp_path):

@@ -19,6 +19,7 @@ and never damages an existing one.
 
 from __future__ import annotations
 
+import concurrent.futures as cf
 import contextlib
 import datetime as _dt
 import errno
@@ -285,45 +286,79 @@ class NpyAppender:
     """Stream rows into a .npy file; the header is written with the final row count on close.
 
     The file is a standard .npy (version 1.0, 256-byte header), readable by ``np.load``.
+
+    With ``expected_rows`` the header is written first, and the file's sha256 is computed in a
+    background thread while the rows are written (hashlib and file writes release the GIL), so
+    :attr:`sha256` is ready at :meth:`close` without reading the file again. If the rows written
+    differ from ``expected_rows``, close rewrites the header and :attr:`sha256` is ``None``.
     """
 
     _HEADER_BYTES = 256  # room for any shape we write; version-1 headers are padded to this
 
-    def __init__(self, path: Path, row_shape: tuple[int, ...], dtype: np.dtype, fsync: bool = True):
+    def __init__(self, path: Path, row_shape: tuple[int, ...], dtype: np.dtype, fsync: bool = True,
+                 expected_rows: int | None = None):
         self.path = path
         self.fsync = fsync
         self.row_shape = tuple(row_shape)
         self.dtype = np.dtype(dtype)
         self.rows = 0
-        self._hash = None
+        self.expected_rows = expected_rows
+        self.sha256: str | None = None
         self._f = open(path, "wb")  # noqa: SIM115 - closed in close()
-        self._f.write(b"\0" * self._HEADER_BYTES)
+        self._hasher: cf.ThreadPoolExecutor | None = None
+        if expected_rows is None:
+            self._f.write(b"\0" * self._HEADER_BYTES)
+        else:
+            header = self._header(expected_rows)
+            self._f.write(header)
+            self._hash = hashlib.sha256(header)
+            self._hasher = cf.ThreadPoolExecutor(1, thread_name_prefix="sha256")
+            self._pending: list[cf.Future] = []
 
-    def append(self, rows: np.ndarray) -> None:
-        rows = np.ascontiguousarray(rows, dtype=self.dtype)
-        if rows.shape[1:] != self.row_shape:
-            raise ValueError(f"row shape {rows.shape[1:]} != {self.row_shape}")
-        self._f.write(memoryview(rows.reshape(-1).view(np.uint8)))
-        self.rows += rows.shape[0]
-
-    def close(self) -> None:
+    def _header(self, rows: int) -> bytes:
         header = {"descr": np.lib.format.dtype_to_descr(self.dtype), "fortran_order": False,
-                  "shape": (self.rows, *self.row_shape)}
+                  "shape": (rows, *self.row_shape)}
         text = repr(header).encode("latin1")
         magic = b"\x93NUMPY\x01\x00"
         pad = self._HEADER_BYTES - len(magic) - 2 - len(text) - 1
         if pad < 0:
             raise ValueError("shape too long for the fixed .npy header")
-        blob = magic + (len(text) + pad + 1).to_bytes(2, "little") + text + b" " * pad + b"\n"
+        return magic + (len(text) + pad + 1).to_bytes(2, "little") + text + b" " * pad + b"\n"
+
+    def append(self, rows: np.ndarray) -> None:
+        rows = np.ascontiguousarray(rows, dtype=self.dtype)
+        if rows.shape[1:] != self.row_shape:
+            raise ValueError(f"row shape {rows.shape[1:]} != {self.row_shape}")
+        data = memoryview(rows.reshape(-1).view(np.uint8))
+        if self._hasher is not None:  # one thread, so the updates keep the order of the writes
+            self._pending = [f for f in self._pending if not f.done()]
+            if len(self._pending) >= 8:  # bound the rows kept alive for the hasher
+                self._pending.pop(0).result()
+            self._pending.append(self._hasher.submit(self._hash.update, data))
+        self._f.write(data)
+        self.rows += rows.shape[0]
+
+    def close(self) -> None:
         self._f.flush()
-        self._f.seek(0)
-        self._f.write(blob)
-        self._f.flush()
+        if self._hasher is not None:
+            self._hasher.shutdown(wait=True)
+            for f in self._pending:
+                f.result()
+            self._hasher = None
+        if self.rows == self.expected_rows:
+            self.sha256 = self._hash.hexdigest()
+        else:
+            self._f.seek(0)
+            self._f.write(self._header(self.rows))
+            self._f.flush()
         if self.fsync:
             os.fsync(self._f.fileno())
         self._f.close()
 
     def abort(self) -> None:
+        if self._hasher is not None:
+            self._hasher.shutdown(wait=True, cancel_futures=True)
+            self._hasher = None
         with contextlib.suppress(Exception):
             self._f.close()
 
@@ -342,7 +377,9 @@ class DatasetWriter:
 
     With ``base`` (an open dataset), the new dataset starts as a copy of it: this is how
     ``--append`` works without ever modifying the existing files in place. ``base_sidecars``
-    limits which of its sidecars are carried over (all by default).
+    limits which of its sidecars are carried over (all by default). ``expected_frames``, where
+    the caller knows the total (base frames included), lets the frames file be hashed while it
+    is written instead of read again at commit.
 
     Example::
 
@@ -361,8 +398,10 @@ class DatasetWriter:
         fps: float | None = None,
         extra_info: dict[str, Any] | None = None,
         base_sidecars: Sequence[str] | None = None,
+        expected_frames: int | None = None,
     ):
         self.root = Path(root)
+        self.expected_frames = expected_frames
         self.base_sidecars = None if base_sidecars is None else list(base_sidecars)
         self.height, self.width, self.channels = int(height), int(width), int(channels)
         self.fps = fps
@@ -398,7 +437,8 @@ class DatasetWriter:
         try:
             self._tmp = make_temp_dir_beside(self.root)
             (self._tmp / "meta").mkdir()
-            self._frames = NpyAppender(self._tmp / FRAMES_FILE, (self.height, self.width, self.channels), np.uint8)
+            self._frames = NpyAppender(self._tmp / FRAMES_FILE, (self.height, self.width, self.channels), np.uint8,
+                                       expected_rows=self.expected_frames)
             if self.base is not None:
                 self._copy_base(self.base)
         except OSError as exc:
@@ -511,7 +551,8 @@ class DatasetWriter:
             rels = [FRAMES_FILE, EPISODES_FILE] + [f"{SIDECAR_DIR}/{n}.npy" for n in sorted(self._sidecar)]
             for rel in rels:
                 fp = self._tmp / rel
-                files[rel] = {"bytes": fp.stat().st_size, "sha256": sha256_file(fp)}
+                known = self._frames.sha256 if rel == FRAMES_FILE else None  # hashed while written
+                files[rel] = {"bytes": fp.stat().st_size, "sha256": known or sha256_file(fp)}
             lengths = np.diff(np.asarray(self._episodes, dtype=np.int64), axis=1)[:, 0]
             info = {
                 "schema_version": SCHEMA_VERSION,
