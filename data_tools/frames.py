@@ -149,8 +149,8 @@ class VideoFrameFitter:
 
     An FFmpeg filter graph turns the frame upright (its display-matrix rotation, as players and
     OpenCV do), centre-crops or pads it to a square (like :func:`fit_square`), area-resizes it
-    (libswscale's ``area``) and converts it to RGB, all in one pass over the decoder's own YUV
-    planes and without the GIL. With ``size=None`` it only turns the frame upright and converts
+    (libswscale's ``area``) and converts it to RGB, in one pass over the decoder's own YUV planes,
+    in FFmpeg's C code. With ``size=None`` it only turns the frame upright and converts
     it, at native size. Where OpenCV takes ~115 us to convert a 480x480 frame to BGR and
     :func:`process_frame` ~145 us more to fit it, this takes ~70-130 us for both
     (``benchmarks/bench_ingest.py``). It is also closer to the recorded frames (see
@@ -225,7 +225,7 @@ class VideoFrameFitter:
         graph = av.filter.Graph()
         # One thread: FFmpeg's default (one per core) slices each small scale across threads and
         # waits on them; on 2 cores, decoding + fitting a 480x480 frame took 348 us that way and
-        # 243 us with one (one FFmpeg decoding thread). Ingest's workers share out the cores.
+        # 243 us with one (a one-off measurement, 2026-12-15). Ingest's workers share out the cores.
         graph.threads = 1
         nodes = [graph.add_buffer(width=frame.width, height=frame.height, format=frame.format.name,
                                   time_base=frame.time_base or Fraction(1, 1000))]
