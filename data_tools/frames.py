@@ -150,10 +150,11 @@ class VideoFrameFitter:
     An FFmpeg filter graph turns the frame upright (its display-matrix rotation, as players and
     OpenCV do), centre-crops or pads it to a square (like :func:`fit_square`), area-resizes it
     (libswscale's ``area``) and converts it to RGB, in one pass over the decoder's own YUV planes,
-    in FFmpeg's C code. With ``size=None`` it only turns the frame upright and converts
-    it, at native size. Where OpenCV takes ~115 us to convert a 480x480 frame to BGR and
-    :func:`process_frame` ~145 us more to fit it, this takes ~70-130 us for both
-    (``benchmarks/bench_ingest.py``). It is also closer to the recorded frames (see
+    in FFmpeg's C code. With ``size=None`` it only turns the frame upright and converts it, at
+    native size; frames no larger than ``size`` are converted here and fitted by
+    :func:`fit_square`. Where OpenCV takes 113-126 us to convert a decoded 480x480 frame to BGR and
+    :func:`process_frame` 117-136 us more to fit it, this takes 63-86 us for both
+    (``benchmarks/bench_ingest.py``, 2026-12-15). It is also closer to the recorded frames (see
     ``tests/test_ingest.py::test_video_frames_are_as_close_to_the_recording_as_opencv_decoding``).
     The graph is built for the first frame and rebuilt when the size, pixel format or rotation
     changes.
