@@ -105,7 +105,8 @@ def build_parser() -> argparse.ArgumentParser:
             "Decode recordings into a passive dataset: frames only, one episode per video file or "
             "image folder (OGBench .npz files split on 'terminals'). Folders are searched "
             "recursively; images of one folder are taken in natural order (frame_2 before frame_10). "
-            "Frames are centre-cropped (or padded) to a square and resized with area interpolation. "
+            "Frames are turned upright (a video's rotation metadata), centre-cropped (or padded) to a "
+            "square and resized with area interpolation; videos are decoded with FFmpeg (PyAV). "
             "Actions or other ground truth in .npz files go to the sidecar, never into the passive "
             "frames. The dataset is written atomically: a failure leaves nothing behind and never "
             "touches an existing dataset."
@@ -123,9 +124,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-episode-len", type=_positive_int, default=None, metavar="L",
                    help="split episodes longer than L frames")
     p.add_argument("--workers", type=_positive_int, default=1, metavar="N",
-                   help="decode N files at once, in threads (default 1); with cores to spare, each file is "
-                        "decoded in a thread of its own while its frames are processed, so one worker already "
-                        "keeps 2 cores busy")
+                   help="decode N files at once, in threads (default 1); the cores are shared out between "
+                        "them, and a worker with cores to spare gives FFmpeg's decoder several threads, so one "
+                        "worker already keeps 2 cores busy")
     p.add_argument("--append", action="store_true", help="add the recordings to the existing dataset DIR (atomically)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing dataset DIR")
     p.add_argument("--skip-bad", action="store_true",
