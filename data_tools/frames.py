@@ -196,23 +196,6 @@ class VideoFrameFitter:
             if (w, h) != (self.size, self.size):
                 chain.append(("pad", f"w={self.size}:h={self.size}:x=(ow-iw)/2:y=(oh-ih)/2:color=black"))
         return chain
-        side = min(width, height) if self.fit == "crop" else max(width, height)
-        # Shrinking: area averaging over full-resolution chroma, closer to the recorded frames than
-        # OpenCV's BGR frames through process_frame (43 dB against 40 dB on our maze videos). At the
-        # same size: the bicubic chroma OpenCV converts with (the same pixels); larger: bilinear,
-        # as cv2.INTER_AREA enlarges.
-        flags = ("area+full_chroma_int+accurate_rnd" if side > self.size
-                 else "bicubic" if side == self.size else "bilinear")
-        if self.fit == "crop":
-            if width != height:
-                chain.append(("crop", f"w={side}:h={side}"))  # centred by default
-            chain += [("scale", f"w={self.size}:h={self.size}:flags={flags}"), ("format", "rgb24")]
-        else:  # shrink the whole frame, then pad it with black bars in RGB
-            w, h = (max(1, round(v * self.size / side)) for v in (width, height))
-            chain += [("scale", f"w={w}:h={h}:flags={flags}"), ("format", "rgb24")]
-            if (w, h) != (self.size, self.size):
-                chain.append(("pad", f"w={self.size}:h={self.size}:x=(ow-iw)/2:y=(oh-ih)/2:color=black"))
-        return chain
 
     def needs_numpy_fit(self, width: int, height: int) -> bool:
         """Frames no larger than ``size`` (after the square fit) are only converted in FFmpeg, with
