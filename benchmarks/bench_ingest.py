@@ -13,7 +13,7 @@ Prints, in frames/s:
   this script used before, for comparison with earlier figures;
 - ingest --workers N: the whole command (decode, crop, area resize to 64x64, write, sha256);
 - where one frame's time goes (one thread): OpenCV's decode with and without its BGR conversion,
-  PyAV's decode, ingest's fit in FFmpeg's filter graph, and the old OpenCV fit; then the serial
+  PyAV's decode, ingest's fit in FFmpeg's filter graph, and the cv2 fit (``process_frame``); then the serial
   tail of an ingest (copying the decoded parts into frames.npy and hashing it, after the last file).
 Ingest decodes with PyAV (FFmpeg) and fits frames in FFmpeg's filter graph; the base stays plain
 OpenCV decoding, as the issue asks.
@@ -92,7 +92,7 @@ def per_call_us(fn, n: int = 200, rounds: int = 5) -> float:
 
 def frame_costs(path: Path, size: int = 64) -> list[tuple[str, float]]:
     """us per frame of each step, one thread: OpenCV's decode (and its BGR conversion), PyAV's
-    decode, ingest's fit in FFmpeg's filter graph, and the old cv2 fit it replaced."""
+    decode, ingest's fit in FFmpeg's filter graph, and the cv2 fit that other sources get."""
     import av
 
     from data_tools.frames import VideoFrameFitter
@@ -126,7 +126,7 @@ def frame_costs(path: Path, size: int = 64) -> list[tuple[str, float]]:
         ("PyAV: decode", best["av"]),
         ("PyAV: decode + ingest's fit (FFmpeg filter graph)", best["av fit"]),
         ("  so the fit alone", best["av fit"] - best["av"]),
-        ("old fit of OpenCV's BGR frame (process_frame, cached frame)",
+        ("process_frame on OpenCV's BGR frame (GIFs, images, arrays; cached)",
          per_call_us(lambda: process_frame(bgr, size, bgr=True))),
     ]
 

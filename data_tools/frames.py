@@ -71,15 +71,20 @@ def fit_square(frame: np.ndarray, size: int, fit: str = "crop") -> np.ndarray:
 
 
 def area_resize_square(frame: np.ndarray, size: int) -> np.ndarray:
-    """Resize a square frame to ``size`` with area interpolation.
+    """Resize a square frame to ``size`` with area interpolation (as ``cv2.INTER_AREA``).
 
-    While the frame is at least twice the target and of even side, it is halved with bilinear
-    interpolation: at exactly half size each output pixel is the mean of a 2x2 block, which is
-    area interpolation. INTER_AREA then does the remaining factor (< 2). Results differ from a
-    single INTER_AREA by at most 1 level here, at a fraction of the cost: OpenCV 5's INTER_AREA
-    takes ~700 us for 480 -> 64 and this ~165 us; 256 -> 64 falls from ~100 us to ~40 us.
+    While the side is a multiple of ``2 * size``, the frame is first halved with bilinear
+    interpolation: at exactly half size each output pixel is the mean of a 2x2 block, and every
+    output pixel's boundary then falls between whole 2x2 blocks, so the result is the same area
+    average (to the rounding of each halving, at most 1 level). OpenCV 5's INTER_AREA is slow at
+    large ratios (~450 us for 480 -> 64, where halvings 480 -> 240 -> 120 and INTER_AREA 120 -> 64 take
+    ~135 us); those halvings were used here until 2026-12-15, but they are not exact when the side
+    is not such a multiple (up to 5 levels on a smoothed 480x480 frame, ~28 at a sharp edge), so
+    such frames now take the one INTER_AREA. Videos do not come here (see
+    :class:`VideoFrameFitter`); image folders spend longer decoding each frame anyway (a 480x480
+    JPEG ~1 ms, a PNG ~4 ms in a one-off measurement).
     """
-    while frame.shape[0] >= 2 * size and frame.shape[0] % 2 == 0:
+    while frame.shape[0] > size and frame.shape[0] % (2 * size) == 0:
         half = frame.shape[0] // 2
         frame = cv2.resize(frame, (half, half), interpolation=cv2.INTER_LINEAR)
     if frame.shape[0] == size:

@@ -212,7 +212,7 @@ def test_non_square_crop_and_pad(tmp_path):
     assert f[16, 2, 0] == 200 and f[16, 16, 0] == 100
 
 
-@pytest.mark.parametrize("side", [256, 96])  # a power-of-two scale (fast path) and a general one
+@pytest.mark.parametrize("side", [256, 96, 480])  # exact halvings first; a general scale; 7.5x, no halving
 def test_resize_uses_area_interpolation(tmp_path, side):
     big = np.random.default_rng(1).integers(0, 255, (2, side, side, 3), dtype=np.uint8)
     np.save(tmp_path / "big.npy", big)
