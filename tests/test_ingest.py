@@ -149,6 +149,35 @@ def test_rotated_video_is_turned_upright_like_opencv_does(tmp_path):
     assert read_frames_rgb(path).shape == (6, 64, 32, 3)
 
 
+@pytest.mark.parametrize("name,codec,pix_fmt", [
+    ("h264_with_audio.mp4", "libx264", "yuv420p"),
+    ("h264_10bit.mkv", "libx264", "yuv420p10le"),
+    ("gray.mkv", "ffv1", "gray"),
+    ("rgba.mov", "png", "rgba"),
+])
+def test_video_codecs_and_pixel_formats(tmp_path, name, codec, pix_fmt):
+    """What phones, screen recorders and lab cameras write: H.264 beside an audio stream, 10-bit,
+    grayscale, RGBA. Each becomes centre-cropped RGB frames close to the recorded ones."""
+    import av
+
+    frames = smooth_frames(8, 48, 64, seed=2)
+    path = tmp_path / name
+    with av.open(str(path), "w") as container:
+        stream = container.add_stream(codec, rate=10)
+        stream.width, stream.height, stream.pix_fmt = 64, 48, pix_fmt
+        if "audio" in name:
+            container.add_stream("aac", rate=44100)  # listed first by some muxers; never frames
+        for f in frames:
+            container.mux(stream.encode(av.VideoFrame.from_ndarray(f, format="rgb24").reformat(format=pix_fmt)))
+        container.mux(stream.encode())
+    ds = open_dataset(ingest([path], tmp_path / "ds", DecodeOptions(size=32), progress=False).out)
+    truth = _exact_area(frames, 32, "crop")
+    if pix_fmt == "gray":
+        truth = np.repeat(np.stack([cv2.cvtColor(f, cv2.COLOR_RGB2GRAY) for f in truth])[..., None], 3, axis=3)
+    assert ds.num_frames == 8
+    assert psnr(ds.frames[:], truth) >= 38.0
+
+
 def test_video_stride_keeps_every_kth_frame(tmp_path):
     frames = np.repeat(np.repeat(index_frames(30, size=2) * 8, 16, axis=1), 16, axis=2)  # 32x32 flat blocks
     path = write_video(tmp_path / "idx.avi", frames, fps=30, fourcc="MJPG")
