@@ -93,9 +93,6 @@ def per_call_us(fn, n: int = 200, rounds: int = 5) -> float:
 def frame_costs(path: Path, size: int = 64) -> list[tuple[str, float]]:
     """us per frame of each step, one thread: OpenCV's decode (and its BGR conversion), PyAV's
     decode, ingest's fit in FFmpeg's filter graph, and the cv2 fit that other sources get."""
-    import av
-
-    from data_tools.frames import VideoFrameFitter
 
     def opencv(grab_only: bool) -> float:
         cap = cv2.VideoCapture(str(path), cv2.CAP_FFMPEG, [cv2.CAP_PROP_N_THREADS, 1])
@@ -105,15 +102,8 @@ def frame_costs(path: Path, size: int = 64) -> list[tuple[str, float]]:
         return (time.perf_counter() - t0) / max(1, n) * 1e6
 
     def pyav(fit: bool) -> float:
-        fitter = VideoFrameFitter(size)
-        with av.open(str(path)) as container:
-            stream = container.streams.video[0]
-            stream.codec_context.thread_count = 1
-            t0, n = time.perf_counter(), 0
-            for frame in container.decode(stream):
-                if fit:
-                    fitter(frame)
-                n += 1
+        t0 = time.perf_counter()
+        n = decode_and_fit([path], 1, size, fit=fit)
         return (time.perf_counter() - t0) / max(1, n) * 1e6
 
     bgr = cv2.VideoCapture(str(path), cv2.CAP_FFMPEG).read()[1]
@@ -131,8 +121,8 @@ def frame_costs(path: Path, size: int = 64) -> list[tuple[str, float]]:
     ]
 
 
-def decode_and_fit(paths: list[Path], threads: int, size: int = 64) -> int:
-    """Frames decoded by PyAV on ``threads`` FFmpeg threads and fitted as ingest fits them."""
+def decode_and_fit(paths: list[Path], threads: int, size: int = 64, fit: bool = True) -> int:
+    """Frames decoded by PyAV on ``threads`` FFmpeg threads and (``fit``) fitted as ingest fits them."""
     import av
 
     from data_tools.frames import VideoFrameFitter
@@ -145,7 +135,8 @@ def decode_and_fit(paths: list[Path], threads: int, size: int = 64) -> int:
             stream.codec_context.thread_count = threads
             stream.codec_context.thread_type = "AUTO" if threads > 1 else "SLICE"
             for frame in container.decode(stream):
-                fitter(frame)
+                if fit:
+                    fitter(frame)
                 n += 1
     return n
 

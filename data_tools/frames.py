@@ -184,10 +184,10 @@ class VideoFrameFitter:
             chain += [("hflip", ""), ("vflip", "")]
         if turn in (90, 270):
             width, height = height, width
-        if self.size is None or self.needs_numpy_fit(width, height):
+        side = self._square_side(width, height)
+        if self.size is None or side <= self.size:  # see needs_numpy_fit
             chain.append(("format", "rgb24"))
             return chain
-        side = min(width, height) if self.fit == "crop" else max(width, height)
         # Area averaging over full-resolution chroma: closer to the recorded frames than OpenCV's
         # BGR frames through process_frame (43 dB against 40 dB on our maze videos).
         flags = "area+full_chroma_int+accurate_rnd"
@@ -205,8 +205,11 @@ class VideoFrameFitter:
     def needs_numpy_fit(self, width: int, height: int) -> bool:
         """Frames no larger than ``size`` (after the square fit) are only converted in FFmpeg, with
         the bicubic chroma OpenCV converts with, and fitted by :func:`fit_square` as before."""
-        side = min(width, height) if self.fit == "crop" else max(width, height)
-        return self.size is not None and side <= self.size
+        return self.size is not None and self._square_side(width, height) <= self.size
+
+    def _square_side(self, width: int, height: int) -> int:
+        """The side of the square a frame is cropped (or padded) to."""
+        return min(width, height) if self.fit == "crop" else max(width, height)
 
     def _build(self, frame) -> None:
         import av

@@ -19,6 +19,7 @@ and never damages an existing one.
 
 from __future__ import annotations
 
+import collections
 import concurrent.futures as cf
 import contextlib
 import datetime as _dt
@@ -313,7 +314,7 @@ class NpyAppender:
             self._f.write(header)
             self._hash = hashlib.sha256(header)
             self._hasher = cf.ThreadPoolExecutor(1, thread_name_prefix="sha256")
-            self._pending: list[cf.Future] = []
+            self._pending: collections.deque[cf.Future] = collections.deque()
 
     def _header(self, rows: int) -> bytes:
         header = {"descr": np.lib.format.dtype_to_descr(self.dtype), "fortran_order": False,
@@ -331,9 +332,8 @@ class NpyAppender:
             raise ValueError(f"row shape {rows.shape[1:]} != {self.row_shape}")
         data = memoryview(rows.reshape(-1).view(np.uint8))
         if self._hasher is not None:  # one thread, so the updates keep the order of the writes
-            self._pending = [f for f in self._pending if not f.done()]
             if len(self._pending) >= 8:  # bound the rows kept alive for the hasher
-                self._pending.pop(0).result()
+                self._pending.popleft().result()
             self._pending.append(self._hasher.submit(self._hash.update, data))
         self._f.write(data)
         self.rows += rows.shape[0]
