@@ -25,6 +25,7 @@ import concurrent.futures as cf
 import json
 import multiprocessing as mp
 import os
+import re
 import shutil
 import time
 from dataclasses import asdict, dataclass
@@ -36,7 +37,7 @@ from tqdm import tqdm
 
 from vision_mscp import __version__
 from vision_mscp.atomic import atomic_write_json, make_temp_dir_beside, replace_dir
-from vision_mscp.data.dataset import DatasetWriter
+from vision_mscp.data.dataset import DatasetWriter, check_replaceable_dataset
 from vision_mscp.errors import UserError
 
 COLLECTION_MARKER = "collect.json"
@@ -192,8 +193,10 @@ def collect(cfg: CollectConfig, out: str | os.PathLike, fmt: str = "mp4", worker
     if cfg.policy not in POLICIES:
         raise UserError(f"--policy {cfg.policy}: choose one of {', '.join(POLICIES)}")
     out = Path(out)
-    if out.exists() and not overwrite:
-        raise UserError(f"{out}: already exists; pass --overwrite to replace it")
+    if out.exists() or out.is_symlink():
+        if not overwrite:
+            raise UserError(f"{out}: already exists; pass --overwrite to replace it")
+        check_replaceable_output(out)
     t0 = time.perf_counter()
     tmp = make_temp_dir_beside(out)
     n_frames = 0
@@ -201,7 +204,7 @@ def collect(cfg: CollectConfig, out: str | os.PathLike, fmt: str = "mp4", worker
         writer = None
         if fmt == "dataset":
             writer = DatasetWriter(out, cfg.frame_size, cfg.frame_size, overwrite=True, fps=cfg.fps,
-                                   extra_info={"collect": asdict(cfg)})
+                                   extra_info={"collect": asdict(cfg)}, replaceable=check_replaceable_output)
             writer.open()
         else:
             (tmp / "frames").mkdir()
@@ -252,6 +255,42 @@ def collect(cfg: CollectConfig, out: str | os.PathLike, fmt: str = "mp4", worker
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return summary
+
+
+_COLLECTION_FILE = re.compile(r"^(frames/episode_\d+\.mp4|frames/episode_\d+/frame_\d+\.png|"
+                              r"ground_truth/episode_\d+\.npz)$")
+_COLLECTION_DIR = re.compile(r"^(frames|ground_truth|frames/episode_\d+)$")
+
+
+def check_replaceable_output(out: Path) -> None:
+    """Raise a :class:`UserError` unless ``out`` is a dataset or a collection of ours, holding nothing else.
+
+    ``--overwrite`` deletes ``out``; anything in it that collect or a dataset writer did not write
+    would be lost, so it is refused before anything is touched.
+    """
+    if out.is_symlink() or not out.is_dir() or not (out / COLLECTION_MARKER).is_file():
+        check_replaceable_dataset(out)
+        return
+    info = _read_json_object(out / COLLECTION_MARKER)
+    if (info.get("writer") or {}).get("tool") != "data-tools collect":
+        raise UserError(f"{out / COLLECTION_MARKER}: not written by data-tools collect; --overwrite replaces only a "
+                        "collection or a dataset: move the folder away or choose another --out (nothing was touched)")
+    for dirpath, dirnames, filenames in os.walk(out):
+        rel_dir = Path(dirpath).relative_to(out)
+        for name in sorted(dirnames) + sorted(filenames):
+            rel = (rel_dir / name).as_posix()
+            pattern = _COLLECTION_DIR if name in dirnames and not (Path(dirpath) / name).is_symlink() else _COLLECTION_FILE
+            if rel != COLLECTION_MARKER and not pattern.match(rel):
+                raise UserError(f"{out / rel}: is not part of the collection {out}, and --overwrite would delete it; "
+                                "move it out of the folder first (nothing was touched)")
+
+
+def _read_json_object(path: Path) -> dict:
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return {}
+    return data if isinstance(data, dict) else {}
 
 
 def read_collection_truth(recording: Path) -> Path | None:

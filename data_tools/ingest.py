@@ -32,7 +32,7 @@ from data_tools.readers import (
     discover_sources,
 )
 from vision_mscp.atomic import make_temp_dir_beside
-from vision_mscp.data.dataset import DatasetWriter, PassiveDataset, open_dataset
+from vision_mscp.data.dataset import DatasetWriter, PassiveDataset, check_replaceable_dataset, open_dataset
 from vision_mscp.errors import UserError
 
 
@@ -113,6 +113,42 @@ def _strip_message(exc: BaseException) -> str:
     return msg.split(": ", 1)[1] if ": " in msg else msg
 
 
+def _resolved(path: str | os.PathLike) -> Path:
+    return Path(os.path.realpath(path))
+
+
+def check_output_location(sources: Sequence[str | os.PathLike], out: Path) -> None:
+    """Refuse an output that is a file or a link, is a source, holds a source or lies inside one.
+
+    A dataset inside a source folder would be ingested again by the next run over that folder,
+    and one that holds a source would be replaced together with it; both are refused before
+    anything is read or written.
+    """
+    if out.is_symlink():
+        raise UserError(f"{out}: is a symbolic link; give the folder it points to ({_resolved(out)}) or another --out "
+                        "(nothing was touched)")
+    if out.exists() and not out.is_dir():
+        raise UserError(f"{out}: is a file, not a dataset folder; choose another --out (nothing was touched)")
+    target = _resolved(out)
+    for raw in sources:
+        src = _resolved(raw)
+        if src == target:
+            raise UserError(f"{raw}: is also the output folder --out {out}; give a new folder to --out (nothing was touched)")
+        if src in target.parents:
+            raise UserError(f"{out}: the output folder is inside the source folder {raw}, so every later ingest of "
+                            f"{raw} would read the dataset back in; choose an --out outside it (nothing was touched)")
+    check_sources_outside_output(sources, out)
+
+
+def check_sources_outside_output(paths: Sequence[str | os.PathLike], out: Path) -> None:
+    """Refuse any source (a file, a folder, or a link to one) inside the output folder ``out``."""
+    target = _resolved(out)
+    for raw in paths:
+        if target in _resolved(raw).parents:
+            raise UserError(f"{raw}: this source is inside the output folder {out}, which the ingest writes; move it "
+                            "out or choose another --out (nothing was touched)")
+
+
 def ingest(
     sources: Sequence[str | os.PathLike],
     out: str | os.PathLike,
@@ -139,6 +175,7 @@ def ingest(
         raise UserError(f"--size {options.size}: frames must be at least 4 pixels wide")
     if append and overwrite:
         raise UserError("--append and --overwrite contradict each other; choose one")
+    check_output_location(sources, out)
     base: PassiveDataset | None = None
     if out.exists():
         if append:
@@ -150,10 +187,13 @@ def ingest(
                 )
         elif not overwrite:
             raise UserError(f"{out}: already exists; pass --overwrite to replace it or --append to add to it")
+        else:
+            check_replaceable_dataset(out)
     elif append:
         raise UserError(f"{out}: no dataset to append to; drop --append to create it")
 
     found, ignored = discover_sources(sources)
+    check_sources_outside_output([s.path for s in found] + [f for s in found for f in s.files], out)
     summary = IngestSummary(out=str(out), ignored=[(str(p), r) for p, r in ignored])
     parts_dir = make_temp_dir_beside(out.parent / f"{out.name}-parts")
     try:

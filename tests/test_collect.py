@@ -10,6 +10,7 @@ from data_tools.cli import main
 from data_tools.collect import CollectConfig, collect
 from vision_mscp.data import open_dataset
 from vision_mscp.envs.maze_core import generate_level, level_seeds
+from vision_mscp.errors import UserError
 
 MAZE = "vision_mscp/ProcgenMaze-v0"
 
@@ -101,3 +102,25 @@ def test_mujoco_point_maze_collect(tmp_path):
     assert moved > 0.5  # the waypoint controller drives the ball
     assert ds.sidecar("actions").shape == (ds.num_frames, 2)
     assert np.abs(ds.frames[first][0].astype(int) - ds.frames[first][-1].astype(int)).mean() > 1.0
+
+
+def test_overwrite_replaces_only_a_collection_or_dataset_of_ours(tmp_path, capsys):
+    small = maze_cfg(episodes=1, max_steps=5)
+    docs = tmp_path / "docs"
+    docs.mkdir()
+    (docs / "thesis.txt").write_text("four years")
+    assert main(["collect", "--env", MAZE, "--levels", "1", "--episodes", "1", "--max-steps", "5", "--format",
+                 "png", "--out", str(docs), "--overwrite", "-q"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "docs: not a vision-mscp dataset" in err[0], err
+    assert (docs / "thesis.txt").read_text() == "four years"
+
+    collect(small, tmp_path / "rec", fmt="png", progress=False)
+    (tmp_path / "rec" / "frames" / "mine.txt").write_text("mine")
+    with pytest.raises(UserError, match="mine.txt: is not part of the collection"):
+        collect(small, tmp_path / "rec", fmt="mp4", overwrite=True, progress=False)
+    assert (tmp_path / "rec" / "frames" / "mine.txt").read_text() == "mine"
+    (tmp_path / "rec" / "frames" / "mine.txt").unlink()
+    collect(small, tmp_path / "rec", fmt="mp4", overwrite=True, progress=False)  # ours: replaced
+    collect(small, tmp_path / "rec", fmt="dataset", overwrite=True, progress=False)  # a collection -> a dataset
+    assert open_dataset(tmp_path / "rec").num_episodes == 1

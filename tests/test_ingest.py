@@ -603,3 +603,117 @@ def test_decoder_threads_share_out_the_cores_without_oversubscribing_a_lone_core
     assert decoder_threads(8, 2) == 1
     assert decoder_threads(4, 8) == 3
     assert decoder_threads(1, 16) == 17
+
+
+# ---------------------------------------------------------------- --overwrite replaces only a dataset of ours
+
+
+def _sha_tree(root):
+    """sha256 of every file under root (relative path -> digest), links as their target text."""
+    import hashlib
+    import os
+
+    out = {}
+    for p in sorted(root.rglob("*")):
+        if p.is_symlink():
+            out[str(p.relative_to(root))] = "link:" + os.readlink(p)
+        elif p.is_file():
+            out[str(p.relative_to(root))] = hashlib.sha256(p.read_bytes()).hexdigest()
+    return out
+
+
+def test_overwrite_refuses_a_source_folder_and_a_folder_that_is_not_a_dataset(tmp_path, capsys):
+    rec = tmp_path / "rec"
+    rec.mkdir()
+    write_video(rec / "clip.mp4", smooth_frames(6))
+    docs = tmp_path / "mydocs"
+    docs.mkdir()
+    (docs / "thesis.txt").write_text("four years of work")
+    before = _sha_tree(tmp_path)
+    expect_cli_error(capsys, ["ingest", rec, "--out", rec, "--overwrite", "-q"], "rec", "output folder")
+    expect_cli_error(capsys, ["ingest", rec / "clip.mp4", "--out", docs, "--overwrite", "-q"], "mydocs",
+                     "not a vision-mscp dataset")
+    expect_cli_error(capsys, ["ingest", rec / "clip.mp4", "--out", tmp_path, "--overwrite", "-q"],
+                     str(tmp_path), "inside the output folder")  # a folder that holds a source
+    assert _sha_tree(tmp_path) == before
+
+
+def test_overwrite_refuses_a_dataset_holding_files_of_someone_else(tmp_path, capsys):
+    np.save(tmp_path / "a.npy", index_frames(4))
+    ingest([tmp_path / "a.npy"], tmp_path / "ds", DecodeOptions(size=8), progress=False)
+    (tmp_path / "ds" / "notes.txt").write_text("mine")
+    (tmp_path / "ds" / "meta" / "extra").mkdir()
+    before = _sha_tree(tmp_path)
+    expect_cli_error(capsys, ["ingest", tmp_path / "a.npy", "--out", tmp_path / "ds", "--size", 8, "--overwrite"],
+                     "notes.txt", "is not part of the dataset")
+    (tmp_path / "ds" / "notes.txt").unlink()
+    expect_cli_error(capsys, ["ingest", tmp_path / "a.npy", "--out", tmp_path / "ds", "--size", 8, "--overwrite"],
+                     "extra", "is not part of the dataset")  # an empty folder is someone's too
+    del before["ds/notes.txt"]
+    assert _sha_tree(tmp_path) == before and (tmp_path / "ds" / "meta" / "extra").is_dir()
+    (tmp_path / "ds" / "meta" / "extra").rmdir()  # a dataset of ours and nothing else: replaced
+    assert run_cli("ingest", tmp_path / "a.npy", "--out", tmp_path / "ds", "--size", 8, "--overwrite", "-q") == 0
+
+
+def test_output_onto_a_plain_file_or_a_link_is_refused_and_left_alone(tmp_path, capsys):
+    np.save(tmp_path / "a.npy", index_frames(4))
+    target = tmp_path / "report.pdf"
+    target.write_bytes(b"%PDF precious")
+    ingest([tmp_path / "a.npy"], tmp_path / "ds", DecodeOptions(size=8), progress=False)
+    (tmp_path / "link").symlink_to(tmp_path / "ds")
+    before = _sha_tree(tmp_path)
+    for flags in ([], ["--overwrite"], ["--append"]):
+        expect_cli_error(capsys, ["ingest", tmp_path / "a.npy", "--out", target, "--size", 8, *flags],
+                         "report.pdf", "is a file, not a dataset folder")
+        expect_cli_error(capsys, ["ingest", tmp_path / "a.npy", "--out", tmp_path / "link", "--size", 8, *flags],
+                         "link", "symbolic link")
+    assert _sha_tree(tmp_path) == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.npy", "ds", "link", "report.pdf"]  # no hidden temporaries
+
+
+def test_dataset_writer_replaces_only_a_dataset_of_ours(tmp_path):
+    from vision_mscp.data.dataset import write_dataset
+
+    (tmp_path / "plain.txt").write_text("x")
+    (tmp_path / "folder").mkdir()
+    with pytest.raises(UserError, match="plain.txt: is a file, not a dataset folder"):
+        write_dataset(tmp_path / "plain.txt", [index_frames(3)], overwrite=True)
+    with pytest.raises(UserError, match="folder: not a vision-mscp dataset"):
+        write_dataset(tmp_path / "folder", [index_frames(3)], overwrite=True)
+    assert (tmp_path / "plain.txt").read_text() == "x" and (tmp_path / "folder").is_dir()
+    write_dataset(tmp_path / "ds", [index_frames(3)])
+    assert write_dataset(tmp_path / "ds", [index_frames(5)], overwrite=True).num_frames == 5
+
+
+def test_replace_dir_never_replaces_a_file(tmp_path):
+    from vision_mscp.atomic import replace_dir
+
+    (tmp_path / "new").mkdir()
+    (tmp_path / "file").write_text("keep")
+    with pytest.raises(NotADirectoryError, match="only a folder is replaced"):
+        replace_dir(tmp_path / "new", tmp_path / "file")
+    assert (tmp_path / "file").read_text() == "keep" and (tmp_path / "new").is_dir()
+
+
+def test_an_output_inside_a_source_or_a_source_inside_the_output_is_refused(tmp_path, capsys):
+    rec = tmp_path / "rec"
+    rec.mkdir()
+    np.save(rec / "a.npy", index_frames(4))
+    before = _sha_tree(tmp_path)
+    expect_cli_error(capsys, ["ingest", rec, "--out", rec / "ds", "--size", 8], "rec", "inside the source folder")
+    assert _sha_tree(tmp_path) == before and not (rec / "ds").exists()
+
+    ingest([rec], tmp_path / "ds", DecodeOptions(size=8), progress=False)
+    before = _sha_tree(tmp_path)
+    for flags in (["--append"], ["--overwrite"]):
+        expect_cli_error(capsys, ["ingest", tmp_path / "ds", "--out", tmp_path / "ds", "--size", 8, *flags],
+                         "ds", "is also the output folder")
+        expect_cli_error(capsys, ["ingest", tmp_path / "ds" / "frames.npy", "--out", tmp_path / "ds", "--size", 8,
+                                  *flags], "frames.npy", "inside the output folder")
+        expect_cli_error(capsys, ["ingest", tmp_path, "--out", tmp_path / "ds", "--size", 8, *flags],
+                         "inside the source folder")
+    (rec / "linked.npy").symlink_to(tmp_path / "ds" / "frames.npy")  # found by the folder walk
+    expect_cli_error(capsys, ["ingest", rec, "--out", tmp_path / "ds", "--size", 8, "--append"],
+                     "linked.npy", "inside the output folder")
+    (rec / "linked.npy").unlink()
+    assert _sha_tree(tmp_path) == before

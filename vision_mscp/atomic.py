@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import ctypes.util
+import errno
 import json
 import os
 import re
@@ -155,8 +156,13 @@ def replace_dir(new_dir: str | os.PathLike, target: str | os.PathLike) -> None:
 
     Where the kernel supports it the swap is a single atomic exchange; otherwise the old
     directory is first renamed aside, then the new one into place, then the old one removed.
+    A ``target`` that is a file or a symbolic link is refused with :class:`NotADirectoryError` and
+    left as it is: only a folder is ever replaced. Callers decide beforehand that the folder is
+    theirs to replace.
     """
     new_dir, target = Path(new_dir), Path(target)
+    if target.is_symlink() or (target.exists() and not target.is_dir()):
+        raise NotADirectoryError(errno.ENOTDIR, "not a folder; only a folder is replaced", str(target))
     os.chmod(new_dir, _default_mode(directory=True))  # mkdtemp makes 0700 folders; give the final one normal ones
     if not target.exists():
         os.rename(new_dir, target)

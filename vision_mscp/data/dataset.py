@@ -28,7 +28,7 @@ import hashlib
 import json
 import os
 import shutil
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -44,6 +44,8 @@ FRAMES_FILE = "frames.npy"
 EPISODES_FILE = "episodes.npy"
 SIDECAR_DIR = "sidecar"
 INFO_FILE = "meta/info.json"
+DATASET_FORMAT = "vision-mscp passive dataset"
+"""The ``format`` that :class:`DatasetWriter` records in ``meta/info.json``."""
 _HASH_CHUNK = 8 << 20
 
 
@@ -120,6 +122,60 @@ def _read_info(root: Path) -> dict[str, Any]:
         if key not in info:
             raise DatasetError(f"{info_path}: missing key {key!r}; the dataset metadata is corrupt")
     return info
+
+
+def written_by_us(path: str | os.PathLike) -> bool:
+    """Whether ``path`` is a folder whose ``meta/info.json`` says a :class:`DatasetWriter` wrote it."""
+    root = Path(path)
+    try:
+        info = json.loads((root / INFO_FILE).read_text())
+    except (OSError, ValueError):
+        return False
+    writer = info.get("writer") if isinstance(info, dict) else None
+    return isinstance(writer, dict) and info.get("format") == DATASET_FORMAT and writer.get("tool") == "vision-mscp"
+
+
+def dataset_file_names(info: dict[str, Any]) -> set[str]:
+    """The files, relative to the dataset folder, that a dataset with this ``info.json`` consists of."""
+    names = {FRAMES_FILE, EPISODES_FILE, INFO_FILE}
+    sidecar = info.get("sidecar")
+    if isinstance(sidecar, dict):
+        names |= {f"{SIDECAR_DIR}/{n}.npy" for n in sidecar if isinstance(n, str) and _plain_name(n)}
+    return names
+
+
+def check_replaceable_dataset(path: str | os.PathLike, flag: str = "--overwrite") -> None:
+    """Raise a :class:`UserError` unless replacing ``path`` would delete only a dataset of ours.
+
+    ``path`` must be a real folder (not a link, not a file) whose ``meta/info.json`` was written by
+    :class:`DatasetWriter`, holding nothing but that dataset's own files; anything else would be
+    lost by a replacement, so it is refused before anything is touched.
+    """
+    root = Path(path)
+    if root.is_symlink():
+        raise UserError(f"{root}: is a symbolic link; {flag} replaces only a dataset folder: give the folder itself "
+                        f"({os.path.realpath(root)}) or another path (nothing was touched)")
+    if not root.is_dir():
+        raise UserError(f"{root}: is a file, not a dataset folder; choose another output path (nothing was touched)")
+    if not written_by_us(root):
+        raise UserError(f"{root}: not a vision-mscp dataset (no {INFO_FILE} written by data-tools); {flag} replaces "
+                        "only a dataset: move the folder away or choose another output path (nothing was touched)")
+    ours = dataset_file_names(json.loads((root / INFO_FILE).read_text()))
+    folders = {str(Path(n).parent) for n in ours} - {"."}
+    for dirpath, dirnames, filenames in os.walk(root):
+        rel_dir = Path(dirpath).relative_to(root)
+        for name in sorted(dirnames) + sorted(filenames):
+            rel = (rel_dir / name).as_posix()
+            is_dir = name in dirnames and not (Path(dirpath) / name).is_symlink()
+            if (rel in folders) if is_dir else (rel in ours):
+                continue
+            raise UserError(f"{root / rel}: is not part of the dataset {root}, and {flag} would delete it; move it "
+                            "out of the dataset folder first (nothing was touched)")
+
+
+def _plain_name(name: str) -> bool:
+    """A sidecar name is a plain word: letters, digits and underscores (no path, no dots)."""
+    return bool(name) and name.replace("_", "").isalnum() and name.isascii()
 
 
 @dataclass(frozen=True)
@@ -379,7 +435,9 @@ class DatasetWriter:
     ``--append`` works without ever modifying the existing files in place. ``base_sidecars``
     limits which of its sidecars are carried over (all by default). ``expected_frames``, where
     the caller knows the total (base frames included), lets the frames file be hashed while it
-    is written instead of read again at commit.
+    is written instead of read again at commit. ``overwrite`` replaces an existing ``root`` only
+    where ``replaceable(root)`` raises nothing (default :func:`check_replaceable_dataset`: a
+    dataset of ours holding nothing else).
 
     Example::
 
@@ -399,6 +457,7 @@ class DatasetWriter:
         extra_info: dict[str, Any] | None = None,
         base_sidecars: Sequence[str] | None = None,
         expected_frames: int | None = None,
+        replaceable: Callable[[Path], None] | None = None,
     ):
         self.root = Path(root)
         self.expected_frames = expected_frames
@@ -407,8 +466,10 @@ class DatasetWriter:
         self.fps = fps
         self.extra_info = dict(extra_info or {})
         self.base = base
-        if self.root.exists() and base is None and not overwrite:
-            raise UserError(f"{self.root}: already exists; pass --overwrite to replace it or --append to add to it")
+        if (self.root.exists() or self.root.is_symlink()) and base is None:
+            if not overwrite:
+                raise UserError(f"{self.root}: already exists; pass --overwrite to replace it or --append to add to it")
+            (replaceable or check_replaceable_dataset)(self.root)
         if base is not None and (base.frame_shape != (self.height, self.width, self.channels)):
             raise UserError(
                 f"{base.root}: frames are {base.frame_shape[1]}x{base.frame_shape[0]}, new frames would be "
@@ -465,7 +526,7 @@ class DatasetWriter:
             self.extra_info.setdefault(key, value)
 
     def _sidecar_writer(self, name: str, row_shape: tuple[int, ...], dtype: np.dtype) -> NpyAppender:
-        if not name.replace("_", "").isalnum():
+        if not _plain_name(name):
             raise ValueError(f"sidecar name {name!r} must be alphanumeric with underscores")
         w = self._sidecar.get(name)
         if w is None:
@@ -556,7 +617,7 @@ class DatasetWriter:
             lengths = np.diff(np.asarray(self._episodes, dtype=np.int64), axis=1)[:, 0]
             info = {
                 "schema_version": SCHEMA_VERSION,
-                "format": "vision-mscp passive dataset",
+                "format": DATASET_FORMAT,
                 "height": self.height,
                 "width": self.width,
                 "channels": self.channels,
