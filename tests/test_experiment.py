@@ -474,3 +474,70 @@ def test_an_existing_dataset_path_replaces_the_data_job(tmp_path):
     fake = FakeRunner()
     assert run_experiment(exp, tmp_path / "out", [0], runner=fake, cores=2, progress=False) == 0
     assert "data" not in fake.names() and len(fake.calls) == 4
+
+
+# ----------------------------------------------------------------------------- deleting only what the runner wrote
+
+
+def _file_digests(root: Path) -> dict[str, str]:
+    import hashlib
+
+    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def test_a_folder_that_is_not_an_experiment_is_refused_untouched(tmp_path, capsys):
+    exp = load_experiment(write_experiment(tmp_path))
+    out = tmp_path / "mine"
+    (out / "data").mkdir(parents=True)
+    (out / "data" / "thesis.txt").write_text("four years")
+    (out / "pretrain" / "seed_0").mkdir(parents=True)
+    (out / "pretrain" / "seed_0" / "notes.md").write_text("notes")
+    before = sorted(p.relative_to(out) for p in out.rglob("*")), _file_digests(out)
+    fake = FakeRunner()
+    with pytest.raises(UserError, match=r"mine: not empty and not a vision-mscp experiment folder"):
+        run_experiment(exp, out, [0], runner=fake, cores=2, progress=False)
+    parser = build_parser()
+    args = parser.parse_args(["experiment", str(exp.source), "--seeds", "1", "--out", str(out), "--dry-run"])
+    with pytest.raises(UserError, match="not a vision-mscp experiment folder"):
+        args.func(args)
+    assert fake.calls == [] and (sorted(p.relative_to(out) for p in out.rglob("*")), _file_digests(out)) == before
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(UserError, match="file: is a file, not an experiment folder"):
+        run_experiment(exp, tmp_path / "file", [0], runner=fake, cores=2, progress=False)
+    (tmp_path / "empty").mkdir()
+    assert run_experiment(exp, tmp_path / "empty", [0], runner=FakeRunner(), cores=2, progress=False) == 0
+
+
+def test_a_partial_folder_the_runner_did_not_write_is_refused_and_kept(tmp_path):
+    path = write_experiment(tmp_path)
+    out = tmp_path / "out"
+    assert run_experiment(load_experiment(path), out, [0], runner=FakeRunner(no_output={"online/mscp/seed_0"}),
+                          cores=2, progress=False) == 1
+    wrote = json.loads((out / "manifest.json").read_text())["wrote"]
+    assert wrote == ["data", "online/mscp/seed_0", "online/online_only/seed_0", "pretrain/seed_0"]
+    (out / "online/mscp/seed_0").mkdir(parents=True)  # the runner started it: a partial folder of its own
+    (out / "online/mscp/seed_0/config.yaml").write_text("x")
+    (out / "pretrain/seed_1").mkdir(parents=True)  # a seed not yet started: somebody else's folder
+    (out / "pretrain/seed_1/notes.md").write_text("mine")
+    before = _file_digests(out / "pretrain/seed_1")
+    fake = FakeRunner()
+    with pytest.raises(UserError, match=r"pretrain/seed_1: exists, but this experiment did not write it"):
+        run_experiment(load_experiment(path), out, [0, 1], runner=fake, cores=2, progress=False)
+    assert fake.calls == [] and _file_digests(out / "pretrain/seed_1") == before
+    assert (out / "online/mscp/seed_0/config.yaml").exists()
+    assert run_experiment(load_experiment(path), out, [0], runner=fake, cores=2, progress=False) == 0
+    assert fake.names() == ["online/mscp/seed_0"] and fake.existed["online/mscp/seed_0"] is False
+
+
+def test_an_experiment_of_a_runner_without_a_manifest_is_resumed(tmp_path):
+    path = write_experiment(tmp_path)
+    out = tmp_path / "out"
+    assert run_experiment(load_experiment(path), out, [0], runner=FakeRunner(no_output={"online/mscp/seed_0"}),
+                          cores=2, progress=False) == 1
+    (out / "manifest.json").unlink()
+    (out / "online/mscp/seed_0").mkdir(parents=True)  # jobs.json says the runner started it
+    fake = FakeRunner()
+    assert run_experiment(load_experiment(path), out, [0], runner=fake, cores=2, progress=False) == 0
+    assert fake.names() == ["online/mscp/seed_0"] and fake.existed["online/mscp/seed_0"] is False
+    assert "online/mscp/seed_0" in json.loads((out / "manifest.json").read_text())["wrote"]

@@ -23,9 +23,14 @@ job) and the report: ``results.md`` (tables shaped like the paper's Tables 2, 3 
 ``results.csv`` (one row per method and seed) and ``curves.png`` (success vs env steps, mean and
 shaded std over seeds).
 
+``DIR/manifest.json`` records the output folders the runner started jobs in: the only folders it
+ever deletes. A ``DIR`` that is neither new, nor empty, nor an experiment (its manifest, or the
+``experiment.yaml`` and ``jobs.json`` of an earlier runner) is refused before anything is written.
+
 Resume: running the same command again skips finished jobs, continues a job that left a checkpoint
-(``--resume``) and restarts one that left only a partial folder. A changed experiment (beyond more
-seeds or more methods) or a changed config file is refused. Ctrl-C or SIGTERM stops the children,
+(``--resume``) and restarts one that left only a partial folder of its own; a partial folder the
+runner did not write is refused, and left as it is. A changed experiment (beyond more seeds or more
+methods) or a changed config file is refused. Ctrl-C or SIGTERM stops the children,
 which finish their step, write a checkpoint there and stay resumable, losing nothing (exit 130 / 143).
 """
 
@@ -56,6 +61,7 @@ import numpy as np
 import yaml
 from tqdm import tqdm
 
+from vision_mscp import __version__
 from vision_mscp.agents.presets import method_spec
 from vision_mscp.atomic import atomic_output_file, atomic_write_json, atomic_write_text
 from vision_mscp.config import METHOD_NAMES, OnlineConfig, deep_merge, read_yaml
@@ -91,6 +97,8 @@ SPLIT_ORDER: tuple[str, ...] = ("train", "test", "tasks", "random")
 
 EXPERIMENT_FILE = "experiment.yaml"
 JOBS_FILE = "jobs.json"
+MANIFEST_FILE = "manifest.json"
+MANIFEST_TOOL = "vision-mscp experiment"
 LOCK_FILE = ".runner.lock"
 REPORT_MD, REPORT_CSV, REPORT_PNG = "results.md", "results.csv", "curves.png"
 SUMMARY_FILE = "summary.json"  # of pretrain and online runs
@@ -399,6 +407,81 @@ def job_status(job: Job) -> JobStatus:
     return "partial" if out.exists() else "absent"
 
 
+# ----------------------------------------------------------------------------- what the runner wrote
+
+
+def read_manifest(out: Path) -> dict[str, Any] | None:
+    """``DIR/manifest.json`` of an experiment folder (None where there is none or it is not ours)."""
+    data = _read_json(Path(out) / MANIFEST_FILE)
+    if data is None or data.get("tool") != MANIFEST_TOOL or not isinstance(data.get("wrote"), list):
+        return None
+    return data
+
+
+def _legacy_experiment(out: Path) -> bool:
+    """An experiment folder of a runner that kept no manifest: its ``experiment.yaml`` and ``jobs.json``."""
+    records = _read_json(out / JOBS_FILE)
+    return (out / EXPERIMENT_FILE).is_file() and records is not None and isinstance(records.get("jobs"), dict)
+
+
+def check_experiment_dir(out: Path) -> None:
+    """Refuse an ``--out`` that exists and is neither an empty folder nor an experiment of ours."""
+    out = Path(out)
+    if not out.exists():
+        return
+    if not out.is_dir():
+        raise UserError(f"{out}: is a file, not an experiment folder; choose another --out (nothing was touched)")
+    if read_manifest(out) is not None or _legacy_experiment(out) or not [e for e in out.iterdir() if e.name != LOCK_FILE]:
+        return
+    raise UserError(f"{out}: not empty and not a vision-mscp experiment folder (no {MANIFEST_FILE}); choose a new "
+                    "or empty --out, or the folder of the experiment to resume (nothing was touched)")
+
+
+def _relative(out: Path, path: Path) -> str | None:
+    try:
+        return Path(path).resolve().relative_to(Path(out).resolve()).as_posix()
+    except ValueError:  # outside the experiment folder (an existing dataset.path)
+        return None
+
+
+def prepare_manifest(out: Path, plan: Sequence[Job]) -> dict[str, Any]:
+    """Read ``DIR/manifest.json``, or start it: empty in a new folder; in an experiment folder of a
+    runner without a manifest, the output folders of the jobs its ``jobs.json`` says it started."""
+    manifest = read_manifest(out)
+    if manifest is not None:
+        return manifest
+    wrote: list[str] = []
+    if _legacy_experiment(out):
+        started = {name for name, rec in _load_records(out)["jobs"].items()
+                   if isinstance(rec, dict) and int(rec.get("attempts", 0) or 0) > 0}
+        wrote = sorted({rel for j in plan if j.name in started and j.kind != "eval_pretrain"
+                        and (rel := _relative(out, j.out)) is not None})
+    manifest = {"tool": MANIFEST_TOOL, "version": __version__, "created": _now(), "wrote": wrote}
+    atomic_write_json(Path(out) / MANIFEST_FILE, manifest)
+    return manifest
+
+
+def runner_wrote(out: Path, job: Job) -> bool:
+    """Whether ``DIR/manifest.json`` lists the job's output folder as one the runner started a job in."""
+    manifest = read_manifest(out)
+    rel = _relative(out, job.out)
+    return manifest is not None and rel is not None and rel in manifest["wrote"]
+
+
+def _record_written(out: Path, job: Job) -> None:
+    manifest = read_manifest(out)
+    rel = _relative(out, job.out)
+    if manifest is None or rel is None or rel in manifest["wrote"]:
+        return
+    manifest["wrote"] = sorted([*manifest["wrote"], rel])
+    atomic_write_json(Path(out) / MANIFEST_FILE, manifest)
+
+
+def _foreign_partial_error(out: Path, job: Job) -> UserError:
+    return UserError(f"{job.out}: exists, but this experiment did not write it (not in {Path(out) / MANIFEST_FILE}), "
+                     f"so it is not removed; move it away and run again (nothing was touched)")
+
+
 def log_path(out: Path, job: Job) -> Path:
     return Path(out) / "logs" / f"{job.name}.log"
 
@@ -516,7 +599,8 @@ def run_jobs(
 
     States: ``finished`` (now or before), ``failed``, ``skipped`` (a dependency failed) and, after an
     interruption, ``interrupted`` / ``pending``. A finished job is not run again; one with a checkpoint is
-    run with ``--resume``; a partial output folder is deleted first. ``jobs.json`` records every job.
+    run with ``--resume``; a partial output folder is deleted first where ``DIR/manifest.json`` lists it as
+    written by the runner, and the job fails otherwise. ``jobs.json`` records every job.
     Ctrl-C / SIGTERM stop the children and re-raise (KeyboardInterrupt or :class:`_Terminated`).
     """
     out = Path(out)
@@ -560,8 +644,13 @@ def run_jobs(
             argv.append("--resume")
             how = "resuming from its checkpoint"
         elif status == "partial":
+            if not runner_wrote(out, job):
+                refuse(job, str(_foreign_partial_error(out, job)))
+                return
             shutil.rmtree(job.out)
-            how = "restarting (removed a partial folder)"
+            how = "restarting (removed a partial folder it wrote)"
+        if status != "resumable":
+            _record_written(out, job)
         rec = records["jobs"][job.name]
         rec.update(state="running", started=_now(), ended=None, exit_code=None, resumed=status == "resumable")
         rec["attempts"] = int(rec.get("attempts", 0)) + 1
@@ -569,6 +658,14 @@ def run_jobs(
         save()
         echo(f"start   {job.name} ({how}); log {log_path(out, job)}")
         running[pool.submit(runner, job, argv, log_path(out, job), env)] = (job, time.perf_counter())
+
+    def refuse(job: Job, why: str) -> None:
+        rec = records["jobs"][job.name]
+        rec.update(state="failed", ended=_now(), exit_code=None, refused=why)
+        state[job.name] = "failed"
+        save()
+        bar.update(1)
+        echo(f"FAILED  {job.name}: {why}")
 
     def collect(fut: Future) -> None:
         job, t0 = running.pop(fut)
@@ -1021,7 +1118,12 @@ def run_experiment(
     plan = plan_jobs(exp, out, seeds)
     if exp.dataset_path is not None and not (exp.dataset_path / DATASET_MARKER).is_file():
         raise UserError(f"{exp.source}: dataset.path {exp.dataset_path} is not a dataset (no {DATASET_MARKER})")
+    check_experiment_dir(out)
     with _exclusive(out):
+        prepare_manifest(out, plan)
+        for j in plan:
+            if j.kind != "eval_pretrain" and job_status(j) == "partial" and not runner_wrote(out, j):
+                raise _foreign_partial_error(out, j)
         prepare_experiment_dir(exp, out)
         records = _load_records(out)
         records["experiment"] = exp.name
@@ -1062,10 +1164,13 @@ def cmd_experiment(args) -> int:
         raise UserError("--seeds is required to run an experiment (a count such as 3, or a list such as 0,2)")
     seeds = parse_seeds(args.seeds)
     if args.dry_run:
+        check_experiment_dir(out)
         for j in plan_jobs(exp, out, seeds):
             status = job_status(j)
             how = {"finished": "finished, skip", "resumable": "resume", "partial": "restart (partial folder)",
                    "absent": "new"}[status]
+            if status == "partial" and not runner_wrote(out, j):
+                how = "refused: a folder this experiment did not write"
             deps = f" after {', '.join(j.deps)}" if j.deps else ""
             print(f"{j.name} [{how}]{deps}\n    {shlex.join(j.command)}{' --resume' if status == 'resumable' else ''}")
         return 0
