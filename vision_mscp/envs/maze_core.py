@@ -74,7 +74,8 @@ MOUSE_BODY_RGB = np.array([235, 235, 240], dtype=np.float64)
 MOUSE_EAR_RGB = np.array([255, 140, 170], dtype=np.float64)
 MOUSE_EYE_RGB = np.array([20, 20, 20], dtype=np.float64)
 
-_MOVE_DELTAS = ((0, -1), (1, 0), (-1, 0), (0, 1))  # left, down, up, right
+#: The four moves as (d_row, d_col): left, down, up, right.
+MOVE_DELTAS = ((0, -1), (1, 0), (-1, 0), (0, 1))
 
 
 def action_deltas(action_space_kind: str) -> np.ndarray:
@@ -98,6 +99,16 @@ def _delta_to_action(action_space_kind: str) -> dict[tuple[int, int], int]:
 
 
 _DELTA_TO_ACTION = {kind: _delta_to_action(kind) for kind in ACTION_SPACE_KINDS}
+
+
+def move_action(action_space_kind: str, delta: Sequence[int]) -> int:
+    """The action that moves by ``delta`` = (d_row, d_col) (a pure direction; (0, 0) is the no-op)."""
+    return _DELTA_TO_ACTION[action_space_kind][(int(delta[0]), int(delta[1]))]
+
+
+def moving_actions(action_space_kind: str) -> np.ndarray:
+    """Every action that moves the agent when no wall blocks it (8 of Procgen's 15, 4 of the compact 5)."""
+    return np.flatnonzero(np.abs(action_deltas(action_space_kind)).sum(axis=1) > 0)
 
 
 def level_seeds(split: str, num_levels: int, start: int = 0) -> np.ndarray:
@@ -177,7 +188,7 @@ class MazeLevel:
         neighbours: dict[int, tuple[int, ...]] = {}
         for r, c in free.tolist():
             neighbours[r * w + c] = tuple(
-                (r + dr) * w + (c + dc) for dr, dc in _MOVE_DELTAS if not padded[r + dr + 1, c + dc + 1]
+                (r + dr) * w + (c + dc) for dr, dc in MOVE_DELTAS if not padded[r + dr + 1, c + dc + 1]
             )
         self._neighbours = neighbours
 
@@ -272,7 +283,7 @@ class MazeLevel:
         delta_to_action = _DELTA_TO_ACTION[action_space_kind]
         if d == 0:
             return delta_to_action[(0, 0)]
-        for dr, dc in _MOVE_DELTAS:
+        for dr, dc in MOVE_DELTAS:
             nr, nc = r + dr, c + dc
             if not self._padded_walls[nr + 1, nc + 1] and dist[nr, nc] == d - 1:
                 return delta_to_action[(dr, dc)]

@@ -16,6 +16,15 @@ cell of maze levels and reports:
 
 The same SCP metrics of an untrained agent of the same architecture are reported beside them
 (``untrained_*``), measured in the same run.
+
+Ceilings (``vision_mscp/training/ceilings.py``): what the pretrained parts allow before any policy
+is learned, as success rates of one-step-lookahead agents that know the maze's true dynamics, under
+the evaluation protocol (``--episodes`` far dead-end goals a split, ``--max-steps``, ``--random-prob``):
+``value_greedy_success_*``, ``slow_greedy_success_*``, ``fast_greedy_success_*``. Beside them the
+local scores greedy descent needs: ``value_step_accuracy_*`` (the share of (s, g) pairs whose best
+neighbour by V lies on a shortest path) and ``value_by_distance_*`` (V's mean and spread per bin of
+true distance, beside the exact discounted value). ``--run`` may also be an online run: the same
+figures then score its fine-tuned value and SCPs.
 """
 
 from __future__ import annotations
@@ -30,8 +39,15 @@ import numpy as np
 import torch
 
 from vision_mscp.agents.mscp import MSCPAgent
+from vision_mscp.config import PretrainConfig
 from vision_mscp.envs.maze_core import MazeLevel, generate_level, get_renderer, level_seeds
 from vision_mscp.errors import UserError
+from vision_mscp.training.ceilings import (
+    CEILING_AGENTS,
+    ceiling_success,
+    protocol_config,
+    value_table_metrics,
+)
 
 
 def rankdata(x: np.ndarray) -> np.ndarray:
@@ -176,8 +192,19 @@ def evaluate_pretraining(
     scp_pairs: int = 200,
     seed: int = 0,
     baseline_agent: MSCPAgent | None = None,
+    protocol: PretrainConfig | None = None,
+    ceiling_episodes: int = 0,
+    table_goals: int = 8,
+    discount: float = 0.99,
 ) -> dict[str, Any]:
-    """All metrics on training levels (at most ``max_levels`` of them) and held-out test levels."""
+    """All metrics on training levels (at most ``max_levels`` of them) and held-out test levels.
+
+    ``protocol``: a config whose ``online`` section is the evaluation protocol
+    (:func:`~vision_mscp.training.ceilings.protocol_config`); with ``ceiling_episodes`` > 0 the
+    lookahead agents' success rates are measured on that many episodes a split. ``table_goals``: goals
+    a level for ``value_step_accuracy`` and ``value_by_distance`` (0: skip them); ``discount`` gives
+    the exact discounted value shown beside V's means.
+    """
     t0 = time.perf_counter()
     rng = np.random.default_rng(seed)
     frame_size = agent.obs_shape[0]
@@ -197,6 +224,18 @@ def evaluate_pretraining(
         out[f"value_manhattan_spearman_{split}"] = vm["value_manhattan_spearman"]  # near 1: V is wall-blind
         out[f"value_wall_spearman_{split}"] = vm["value_wall_spearman"]  # 0 wall-blind, 1 exact
         out[f"value_pairs_{split}"] = vm["pairs"]
+        if table_goals > 0:
+            tm = value_table_metrics(agent, [lv.level for lv in levels], table_goals,
+                                     np.random.default_rng([seed, 3, split == "test"]), discount)
+            out[f"value_step_accuracy_{split}"] = tm["value_step_accuracy"]
+            out[f"manhattan_step_accuracy_{split}"] = tm["manhattan_step_accuracy"]
+            out[f"value_by_distance_{split}"] = tm["value_by_distance"]
+    if protocol is not None and ceiling_episodes > 0:
+        for name, res in ceiling_success(agent, protocol, ceiling_episodes).items():
+            for split, r in res.items():
+                out[f"{name}_success_{split}"] = r["success_rate"]
+        out["ceiling_protocol"] = {"episodes": ceiling_episodes, "max_steps": protocol.online.max_episode_steps,
+                                   "random_action_prob": protocol.online.eval_random_action_prob}
     sm = scp_metrics(agent, splits["test"], scp_pairs, np.random.default_rng([seed, 2]), horizon)
     out.update({f"{k}_test": v for k, v in sm.items()})
     if baseline_agent is not None:
@@ -252,6 +291,22 @@ def format_report(r: dict[str, Any]) -> str:
         f"{100 * r['subgoal_any_progress_test']:.1f}% make progress",
         f"fast SCP next-state accuracy (test): {100 * r['fast_scp_next_state_acc_test']:.1f}%",
     ]
+    if "value_step_accuracy_test" in r:
+        lines.append(f"value step accuracy (best neighbour by V on a shortest path): train "
+                     f"{100 * r['value_step_accuracy_train']:.1f}%  test {100 * r['value_step_accuracy_test']:.1f}%"
+                     f"   (wall-blind Manhattan: train {100 * r['manhattan_step_accuracy_train']:.1f}%  "
+                     f"test {100 * r['manhattan_step_accuracy_test']:.1f}%)")
+        bins = r["value_by_distance_train"]
+        lines.append("mean V by true distance (train): " + "  ".join(
+            f"{b['distance'][0]}-{b['distance'][1]}: {b['mean_value']:.1f}±{b['std_value']:.1f} ({b['exact_value']:.1f})"
+            for b in bins) + "   (exact value in brackets)")
+    if "ceiling_protocol" in r:
+        p = r["ceiling_protocol"]
+        lines.append(
+            f"ceilings, success with the true one-step dynamics ({p['episodes']} far dead-end goals a split, "
+            f"{p['max_steps']} steps, {100 * p['random_action_prob']:g}% random moves): " + "; ".join(
+                f"{name} train {100 * r[f'{name}_success_train']:.0f}% test {100 * r[f'{name}_success_test']:.0f}%"
+                for name in CEILING_AGENTS))
     if "untrained_subgoal_progress_test" in r:
         lines.append(
             f"untrained network, same metrics: value Spearman test {r['untrained_value_spearman_test']:.3f}, "
@@ -263,11 +318,49 @@ def format_report(r: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-@torch.no_grad()  # scoped: an in-process caller (a test, a notebook) keeps autograd afterwards
-def cmd_eval_pretrain(args) -> int:
+def load_scored_agent(run: str | Path, step: int | None = None) -> tuple[MSCPAgent, Any]:
+    """The value and SCPs to score: a pretraining run's, or an online run's fine-tuned ones.
+
+    ``step``: a checkpoint of the run (``checkpoints/step_N.pt``) instead of its final model.
+    """
+    from vision_mscp.config import config_from_dict
+    from vision_mscp.training.checkpoint import checkpoint_path, load_checkpoint
+    from vision_mscp.training.online import RUN_INFO_FILE, load_online
     from vision_mscp.training.pretrain import load_pretrained
 
-    agent, cfg = load_pretrained(args.run)
+    run = Path(run)
+    online_run = (run / RUN_INFO_FILE).exists()
+    if step is None:
+        if online_run:
+            agent, cfg = load_online(run)
+            return agent.base, cfg
+        return load_pretrained(run)
+    path = checkpoint_path(run, step)
+    blob = load_checkpoint(path)
+    cfg = config_from_dict(blob["config"], source=str(path))
+    if online_run:
+        from vision_mscp.agents.online import ActionSpec, OnlineMSCP
+        from vision_mscp.agents.presets import method_spec
+
+        base = MSCPAgent(blob["obs_shape"], cfg.network, cfg.agent)
+        full = OnlineMSCP(base, ActionSpec.from_dict(blob["action_spec"]), method_spec(cfg.online.method), cfg.online)
+        full.load_state_dict(blob["agent"])
+        base.eval()
+        return base, cfg
+    from vision_mscp.data import open_dataset
+    from vision_mscp.training.pretrain import training_observations
+
+    obs_shape = blob.get("obs_shape") or training_observations(
+        open_dataset(cfg.data.path), cfg.data.observations).shape[1:]
+    agent = MSCPAgent(obs_shape, cfg.network, cfg.agent)
+    agent.load_state_dict(blob["agent"])
+    agent.eval()
+    return agent, cfg
+
+
+@torch.no_grad()  # scoped: an in-process caller (a test, a notebook) keeps autograd afterwards
+def cmd_eval_pretrain(args) -> int:
+    agent, cfg = load_scored_agent(args.run, args.step)
     if "ProcgenMaze" not in args.env:
         return _cmd_eval_state_maze(args, agent, cfg)
     seeds, dist = training_levels(cfg.data.path)
@@ -278,14 +371,21 @@ def cmd_eval_pretrain(args) -> int:
     distribution = args.distribution or dist or "easy"
     baseline = MSCPAgent(agent.obs_shape, cfg.network, cfg.agent, seed=cfg.train.seed + 12345)
     baseline.eval()
+    try:
+        protocol = protocol_config(cfg, seeds, distribution, args.max_steps, args.random_prob)
+    except ValueError as e:
+        raise UserError(f"{cfg.data.path}: {e}; say which levels it covers with --train-levels N") from None
     report = evaluate_pretraining(agent, cfg.agent.slow_horizon, seeds, distribution, test_levels=args.test_levels,
                                   value_pairs=args.pairs, scp_pairs=args.scp_pairs, seed=args.seed,
-                                  baseline_agent=baseline)
+                                  baseline_agent=baseline, protocol=protocol, ceiling_episodes=args.episodes,
+                                  table_goals=args.table_goals, discount=cfg.agent.discount)
     report["run"] = str(args.run)
-    path = Path(args.run) / "eval_pretrain.json"
+    if args.step is not None:
+        report["step"] = args.step
+    name = "eval_pretrain.json" if args.step is None else f"eval_pretrain_step_{args.step}.json"
     from vision_mscp.atomic import atomic_write_json
 
-    atomic_write_json(path, report)
+    atomic_write_json(Path(args.run) / name, report)
     print(json.dumps(report, indent=2) if args.json else format_report(report))
     return 0
 
@@ -315,7 +415,10 @@ def register(subparsers) -> None:
         "eval-pretrain", help="score a pretraining run with maze ground truth (value Spearman, subgoal progress)",
         description=(
             "Render every free cell of training and held-out maze levels and score the pretrained value "
-            "and SCPs against true shortest-path distances. Writes RUN/eval_pretrain.json."
+            "and SCPs against true shortest-path distances, and measure the ceilings: the success of agents "
+            "that know the maze's one-step dynamics and walk up V, toward the slow SCP's subgoal, or along the "
+            "fast SCP's prediction, under the evaluation protocol. RUN may be a pretraining or an online run. "
+            "Writes RUN/eval_pretrain.json."
         ),
     )
     p.add_argument("--run", required=True, help="pretraining run directory")
@@ -329,6 +432,16 @@ def register(subparsers) -> None:
     p.add_argument("--test-levels", type=int, default=20, metavar="N", help="held-out test levels (default 20)")
     p.add_argument("--pairs", type=int, default=2000, help="(s, g) pairs per split for the value (default 2000)")
     p.add_argument("--scp-pairs", type=int, default=200, help="(s, g) pairs for the SCP metrics (default 200)")
+    p.add_argument("--episodes", type=int, default=50, metavar="N",
+                   help="episodes a split for the ceilings (the lookahead agents' success; 0: skip them; default 50)")
+    p.add_argument("--max-steps", type=int, default=100, metavar="T",
+                   help="time limit of a ceiling episode (default 100, as configs/online_procgen_maze_cpu.yaml)")
+    p.add_argument("--random-prob", type=float, default=0.05, metavar="P",
+                   help="probability of a random move in a ceiling episode (default 0.05, the references')")
+    p.add_argument("--table-goals", type=int, default=8, metavar="N",
+                   help="goals a level for value_step_accuracy and value_by_distance (0: skip; default 8)")
+    p.add_argument("--step", type=int, default=None, metavar="N",
+                   help="score the run's checkpoint of step N (checkpoints/step_N.pt) instead of its final model")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true", help="print the full JSON report")
     p.set_defaults(func=cmd_eval_pretrain)

@@ -44,7 +44,9 @@ from vision_mscp.training.rollout import (
 )
 
 #: act(obs (B, ...), goal (B, ...), env) -> actions (B,) or (B, A); ``env`` is the maze vector env or
-#: the list of MuJoCo envs, for ground-truth policies (the oracle of the tests).
+#: the list of MuJoCo envs, for ground-truth policies (the oracle of the tests, the lookahead agents of
+#: ``training/ceilings.py``). The maze env carries ``evaluation_active``, a (B,) bool array of the episodes
+#: still running: an ended one has been reset to another level and its action is ignored.
 ActFn = Callable[[np.ndarray, np.ndarray, Any], np.ndarray]
 
 _SPLIT_SALT = {"train": 1, "test": 2, "tasks": 3, "random": 4}
@@ -102,6 +104,7 @@ def _run_maze_chunk(act: ActFn, cfg: PretrainConfig, obs_shape: tuple[int, ...],
     n, limit = len(seeds), env.max_episode_steps
     active, success, lengths = np.ones(n, bool), np.zeros(n, bool), np.zeros(n, np.int64)
     for t in range(limit):
+        env.evaluation_active = active
         a = _mix_random(act(obs["image"], obs["goal"], env), env.single_action_space, rng, prob)
         obs, _, term, trunc, _ = env.step(a)
         ended = (term | trunc) & active
