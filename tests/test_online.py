@@ -501,3 +501,25 @@ def test_state_pointmaze_runs_with_a_tanh_gaussian_policy(tmp_path):
     agent, _ = load_online(tmp_path / "run")
     a = agent.act(np.zeros((2, 4), np.float32), np.ones((2, 4), np.float32), temperature=1.0)
     assert a.shape == (2, 2) and a.dtype == np.float32 and (np.abs(a) <= 1).all()
+
+
+def test_resume_of_a_finished_run_says_so_and_keeps_its_summary(maze, tmp_path, capsys):
+    import hashlib
+
+    from vision_mscp.cli import main
+
+    ds, pre = maze
+    run = tmp_path / "r"
+    s = online(maze_cfg(pre, "online.env_steps=4"), run, pretrained=pre, progress=False)
+    assert s["final_eval"] and s["last_metrics"]
+
+    def digests():
+        return {str(p.relative_to(run)): hashlib.sha256(p.read_bytes()).hexdigest()
+                for p in sorted(run.rglob("*")) if p.is_file()}
+
+    before = digests()
+    capsys.readouterr()
+    assert main(["online", "--out", str(run), "--resume", "-q"]) == 0
+    out = capsys.readouterr().out.strip().splitlines()
+    assert len(out) == 1 and "already finished at 4 env steps; nothing to do" in out[0], out
+    assert digests() == before

@@ -201,3 +201,31 @@ def test_sigterm_writes_a_checkpoint_where_it_stops(dataset, tmp_path):
                         env=env, capture_output=True, text=True)
     assert rc.returncode == 0, rc.stderr
     assert [st for st, _ in list_checkpoints(run)][-1] == done[0] + 2
+
+
+def _digests(run_dir: Path) -> dict[str, str]:
+    import hashlib
+
+    return {str(p.relative_to(run_dir)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(run_dir.rglob("*")) if p.is_file()}
+
+
+def test_resume_of_a_finished_run_says_so_and_keeps_its_summary(dataset, tmp_path, capsys):
+    from vision_mscp.cli import main
+
+    run = tmp_path / "run"
+    pretrain(tiny_cfg(dataset, "train.steps=4"), run, progress=False)
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["last_metrics"]
+    before = _digests(run)
+    capsys.readouterr()
+    assert main(["pretrain", "--out", str(run), "--resume", "-q"]) == 0
+    out = capsys.readouterr().out.strip().splitlines()
+    assert len(out) == 1 and "already finished at step 4; nothing to do" in out[0], out
+    assert _digests(run) == before  # summary.json, model.pt, checkpoints and logs untouched
+    # killed after the final checkpoint but before model.pt and summary.json: resume completes them
+    (run / "summary.json").unlink()
+    (run / "model.pt").unlink()
+    s = pretrain(tiny_cfg(dataset, "train.steps=4"), run, resume=True, progress=False)
+    assert s["finished"] and s["last_metrics"] == summary["last_metrics"]
+    assert json.loads((run / "summary.json").read_text())["last_metrics"] == summary["last_metrics"]

@@ -7,6 +7,7 @@ checkpoints are kept. Loading checks that the file is complete and says plainly 
 
 from __future__ import annotations
 
+import json
 import os
 import random
 import re
@@ -108,6 +109,21 @@ def load_final_or_latest(run_dir: str | os.PathLike, final_name: str, kind: str,
             raise UserError(f"{run_dir}: no {final_name} and no checkpoint; is this a{'n' if kind[0] in 'aeiou' else ''} "
                             f"{kind} run directory?")
     return path, load_checkpoint(path, map_location=map_location)
+
+
+def finished_run_summary(run_dir: str | os.PathLike, summary_file: str, model_file: str, count_key: str,
+                         target: int) -> dict[str, Any] | None:
+    """The ``summary_file`` of a run that already finished ``target`` steps (``summary[count_key]``),
+    with its ``model_file`` written; None when the run has more to do (or never finished)."""
+    run_dir = Path(run_dir)
+    try:
+        summary = json.loads((run_dir / summary_file).read_text())
+    except (OSError, ValueError):
+        return None
+    if not isinstance(summary, dict) or summary.get("finished") is not True or not (run_dir / model_file).is_file():
+        return None
+    count = summary.get(count_key)
+    return summary if isinstance(count, int) and count >= target else None
 
 
 def check_run_dir(cfg: PretrainConfig, run_dir: Path, resume: bool, may_change: str,

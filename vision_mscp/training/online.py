@@ -60,6 +60,7 @@ from vision_mscp.errors import UserError
 from vision_mscp.training.checkpoint import (
     CHECKPOINT_DIR,
     check_run_dir,
+    finished_run_summary,
     latest_checkpoint,
     load_checkpoint,
     load_final_or_latest,
@@ -209,6 +210,9 @@ def online(
     if cfg.data.path:  # absolute, as pretraining stores it: the run must not depend on the start directory
         cfg.data.path = str(Path(cfg.data.path).resolve())
     check_run_dir(cfg, run_dir, resume, may_change="online.env_steps", config_file=CONFIG_FILE)
+    done = finished_run_summary(run_dir, SUMMARY_FILE, MODEL_FILE, "env_steps", o.env_steps) if resume else None
+    if done is not None:  # nothing to do: the run, its model and its summary stay as they are
+        return {**done, "already_finished": True}
     info_path = run_dir / RUN_INFO_FILE
     if resume and pretrained is None and info_path.exists():
         pretrained = json.loads(info_path.read_text()).get("pretrained")
@@ -438,6 +442,10 @@ def cmd_online(args) -> int:
     else:
         cfg = build_online_config(args.config, args.pretrained, overrides)
     summary = online(cfg, args.out, pretrained=args.pretrained, resume=args.resume, progress=not args.quiet)
+    if summary.get("already_finished"):
+        print(f"{args.out}: online run already finished at {summary['env_steps']} env steps; nothing to do (to go "
+              f"further, resume with --set online.env_steps=N, N > {summary['env_steps']})")
+        return 0
     state = "finished" if summary["finished"] else "stopped"
     line = f"online {summary['method']} {state} at {summary['env_steps']} env steps, {summary['grad_steps']} " \
            f"gradient steps, after {summary['seconds']:.1f} s"

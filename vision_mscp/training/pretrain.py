@@ -44,6 +44,7 @@ from vision_mscp.data import GoalSampler, open_dataset
 from vision_mscp.errors import UserError
 from vision_mscp.training.checkpoint import (
     check_run_dir,
+    finished_run_summary,
     latest_checkpoint,
     load_checkpoint,
     load_final_or_latest,
@@ -146,6 +147,10 @@ def pretrain(
     dinfo = init_distributed(device)
     if dinfo.is_main:
         check_run_dir(cfg, run_dir, resume, may_change="train.steps", config_file=CONFIG_FILE)
+    done = finished_run_summary(run_dir, SUMMARY_FILE, MODEL_FILE, "steps", cfg.train.steps) if resume else None
+    if done is not None:  # nothing to do: the run, its model and its summary stay as they are
+        return {**done, "already_finished": True}
+    if dinfo.is_main:
         run_dir.mkdir(parents=True, exist_ok=True)
         save_config(cfg, run_dir / CONFIG_FILE)
     if dinfo.world_size > 1:
@@ -164,6 +169,7 @@ def pretrain(
     # ---- resume
     # per-figure sums and counts since the last log row (SCP figures come every agent.scp_update_every steps)
     start_step, accum, accum_n, elapsed_before = 0, {}, {}, 0.0
+    metrics: dict[str, float] = {}  # the last log row's figures
     ckpt_path = latest_checkpoint(run_dir) if resume else None
     if ckpt_path is not None:
         ckpt = load_checkpoint(ckpt_path, map_location=device)
@@ -177,6 +183,7 @@ def pretrain(
         if isinstance(accum_n, int):  # checkpoints of before per-figure counts
             accum_n = dict.fromkeys(accum, accum_n)
         elapsed_before = float(ckpt.get("elapsed", 0.0))
+        metrics = dict(ckpt.get("last_metrics", {}))
     logger = RunLogger(run_dir, tensorboard=True, resume_step=start_step) if dinfo.is_main else None
 
     def checkpoint(step: int, elapsed: float) -> None:
@@ -190,6 +197,7 @@ def pretrain(
                 "agent": agent.state_dict(), "optimizers": agent.optimizer_state_dict(),
                 "num_updates": agent.num_updates, "rng": rngs if dinfo.world_size > 1 else rngs[0],
                 "accum": accum, "accum_n": accum_n, "elapsed": elapsed, "config": config_to_dict(cfg),
+                "last_metrics": metrics,
             })
 
     # ---- the loop
@@ -199,7 +207,6 @@ def pretrain(
                disable=None if (progress and dinfo.is_main) else True)
     t0 = time.perf_counter()
     last_log_t, last_log_step = t0, start_step
-    metrics: dict[str, float] = {}
     step = start_step
     stop_signal = 0  # the signal any rank caught, agreed over the ranks after every step
     with StopRequest("pretraining") as stop:  # SIGINT/SIGTERM: checkpoint, then leave the loop
@@ -295,6 +302,11 @@ def cmd_pretrain(args) -> int:
         cfg = load_config(args.config, overrides)
     summary = pretrain(cfg, args.out, resume=args.resume, progress=not args.quiet)
     main_rank = int(os.environ.get("RANK", "0")) == 0
+    if summary.get("already_finished"):
+        if main_rank:
+            print(f"{args.out}: pretraining already finished at step {summary['steps']}; nothing to do (to train "
+                  f"further, resume with --set train.steps=N, N > {summary['steps']})")
+        return 0
     if main_rank:
         print(_summary_line(summary))
         print(json.dumps({k: v for k, v in summary.items() if k != "last_metrics"}))
