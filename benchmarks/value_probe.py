@@ -3,8 +3,12 @@
 Trains only the value of ``configs/procgen_maze_cpu.yaml`` (plus ``--set`` overrides) on a
 collected maze dataset and prints, every ``--eval-every`` steps, the Spearman of V against minus
 the true distance on training and held-out levels, the wall-blind Manhattan baseline and the
-wall Spearman (``vision-mscp eval-pretrain``'s metrics, 1,000 pairs a split). One JSON line per
-evaluation; "min" is training time without the evaluations.
+wall Spearman (``vision-mscp eval-pretrain``'s metrics, 1,000 pairs a split), and what greedy
+descent needs: ``greedy_*``, the success of an agent that knows the maze's one-step dynamics and
+walks up V under the evaluation protocol (``--greedy-episodes`` far dead-end goals a split, 100
+steps, 5% random moves), and ``step_acc_*``, the share of (s, g) pairs whose best neighbour by V
+lies on a shortest path (``training/ceilings.py``). One JSON line per evaluation; "min" is
+training time without the evaluations.
 
 Two modes:
 
@@ -36,6 +40,7 @@ from vision_mscp.config import load_config
 from vision_mscp.data import open_dataset
 from vision_mscp.data.sampler import GoalSampler
 from vision_mscp.envs.maze_core import WORLD_DIM, generate_level, level_seeds
+from vision_mscp.training.ceilings import ceiling_success, protocol_config, value_table_metrics
 from vision_mscp.training.eval_pretrain import LevelStates, value_metrics
 
 
@@ -92,6 +97,7 @@ def main() -> None:
     ap.add_argument("--batch-size", type=int, default=64)
     ap.add_argument("--eval-every", type=int, default=1000)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--greedy-episodes", type=int, default=50, help="ceiling episodes a split (0: skip)")
     args = ap.parse_args()
 
     torch.set_num_threads(args.threads)
@@ -107,6 +113,7 @@ def main() -> None:
         "test": [LevelStates.build(int(s), distribution, ds.frame_shape[0]) for s in level_seeds("test", 20)],
     }
     true_distance = TrueDistance(ds, distribution) if args.mode == "supervised" else None
+    protocol = protocol_config(cfg, np.asarray(ds.sidecar("level_id")), distribution, 100, 0.05)
     print(json.dumps({"mode": args.mode, "batch_size": args.batch_size, "set": args.set, "threads": args.threads}))
 
     train_time, t0 = 0.0, time.perf_counter()
@@ -125,6 +132,12 @@ def main() -> None:
                 row[split] = round(m["value_spearman"], 3)
                 row[f"{split}_manhattan"] = round(m["manhattan_spearman"], 3)
                 row[f"{split}_wall"] = round(m["value_wall_spearman"], 3)
+                table = value_table_metrics(agent, [lv.level for lv in levels], 8, np.random.default_rng(3),
+                                            cfg.agent.discount)
+                row[f"step_acc_{split}"] = round(table["value_step_accuracy"], 3)
+            if args.greedy_episodes > 0:
+                res = ceiling_success(agent, protocol, args.greedy_episodes, ["value_greedy"])["value_greedy"]
+                row.update({f"greedy_{k}": r["success_rate"] for k, r in res.items()})
             print(json.dumps(row), flush=True)
             t0 = time.perf_counter()
 

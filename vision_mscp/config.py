@@ -39,6 +39,11 @@ class DataConfig:
     """Value goals: probability of a future state of the same episode (geometric offset, p = 1 - discount)."""
     p_random: float = 0.3
     """Value goals: probability of a uniformly random dataset state."""
+    future_offset: Literal["clipped_geometric", "truncated_geometric"] = "clipped_geometric"
+    """Value goals: how a future goal's offset is drawn. "clipped_geometric" (the references'): Geometric(1 - gamma),
+    clipped to the episode's last frame; "truncated_geometric" (not the references'): the same law conditioned on
+    landing inside the episode. With gamma 0.99 on 101-frame episodes the clipped law puts 63% of future goals on
+    the last frame."""
     observations: str = "frames"
     """What the agent sees: "frames" (the passive pixels), or the name of a per-frame sidecar array
     such as "state" (position and velocity, recorded by data-tools collect in the MuJoCo mazes) for
@@ -136,6 +141,11 @@ class AgentConfig:
     """The same clip for the slow and fast SCPs only (0: no clipping; negative: ``max_grad_norm``).
     The SCPs' gradients (norms of 20-150 on the CPU maze config) are larger than the value's; leaving
     them unclipped there changed the SCPs' metrics little (README, "Pretraining quality")."""
+    trajectory_value_bound: bool = False
+    """Not in the paper: Eq. 5's target becomes max(r + gamma * mask * V'(s', g), -(1 - gamma^k) / (1 - gamma)) where
+    the goal lies k >= 0 frames ahead in the same episode. The recorded path reached g in k steps, so under
+    deterministic dynamics V(s, g) can be no lower (optimality tightening, He et al. 2017); the bound carries
+    distances along an episode at once instead of one Polyak-delayed bootstrap at a time."""
     value_n_step: int = 1
     """Value targets (Eq. 5) bootstrap from V(s_{t+n}, g) after n dataset steps of reward -1, stopping
     early at the goal's index or the episode's end. 1 is Eq. 5; n > 1 is not the paper's. On the CPU
@@ -335,7 +345,7 @@ class PretrainConfig:
         """The goal-relabelling settings of ``GoalSampler`` and ``ReplayBuffer`` (all but the seed)."""
         d, a = self.data, self.agent
         return dict(gamma=a.discount, p_current=d.p_current, p_future=d.p_future, p_random=d.p_random,
-                    value_n_step=a.value_n_step)
+                    value_n_step=a.value_n_step, future_offset=d.future_offset)
 
 
 # ----------------------------------------------------------------------------- parsing

@@ -38,6 +38,7 @@ def value_loss(
     masks: torch.Tensor,
     discount: float | torch.Tensor = 0.99,
     expectile: float = 0.7,
+    lower_bounds: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """GCAF-IQL value loss (Eq. 5) for an ensemble, in the form of the HIQL reference.
 
@@ -49,6 +50,8 @@ def value_loss(
         masks: 0 at the goal else 1, (B,).
         discount: gamma, or a (B,) tensor of per-sample discounts gamma^m for n-step targets (where
             ``rewards`` then holds the m steps' discounted sum).
+        lower_bounds: optional (B,) lower bounds of V(s, g) from the recorded path (not in the paper;
+            ``agent.trajectory_value_bound``): every target q becomes max(q, bound).
 
     Head i regresses to its own target q_i = r + gamma * mask * V_target_i(s'); the expectile
     weight's sign comes from adv = r + gamma * mask * min_i V_target_i(s') - mean_i V_target_i(s).
@@ -58,6 +61,9 @@ def value_loss(
     rewards, masks = rewards.detach(), masks.detach()
     q_heads = rewards + discount * masks * next_v_target
     q = rewards + discount * masks * next_v_target.min(dim=0).values
+    if lower_bounds is not None:  # the recorded path's bound, a deviation from Eq. 5
+        bounds = lower_bounds.detach()
+        q_heads, q = torch.maximum(q_heads, bounds), torch.maximum(q, bounds)
     adv = q - v_target.mean(dim=0)
     loss = expectile_loss(q_heads - v, expectile, sign_of=adv.expand_as(v)).mean(dim=1).sum()
     v_mean = v.detach().mean(dim=0)

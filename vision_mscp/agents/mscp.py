@@ -84,6 +84,8 @@ class TorchBatch:
     """(B,) discount of the value target's bootstrap: gamma, or gamma^m for n-step targets."""
     value_next_observations: torch.Tensor | None = None
     """The value target's bootstrap state (None: ``next_observations``, the one-step target's)."""
+    value_bounds: torch.Tensor | None = None
+    """(B,) the recorded path's lower bounds of V(s_t, g) (the sampler's ``value_bounds``), or None."""
 
     def __post_init__(self) -> None:
         if self.value_next_observations is None:
@@ -255,12 +257,14 @@ class MSCPAgent(GuardedOptimizers, nn.Module):
         discounts = getattr(batch, "value_discounts", None)
         if discounts is None:  # a one-step batch built by hand (tests, benchmarks)
             discounts = np.full(len(batch.rewards), self.cfg.discount, np.float32)
+        bounds = getattr(batch, "value_bounds", None)
         return TorchBatch(
             observations=self._as_tensor(batch.observations, "batch.observations"),
             next_observations=next_obs,
             value_next_observations=(next_obs if value_next is None or value_next is batch.next_observations
                                      else self._as_tensor(value_next, "batch.value_next_observations")),
             value_discounts=vec(discounts),
+            value_bounds=vec(bounds) if bounds is not None else None,
             value_goals=self._as_tensor(batch.value_goals, "batch.value_goals"),
             rewards=vec(batch.rewards),
             masks=vec(batch.masks),
@@ -312,6 +316,14 @@ class MSCPAgent(GuardedOptimizers, nn.Module):
 
     # ------------------------------------------------------------------ pretraining
 
+    def value_lower_bounds(self, tb: TorchBatch) -> torch.Tensor | None:
+        """The batch's recorded-path bounds of V when ``agent.trajectory_value_bound`` is on, else None."""
+        if not self.cfg.trajectory_value_bound:
+            return None
+        if tb.value_bounds is None:
+            raise UserError("agent.trajectory_value_bound needs batches with value_bounds (GoalSampler's)")
+        return tb.value_bounds
+
     def pretrain_losses(
         self, tb: TorchBatch, with_scps: bool = True
     ) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
@@ -334,7 +346,8 @@ class MSCPAgent(GuardedOptimizers, nn.Module):
             v, phi_g = self.value_net(self._obs(s), self._pair(g, s), return_goal_rep=True)
             v = v.float()
             v_loss, v_info = value_loss(
-                v, vt[:, :b], vt[:, b:], tb.rewards, tb.masks, tb.value_discounts, cfg.expectile
+                v, vt[:, :b], vt[:, b:], tb.rewards, tb.masks, tb.value_discounts, cfg.expectile,
+                self.value_lower_bounds(tb),
             )
             losses = {"value_loss": v_loss}
             metrics = dict(v_info)

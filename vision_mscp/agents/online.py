@@ -99,6 +99,8 @@ def _cat(a: TorchBatch | None, b: TorchBatch | None) -> TorchBatch:
         targets={k: torch.cat([x.targets[k], y.targets[k]]) for k in x.targets},
         value_next_observations=torch.cat([x.value_next_observations, y.value_next_observations]),
         value_discounts=torch.cat([x.value_discounts, y.value_discounts]),
+        value_bounds=(torch.cat([x.value_bounds, y.value_bounds])
+                      if x.value_bounds is not None and y.value_bounds is not None else None),
     )
 
 
@@ -243,13 +245,14 @@ class OnlineMSCP(GuardedOptimizers, nn.Module):
             vt = base.target_value_net(base._obs(torch.cat([s1, s])), base._pair(torch.cat([g, g]), torch.cat([s1, s])))
         vt = vt.float()
         v = base.value_heads(s, g)  # under the caller's autocast, as every online loss
+        bounds = base.value_lower_bounds(tb)
         losses, info, start = [], {}, 0
         for name, part, expectile in parts:
             rows = slice(start, start + len(part))
             start += len(part)
             loss, part_info = value_loss(
                 v[:, rows], vt[:, :n][:, rows], vt[:, n:][:, rows], tb.rewards[rows], tb.masks[rows],
-                tb.value_discounts[rows], expectile,
+                tb.value_discounts[rows], expectile, None if bounds is None else bounds[rows],
             )
             losses.append(loss)
             info[f"value_loss_{name}"] = loss.detach()

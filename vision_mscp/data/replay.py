@@ -70,6 +70,7 @@ class ReplayBuffer:
         action_dtype: int64 / float32.
         gamma, p_current, p_future, p_random: the sampler's goal mixture (as the offline data).
         value_n_step: the sampler's n-step value targets (``agent.value_n_step``).
+        future_offset: the sampler's law of future-goal offsets (``data.future_offset``).
         seed: seed of the sampler's generator.
     """
 
@@ -87,6 +88,7 @@ class ReplayBuffer:
         p_random: float = 0.3,
         seed: int | None = 0,
         value_n_step: int = 1,
+        future_offset: str = "clipped_geometric",
     ):
         if capacity < 2:
             raise ValueError(f"replay capacity must be >= 2 frames, got {capacity}")
@@ -108,7 +110,7 @@ class ReplayBuffer:
         self.episodes_evicted = 0
         self.transitions_added = 0  # env steps recorded (staged or committed)
         self._sampler_kwargs = dict(gamma=gamma, p_current=p_current, p_future=p_future, p_random=p_random,
-                                    value_n_step=value_n_step)
+                                    value_n_step=value_n_step, future_offset=future_offset)
         self._seed = seed
         self._rng = np.random.default_rng(seed)  # the sampler's generator, made before the sampler
         self._sampler: GoalSampler | None = None

@@ -5,13 +5,19 @@ The scheme (ALGORITHM.md, "Notation"; paper Sec. 4 and Appendix C):
 * ``t`` is uniform over frames that have a successor in their episode (so s_{t+1} exists);
 * **value goals** (for V, Eq. 5): the current state w.p. 0.2, a future state of the same
   episode w.p. 0.5 with a geometric offset (p = 1 - gamma, clipped to the episode's last
-  frame), a uniformly random dataset state w.p. 0.3;
+  frame), a uniformly random dataset state w.p. 0.3. With ``future_offset="truncated_geometric"``
+  (not the references', an option for short episodes) the same geometric law is conditioned to
+  land inside the episode instead of being clipped: on 101-frame episodes with gamma 0.99 the
+  clipped law puts 63% of future goals on the episode's last frame;
 * reward is 0 iff the value-goal index equals ``t``, else -1; the mask is 0 at the goal;
 * with ``value_n_step`` n > 1 (not the paper's Eq. 5, a CPU-run option) the value target
   bootstraps from ``t + m``, m = min(n, last - t, goal - t if the goal lies ahead in the episode),
   with the discounted reward -(1 - gamma^m) / (1 - gamma) and discount gamma^m; n = 1 gives m = 1;
 * **planner goals** (for the SCPs, Eq. 6): uniform over the episode's future ``(t, last]``;
-* the k-step target index is ``min(t + k, planner_goal_index)``, for every requested k.
+* the k-step target index is ``min(t + k, planner_goal_index)``, for every requested k;
+* ``value_bounds``: where the value goal lies k >= 0 frames ahead in the same episode, the recorded
+  path reached it in k steps, so V(s_t, g) >= -(1 - gamma^k) / (1 - gamma) under deterministic
+  dynamics; elsewhere the trivial bound -1 / (1 - gamma). Used by ``agent.trajectory_value_bound``.
 
 Everything is vectorised over the batch (no Python loop per sample), reproducible from a seed,
 and never crosses an episode boundary (except the random value goals, by design).
@@ -42,6 +48,9 @@ class GoalBatch:
     """Where the value target bootstraps: ``next_idx`` unless ``value_n_step`` > 1."""
     value_discounts: np.ndarray | None = None
     """gamma^m for the value target's bootstrap (gamma when ``value_n_step`` is 1)."""
+    value_bounds: np.ndarray | None = None
+    """Lower bound of V(s_t, g) from the recorded path: -(1 - gamma^k) / (1 - gamma) for a goal k frames
+    ahead in the same episode, else -1 / (1 - gamma)."""
     observations: np.ndarray | None = None
     next_observations: np.ndarray | None = None
     value_next_observations: np.ndarray | None = None
@@ -51,6 +60,21 @@ class GoalBatch:
 
     def __len__(self) -> int:
         return len(self.idx)
+
+
+FUTURE_OFFSETS = ("clipped_geometric", "truncated_geometric")
+
+
+def truncated_geometric(rng: np.random.Generator, p: float, limit: np.ndarray) -> np.ndarray:
+    """Draws of Geometric(p) on {1, 2, ...} conditioned on being <= ``limit`` (each >= 1), by inverse CDF."""
+    limit = np.asarray(limit, np.float64)
+    if p >= 1.0:
+        return np.ones(limit.shape, np.int64)
+    log_q = np.log1p(-p)
+    u = rng.random(limit.shape)
+    # P(K <= k) = 1 - q^k: K = ceil(log(1 - u (1 - q^limit)) / log q), u in [0, 1)
+    k = np.ceil(np.log1p(-u * -np.expm1(limit * log_q)) / log_q)
+    return np.clip(k, 1, limit).astype(np.int64)
 
 
 class GoalSampler:
@@ -64,6 +88,9 @@ class GoalSampler:
         p_current, p_future, p_random: value-goal mixture (must sum to 1).
         seed: seed of the sampler's own generator (reproducible batches).
         value_n_step: n of the value's n-step target (1: Eq. 5's one-step target).
+        future_offset: "clipped_geometric" (the references': Geometric(1 - gamma), clipped to the
+            episode's last frame) or "truncated_geometric" (the same law conditioned on landing
+            inside the episode).
     """
 
     def __init__(
@@ -76,7 +103,10 @@ class GoalSampler:
         p_random: float = 0.3,
         seed: int | None = 0,
         value_n_step: int = 1,
+        future_offset: str = "clipped_geometric",
     ):
+        if future_offset not in FUTURE_OFFSETS:
+            raise ValueError(f"future_offset must be one of {FUTURE_OFFSETS}, got {future_offset!r}")
         if not np.isclose(p_current + p_future + p_random, 1.0):
             raise ValueError(f"value-goal probabilities must sum to 1, got {p_current} + {p_future} + {p_random}")
         if not 0.0 <= gamma < 1.0:
@@ -85,6 +115,7 @@ class GoalSampler:
             raise ValueError(f"value_n_step must be >= 1, got {value_n_step}")
         self.frames = frames
         self.value_n_step = int(value_n_step)
+        self.future_offset = future_offset
         self.gamma = float(gamma)
         self.p_current, self.p_future, self.p_random = float(p_current), float(p_future), float(p_random)
         self.rng = np.random.default_rng(seed)
@@ -114,7 +145,12 @@ class GoalSampler:
 
         # Value goals: current w.p. p_current, geometric future w.p. p_future, random otherwise.
         u = rng.random(batch_size)
-        offset = rng.geometric(1.0 - self.gamma, size=batch_size) if self.gamma > 0 else np.ones(batch_size, np.int64)
+        if self.future_offset == "truncated_geometric":
+            offset = truncated_geometric(rng, 1.0 - self.gamma, last - idx)
+        elif self.gamma > 0:
+            offset = rng.geometric(1.0 - self.gamma, size=batch_size)
+        else:
+            offset = np.ones(batch_size, np.int64)
         future_goal = np.minimum(idx + offset, last)
         random_goal = rng.integers(0, self.num_frames, size=batch_size)
         value_goal = np.where(
@@ -136,6 +172,12 @@ class GoalSampler:
             value_next_idx = idx + m
             value_discounts = discounts.astype(np.float32)
 
+        # The recorded path's lower bound on V(s_t, g): the goal k >= 0 frames ahead in the episode.
+        ahead = value_goal - idx
+        in_reach = (ahead >= 0) & (value_goal <= last)
+        value_bounds = np.where(in_reach, -(1.0 - self.gamma ** np.maximum(ahead, 0)) / (1.0 - self.gamma),
+                                -1.0 / (1.0 - self.gamma)).astype(np.float32)
+
         # Planner goals: uniform over the future (t, last].
         w = rng.random(batch_size)
         planner_goal = np.round(next_idx * (1.0 - w) + last * w).astype(np.int64)
@@ -153,6 +195,7 @@ class GoalSampler:
             masks=masks,
             value_next_idx=value_next_idx,
             value_discounts=value_discounts,
+            value_bounds=value_bounds,
         )
 
     def gather(self, idx: np.ndarray) -> np.ndarray:

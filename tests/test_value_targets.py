@@ -1,0 +1,102 @@
+"""The value-target options for short episodes: truncated future offsets and the recorded path's bound."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from vision_mscp.agents.losses import value_loss
+from vision_mscp.agents.mscp import MSCPAgent
+from vision_mscp.config import AgentConfig, NetworkConfig
+from vision_mscp.data.dataset import EpisodeIndex
+from vision_mscp.data.sampler import GoalSampler, truncated_geometric
+
+GAMMA = 0.9
+
+
+def test_truncated_geometric_follows_the_conditional_law():
+    rng = np.random.default_rng(0)
+    limit = np.full(200_000, 4)
+    k = truncated_geometric(rng, 0.3, limit)
+    assert k.min() == 1 and k.max() == 4
+    pmf = 0.3 * 0.7 ** np.arange(4)
+    np.testing.assert_allclose(np.bincount(k, minlength=5)[1:] / len(k), pmf / pmf.sum(), atol=0.005)
+    assert (truncated_geometric(rng, 0.3, np.ones(10)) == 1).all()  # no room: the next frame
+
+
+def _sampler(future_offset: str, p_future: float = 1.0) -> GoalSampler:
+    # three episodes of 11, 6 and 21 frames
+    starts, stops = np.array([0, 11, 17]), np.array([11, 17, 38])
+    frames = np.arange(38)[:, None].astype(np.float32)
+    return GoalSampler(frames, EpisodeIndex(starts, stops), gamma=GAMMA, p_current=1.0 - p_future,
+                       p_future=p_future, p_random=0.0, seed=1, future_offset=future_offset)
+
+
+def test_truncated_offsets_stay_in_the_episode_without_piling_on_its_last_frame():
+    clipped = _sampler("clipped_geometric").sample_indices(50_000)
+    truncated = _sampler("truncated_geometric").sample_indices(50_000)
+    for b in (clipped, truncated):
+        last = _sampler("clipped_geometric").last_of[b.idx]
+        assert ((b.value_goal_idx > b.idx) & (b.value_goal_idx <= last)).all()
+    s = _sampler("clipped_geometric")
+    on_last = lambda b: np.mean(b.value_goal_idx == s.last_of[b.idx])  # noqa: E731
+    # a state r frames before its episode's end: the clipped law lands on the end w.p. gamma^(r-1), the
+    # truncated law w.p. (1-gamma) gamma^(r-1) / (1 - gamma^r); with r = 1 both must take the last frame
+    r = s.last_of[clipped.idx] - clipped.idx
+    assert on_last(clipped) == pytest.approx(np.mean(GAMMA ** (r - 1)), abs=0.01)
+    r = s.last_of[truncated.idx] - truncated.idx
+    expected = np.mean((1 - GAMMA) * GAMMA ** (r - 1) / (1 - GAMMA**r))
+    assert on_last(truncated) == pytest.approx(expected, abs=0.01)
+    assert on_last(truncated) < on_last(clipped) - 0.1
+
+
+def test_value_bounds_are_the_discounted_offset_ahead_in_the_episode_and_trivial_elsewhere():
+    s = GoalSampler(np.zeros((38, 1), np.float32), EpisodeIndex(np.array([0, 11, 17]), np.array([11, 17, 38])),
+                    gamma=GAMMA, p_current=0.2, p_future=0.3, p_random=0.5, seed=3)
+    b = s.sample_indices(20_000)
+    ep = np.searchsorted(np.array([11, 17, 38]), np.arange(38), side="right")
+    same_ahead = (ep[b.value_goal_idx] == ep[b.idx]) & (b.value_goal_idx >= b.idx)
+    k = b.value_goal_idx - b.idx
+    want = np.where(same_ahead, -(1 - GAMMA ** np.maximum(k, 0)) / (1 - GAMMA), -1 / (1 - GAMMA))
+    np.testing.assert_allclose(b.value_bounds, want, rtol=1e-6)
+    assert (b.value_bounds[b.value_goal_idx == b.idx] == 0).all()  # at the goal: V = 0
+    assert (~same_ahead).any() and (same_ahead & (k > 0)).any()  # both kinds drawn
+
+
+def test_value_loss_regresses_onto_the_larger_of_the_bootstrap_and_the_bound():
+    v = torch.tensor([[-5.0, -5.0, -5.0]], requires_grad=True)
+    next_vt = torch.tensor([[-10.0, -2.0, -10.0]])
+    vt = torch.tensor([[-5.0, -5.0, -5.0]])
+    rewards, masks = torch.full((3,), -1.0), torch.ones(3)
+    bounds = torch.tensor([-3.0, -9.0, -100.0])
+    loss, _ = value_loss(v, next_vt, vt, rewards, masks, GAMMA, 0.5, bounds)
+    # targets: max(-1 + 0.9 * (-10), -3) = -3; max(-2.8, -9) = -2.8; max(-10, -100) = -10
+    targets = torch.tensor([-3.0, -2.8, -10.0])
+    assert loss.item() == pytest.approx((0.5 * (targets - v[0].detach()) ** 2).mean().item(), rel=1e-6)
+    plain, _ = value_loss(v, next_vt, vt, rewards, masks, GAMMA, 0.5)
+    targets = torch.tensor([-10.0, -2.8, -10.0])
+    assert plain.item() == pytest.approx((0.5 * (targets - v[0].detach()) ** 2).mean().item(), rel=1e-6)
+
+
+@pytest.mark.parametrize("on", [False, True])
+def test_the_agent_passes_the_bounds_to_eq5_only_when_asked(on, monkeypatch):
+    import vision_mscp.agents.mscp as mscp
+
+    seen = []
+    real = mscp.value_loss
+
+    def spy(*args, **kwargs):
+        seen.append(args[7] if len(args) > 7 else kwargs.get("lower_bounds"))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(mscp, "value_loss", spy)
+    net = NetworkConfig(value_hidden_dims=(16,), scp_hidden_dims=(16,), goal_rep_mlp_dims=(16,))
+    agent = MSCPAgent((1,), net, AgentConfig(trajectory_value_bound=on, discount=GAMMA), seed=0)
+    batch = _sampler("clipped_geometric", p_future=0.5).sample(8, ks=agent.target_offsets)
+    agent.pretrain_update(batch)
+    assert len(seen) == 1
+    if on:
+        np.testing.assert_allclose(seen[0].cpu().numpy(), batch.value_bounds)
+    else:
+        assert seen[0] is None
