@@ -92,6 +92,41 @@ def _cell_option(options: dict[str, Any], key: str) -> Cell | None:
     return r, c
 
 
+_BIT_GENERATORS = {"PCG64": np.random.PCG64, "PCG64DXSM": np.random.PCG64DXSM, "MT19937": np.random.MT19937,
+                   "Philox": np.random.Philox, "SFC64": np.random.SFC64}
+
+
+def _plain_bit_generator_state(rng: np.random.Generator) -> dict[str, Any]:
+    """A Generator's bit-generator state with NumPy arrays (MT19937's key, Philox's counter) as lists."""
+
+    def plain(v: Any) -> Any:
+        if isinstance(v, dict):
+            return {k: plain(x) for k, x in v.items()}
+        if isinstance(v, np.ndarray):
+            return {"array": v.tolist(), "dtype": v.dtype.str}
+        return v.item() if isinstance(v, np.generic) else v
+
+    return plain(rng.bit_generator.state)
+
+
+def _generator_from_plain(state: dict[str, Any]) -> np.random.Generator:
+    """The Generator :func:`_plain_bit_generator_state` describes."""
+
+    def arrays(v: Any) -> Any:
+        if isinstance(v, dict):
+            if set(v) == {"array", "dtype"}:
+                return np.asarray(v["array"], dtype=np.dtype(v["dtype"]))
+            return {k: arrays(x) for k, x in v.items()}
+        return v
+
+    name = state.get("bit_generator")
+    if name not in _BIT_GENERATORS:
+        raise ValueError(f"unknown bit generator {name!r}")
+    bit_generator = _BIT_GENERATORS[name]()
+    bit_generator.state = arrays(state)
+    return np.random.Generator(bit_generator)
+
+
 class _EpisodeSampler:
     """Draws an episode's level and goal from an RNG, identically for the single and batched envs."""
 
@@ -485,6 +520,86 @@ class ProcgenMazeVectorEnv(VectorEnv):
                 for lv, a, g in zip(self._levels, self._agent.tolist(), self._goal.tolist(), strict=True)
             ]
         )
+
+    # ------------------------------------------------------------------------------ saving and restoring
+
+    def _options(self) -> dict[str, Any]:
+        return {
+            "num_envs": self.num_envs, "num_levels": self.num_levels, "start_level": self.start_level,
+            "distribution_mode": self.distribution_mode, "frame_size": self.frame_size,
+            "action_space_kind": self.action_space_kind, "max_episode_steps": self.max_episode_steps,
+            "goal_mode": self.goal_mode, "goal_far_fraction": self.goal_far_fraction,
+            "autoreset_mode": self.autoreset_mode.value,
+        }
+
+    def get_state(self) -> dict[str, Any]:
+        """Everything the env's future depends on, as plain data (ints, floats, strings, lists, dicts).
+
+        Per sub-env: its RNG's bit-generator state, level seed, agent and goal cells, elapsed steps
+        and flags; levels, frames and distances are derived from those. :meth:`set_state` on an env
+        made with the same options continues exactly where this one is.
+        """
+        sub_envs = []
+        if self._has_reset:
+            for i in range(self.num_envs):
+                sub_envs.append({
+                    "rng": _plain_bit_generator_state(self._rngs[i]),
+                    "level_seed": int(self._level_seed[i]),
+                    "agent_cell": [int(x) for x in self._agent[i]],
+                    "goal_cell": [int(x) for x in self._goal[i]],
+                    "elapsed_steps": int(self._elapsed[i]),
+                    "success": bool(self._success[i]),
+                    "needs_reset": bool(self._needs_reset[i]),
+                })
+        np_random = getattr(self, "_np_random", None)
+        return {
+            "format": "ProcgenMazeVectorEnv state",
+            "version": 1,
+            "options": self._options(),
+            "has_reset": self._has_reset,
+            "np_random": _plain_bit_generator_state(np_random) if np_random is not None else None,
+            "np_random_seed": getattr(self, "_np_random_seed", None),
+            "sub_envs": sub_envs,
+        }
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        """Continue from what :meth:`get_state` returned (a ValueError if it does not fit this env)."""
+        if not isinstance(state, dict) or state.get("format") != "ProcgenMazeVectorEnv state" or state.get("version") != 1:
+            raise ValueError("not a ProcgenMazeVectorEnv state (version 1)")
+        options = self._options()
+        saved = state.get("options") or {}
+        for key, value in options.items():
+            if saved.get(key) != value:
+                raise ValueError(f"the saved env has {key}={saved.get(key)!r}, this one {value!r}")
+        sub_envs = state["sub_envs"] if state["has_reset"] else []
+        if state["has_reset"] and len(sub_envs) != self.num_envs:
+            raise ValueError(f"the saved env has {len(sub_envs)} sub-envs, this one {self.num_envs}")
+        rngs, rows = [], []
+        for i, sub in enumerate(sub_envs):  # check everything before changing anything
+            level = generate_level(int(sub["level_seed"]), self.distribution_mode)
+            agent, goal = tuple(int(x) for x in sub["agent_cell"]), tuple(int(x) for x in sub["goal_cell"])
+            if not (level.is_free(agent) and level.is_free(goal)):
+                raise ValueError(f"sub-env {i}: the saved agent {agent} or goal {goal} is not a free tile of level {level.seed}")
+            rngs.append(_generator_from_plain(sub["rng"]))
+            rows.append((level, agent, goal, sub))
+        if state["np_random"] is not None:
+            self._np_random = _generator_from_plain(state["np_random"])
+            self._np_random_seed = state["np_random_seed"]
+        for i, (level, agent, goal, sub) in enumerate(rows):
+            self._rngs[i] = rngs[i]
+            self._levels[i] = level
+            self._padded[i] = level.padded_walls
+            self._backgrounds[i] = self.renderer.background(level)
+            self._goal_frames[i] = self.renderer.render(level, goal)
+            self._goal_dist[i] = level.bfs_distances(goal)
+            self._agent[i] = agent
+            self._goal[i] = goal
+            self._level_seed[i] = level.seed
+            self._elapsed[i] = int(sub["elapsed_steps"])
+            self._success[i] = bool(sub["success"])
+            self._needs_reset[i] = bool(sub["needs_reset"])
+        self._has_reset = bool(state["has_reset"])
+        self._frames = self.renderer.render_batch(self._backgrounds, self._agent) if self._has_reset else None
 
     # ------------------------------------------------------------------------------ internals
 

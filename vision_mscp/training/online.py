@@ -277,7 +277,7 @@ def online(
         if replay_dir is not None and replay_dir.is_dir():
             replay = ReplayBuffer.load(replay_dir)
         if env is not None and ckpt.get("env_state") is not None:
-            env.set_state(ckpt["env_state"])
+            env.set_state(ckpt["env_state"], source=ckpt_path)
             env_restored = True
         if env is not None and replay.num_envs != o.num_envs:
             raise UserError(f"{ckpt_path}: saved with {replay.num_envs} workers, the config has {o.num_envs}")

@@ -48,6 +48,7 @@ from vision_mscp.training.checkpoint import (
     latest_checkpoint,
     load_checkpoint,
     load_final_or_latest,
+    plain_data,
     rng_state,
     save_checkpoint,
     set_rng_state,
@@ -270,8 +271,8 @@ def _agreed_stop_signal(stop: StopRequest, world_size: int, device: torch.device
 def save_model(agent: MSCPAgent, cfg: PretrainConfig, path: Path) -> None:
     """Weights and the config that built them (what eval, online and viz load)."""
     with atomic_output_file(path) as tmp:
-        torch.save({"agent": agent.state_dict(), "config": config_to_dict(cfg),
-                    "obs_shape": list(agent.obs_shape)}, tmp)
+        torch.save(plain_data({"agent": agent.state_dict(), "config": config_to_dict(cfg),
+                               "obs_shape": list(agent.obs_shape)}, str(path)), tmp)
 
 
 def load_pretrained(run_dir: str | os.PathLike, device: str | torch.device = "cpu") -> tuple[MSCPAgent, PretrainConfig]:

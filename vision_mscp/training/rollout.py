@@ -10,12 +10,13 @@ follows the agent: frames ("image") or state vectors ("state").
 from __future__ import annotations
 
 import functools
-import pickle
+import os
 from dataclasses import dataclass
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
+import torch
 from gymnasium.vector import AutoresetMode
 
 from vision_mscp.config import PretrainConfig
@@ -156,16 +157,37 @@ class VectorRollout:
         self._obs, self._goal = o, g
         return StepResult(o, g, done, terminated, final, lengths)
 
-    def get_state(self) -> bytes | None:
-        """The whole env state for an exact resume (the maze), or None where it cannot be saved (MuJoCo)."""
+    def get_state(self) -> dict[str, Any] | None:
+        """The whole env state for an exact resume, as plain data (the maze), or None where it cannot be
+        saved (MuJoCo): the maze's :meth:`~vision_mscp.envs.procgen_maze.ProcgenMazeVectorEnv.get_state`,
+        the running episodes' lengths and the latest observation and goal frames (uint8 tensors)."""
         if not self.is_maze:
             return None
-        return pickle.dumps({"env": self.env, "lengths": self._lengths, "obs": self._obs, "goal": self._goal})
+        return {
+            "env": self.env.get_state(),
+            "lengths": [int(x) for x in self._lengths],
+            "obs": None if self._obs is None else torch.from_numpy(np.ascontiguousarray(self._obs).copy()),
+            "goal": None if self._goal is None else torch.from_numpy(np.ascontiguousarray(self._goal).copy()),
+        }
 
-    def set_state(self, state: bytes) -> None:
-        """Restore what :meth:`get_state` returned."""
-        d = pickle.loads(state)  # noqa: S301 - our own checkpoint
-        self.env, self._lengths, self._obs, self._goal = d["env"], d["lengths"], d["obs"], d["goal"]
+    def set_state(self, state: dict[str, Any], source: str | os.PathLike = "checkpoint") -> None:
+        """Restore what :meth:`get_state` returned; ``source`` names the file in a one-line error."""
+        if isinstance(state, bytes | bytearray):
+            raise UserError(f"{source}: its env state was written by an earlier vision-mscp as a pickle, which is never "
+                            "loaded (it could run code); start the online run again in a new --out")
+        if not self.is_maze:
+            raise UserError(f"{source}: holds a maze env state, but online.env_id is {self.env_id}")
+        try:
+            self.env.set_state(state["env"])
+            lengths = np.asarray(state["lengths"], dtype=np.int64)
+            obs = None if state["obs"] is None else state["obs"].numpy().copy()
+            goal = None if state["goal"] is None else state["goal"].numpy().copy()
+        except (KeyError, TypeError, ValueError, AttributeError) as exc:
+            raise UserError(f"{source}: the saved env state does not fit this run ({exc}); resume with the config "
+                            "the run was made with") from None
+        if lengths.shape != (self.num_envs,):
+            raise UserError(f"{source}: the saved env state has {lengths.size} workers, the config {self.num_envs}")
+        self._lengths, self._obs, self._goal = lengths, obs, goal
 
     def close(self) -> None:
         self.env.close()
