@@ -174,3 +174,43 @@ def test_the_next_write_removes_temporaries_of_ended_processes_only(tmp_path):
     assert alive.exists() and other_host.exists() and other_name.exists() and new.exists()
     atomic_write_text(tmp_path / "info.json", "{}")
     assert not stale_file.exists() and (tmp_path / "info.json").read_text() == "{}"
+
+
+@pytest.mark.parametrize("name", ["/etc/hostname", "../../outside", "a/b", "..", "x.y", ""])
+def test_a_sidecar_name_that_is_a_path_is_refused_on_open(tmp_path, capsys, name):
+    outside = tmp_path / "outside.npy"
+    np.save(outside, np.arange(13))
+    ds = make(tmp_path)
+    info_path = ds.root / "meta/info.json"
+    info = json.loads(info_path.read_text())
+    info["sidecar"][name] = {"shape": [], "dtype": "<i8"}
+    info_path.write_text(json.dumps(info))
+    with pytest.raises(DatasetError, match="is not a plain name"):
+        open_dataset(ds.root)
+    assert data_tools_main(["export", str(ds.root), "--out", str(tmp_path / "x.npz"), "--with-sidecar"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "info.json: sidecar name" in err[0], err
+    assert not (tmp_path / "x.npz").exists()
+
+
+def test_files_outside_the_dataset_listed_in_info_are_refused(tmp_path):
+    ds = make(tmp_path)
+    info_path = ds.root / "meta/info.json"
+    info = json.loads(info_path.read_text())
+    info["files"]["/etc/hostname"] = {"bytes": 1, "sha256": "0" * 64}
+    info_path.write_text(json.dumps(info))
+    with pytest.raises(DatasetError, match=r"lists '/etc/hostname', which is not a file of the dataset"):
+        open_dataset(ds.root)
+
+
+def test_a_sidecar_file_linking_outside_the_dataset_is_not_read(tmp_path, capsys):
+    ds = make(tmp_path)
+    outside = tmp_path / "secret.npy"
+    np.save(outside, np.zeros((13, 2), np.float32))
+    link = ds.root / "sidecar" / "agent_xy.npy"
+    link.unlink()
+    link.symlink_to(outside)
+    with pytest.raises(DatasetError, match="leads outside the dataset's sidecar/ folder"):
+        open_dataset(ds.root).sidecar("agent_xy")
+    assert data_tools_main(["export", str(ds.root), "--out", str(tmp_path / "x.npz"), "--with-sidecar"]) == 1
+    assert "leads outside" in capsys.readouterr().err

@@ -121,6 +121,20 @@ def _read_info(root: Path) -> dict[str, Any]:
     for key in ("num_frames", "num_episodes", "height", "width", "files"):
         if key not in info:
             raise DatasetError(f"{info_path}: missing key {key!r}; the dataset metadata is corrupt")
+    sidecar = info.get("sidecar", {})
+    if not isinstance(sidecar, dict):
+        raise DatasetError(f"{info_path}: 'sidecar' must map names to shapes; the dataset metadata is corrupt")
+    for name in sidecar:
+        if not _plain_name(name):
+            raise DatasetError(f"{info_path}: sidecar name {name!r} is not a plain name (letters, digits, "
+                               "underscores: no path); the dataset metadata is corrupt or was edited, re-create it")
+    if not isinstance(info["files"], dict):
+        raise DatasetError(f"{info_path}: 'files' must map file names to sizes; the dataset metadata is corrupt")
+    allowed = dataset_file_names(info) - {INFO_FILE}
+    for rel in info["files"]:
+        if rel not in allowed:
+            raise DatasetError(f"{info_path}: lists {rel!r}, which is not a file of the dataset (only "
+                               f"{', '.join(sorted(allowed))}); the dataset metadata is corrupt or was edited, re-create it")
     return info
 
 
@@ -265,7 +279,12 @@ class PassiveDataset:
                 f"{self.root}: no sidecar {name!r} (has: {', '.join(self.sidecar_names) or 'none'}); "
                 "collect with data-tools collect to get ground truth"
             )
-        arr = _open_npy(self.root / SIDECAR_DIR / f"{name}.npy", mmap=mmap)
+        path = self.root / SIDECAR_DIR / f"{name}.npy"
+        inside = Path(os.path.realpath(self.root)) / SIDECAR_DIR
+        if not _plain_name(name) or inside not in Path(os.path.realpath(path)).parents:
+            raise DatasetError(f"{path}: leads outside the dataset's {SIDECAR_DIR}/ folder (a link?); a sidecar is a "
+                               "plain file inside the dataset: re-create the dataset")
+        arr = _open_npy(path, mmap=mmap)
         if arr.shape[0] != self.num_frames:
             raise DatasetError(f"{self.root}: sidecar {name!r} has {arr.shape[0]} rows for {self.num_frames} frames")
         return arr
