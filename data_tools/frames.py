@@ -15,20 +15,18 @@ class FrameFormatError(ValueError):
 
 
 def to_uint8(frame: np.ndarray) -> np.ndarray:
-    """Bring any supported bit depth to uint8: 16-bit is shifted down, floats in [0, 1] scaled."""
+    """Bring an 8-bit, 16-bit (shifted down) or boolean frame to uint8.
+
+    Float and other integer frames are refused: their scale is a property of the whole recording,
+    decided once for it (``data_tools.readers.array_pixel_converter``), never frame by frame.
+    """
     if frame.dtype == np.uint8:
         return frame
     if frame.dtype == np.uint16:
         return (frame >> 8).astype(np.uint8)
     if frame.dtype == np.bool_:
         return frame.astype(np.uint8) * 255
-    if np.issubdtype(frame.dtype, np.floating):
-        peak = float(np.nanmax(frame)) if frame.size else 0.0
-        scale = 255.0 if peak <= 1.0 else 1.0
-        return np.clip(np.nan_to_num(frame) * scale + 0.5, 0, 255).astype(np.uint8)
-    if np.issubdtype(frame.dtype, np.integer):
-        return np.clip(frame, 0, 255).astype(np.uint8)
-    raise FrameFormatError(f"unsupported pixel type {frame.dtype}")
+    raise FrameFormatError(f"unsupported pixel type {frame.dtype} (convert the recording's frames to uint8 first)")
 
 
 def to_rgb(frame: np.ndarray, bgr: bool = False) -> np.ndarray:

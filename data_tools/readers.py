@@ -12,7 +12,7 @@ import hashlib
 import os
 import re
 import threading
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -287,6 +287,9 @@ def _iter_array(path: Path, meta: _Meta) -> Iterator[np.ndarray]:
                         continue
                     v = z[k]
                     if v.ndim >= 1 and len(v) == n and v.dtype.kind in "biuf" and int(np.prod(v.shape[1:])) <= 256:
+                        if not re.fullmatch(r"[A-Za-z0-9_]+", k):
+                            raise BadSourceError(f"{path}: array {k!r} would become ground truth, but its name is not "
+                                                 "plain (letters, digits, underscores); rename it and save the file again")
                         meta.sidecar[k] = np.asarray(v)
     except BadSourceError:
         raise
@@ -296,8 +299,49 @@ def _iter_array(path: Path, meta: _Meta) -> Iterator[np.ndarray]:
         raise BadSourceError(f"{path}: cannot read the array file ({type(exc).__name__}: {exc}); re-save it with numpy") from None
     if arr.ndim not in (3, 4) or (arr.ndim == 4 and arr.shape[3] not in (1, 3, 4)):
         raise BadSourceError(f"{path}: array shape {arr.shape} is not (N,H,W), (N,H,W,1), (N,H,W,3) or (N,H,W,4)")
+    to_pixels = array_pixel_converter(arr, path)
     for i in range(len(arr)):
-        yield arr[i]
+        yield to_pixels(arr[i])
+
+
+def array_pixel_converter(arr: np.ndarray, path: Path) -> Callable[[np.ndarray], np.ndarray]:
+    """How every frame of one array source becomes uint8, decided once from the whole array.
+
+    uint8, uint16 (shifted down) and bool frames keep their meaning. Float frames must be finite and lie
+    in [0, 1] (scaled by 255) or, where any value exceeds 1, in [0, 255]; other integers in [0, 255].
+    Anything else is a :class:`BadSourceError` naming the first frame at fault.
+    """
+    kind = arr.dtype.kind
+    if arr.dtype in (np.uint8, np.uint16, np.bool_) or len(arr) == 0:
+        return lambda frame: frame
+    if kind not in "iuf":
+        raise BadSourceError(f"{path}: pixel type {arr.dtype} is not supported; save the frames as uint8")
+    lo, hi = np.inf, -np.inf
+    chunk = max(1, (16 << 20) // max(1, arr[0].nbytes))
+    for start in range(0, len(arr), chunk):
+        block = np.asarray(arr[start : start + chunk])
+        if kind == "f":
+            finite = np.isfinite(block).reshape(len(block), -1).all(axis=1)
+            if not finite.all():
+                i = start + int(np.flatnonzero(~finite)[0])
+                raise BadSourceError(f"{path}: frame {i}: NaN or infinite pixel values; fix or drop that frame "
+                                     "and save the file again")
+        per_frame_min = block.reshape(len(block), -1).min(axis=1)
+        if kind in "iu" and (per_frame_min < 0).any():
+            i = start + int(np.flatnonzero(per_frame_min < 0)[0])
+            raise BadSourceError(f"{path}: frame {i}: negative pixel values ({block[i - start].min()}); integer "
+                                 "frames must lie in 0-255: rescale them and save the file again")
+        lo, hi = min(lo, float(per_frame_min.min())), max(hi, float(block.max()))
+    if kind in "iu":
+        if hi > 255:
+            raise BadSourceError(f"{path}: pixel values reach {hi:g}; {arr.dtype} frames must lie in 0-255 (uint16 "
+                                 "frames are 16-bit): rescale them and save the file again")
+        return lambda frame: frame.astype(np.uint8)
+    if lo < 0 or hi > 255:
+        raise BadSourceError(f"{path}: float pixel values span [{lo:g}, {hi:g}]; float frames must lie in [0, 1] or "
+                             "[0, 255]: rescale them and save the file again")
+    scale = 255.0 if hi <= 1.0 else 1.0  # one scale for the whole recording, never frame by frame
+    return lambda frame: np.clip(frame.astype(np.float64) * scale + 0.5, 0, 255).astype(np.uint8)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -717,3 +717,50 @@ def test_an_output_inside_a_source_or_a_source_inside_the_output_is_refused(tmp_
                      "linked.npy", "inside the output folder")
     (rec / "linked.npy").unlink()
     assert _sha_tree(tmp_path) == before
+
+
+# ---------------------------------------------------------------- array pixels: one scale per recording, no silent repairs
+
+
+def test_float_frames_are_scaled_once_for_the_whole_recording(tmp_path):
+    bright = smooth_frames(3, 16, 16).astype(np.float32)  # a 0-255 float recording
+    bright[1] = np.where(bright[1] > 128, 1.0, 0.0)  # one dark frame, every value <= 1
+    np.save(tmp_path / "f255.npy", bright)
+    ds = open_dataset(ingest([tmp_path / "f255.npy"], tmp_path / "a", DecodeOptions(size=16), progress=False).out)
+    np.testing.assert_array_equal(ds.frames[1], bright[1].astype(np.uint8))  # stays dark: not multiplied by 255
+    np.testing.assert_array_equal(ds.frames[0], np.floor(bright[0] + 0.5).astype(np.uint8))
+    unit = smooth_frames(2, 16, 16).astype(np.float64) / 255.0  # a 0-1 float recording
+    np.save(tmp_path / "f1.npy", unit)
+    ds = open_dataset(ingest([tmp_path / "f1.npy"], tmp_path / "b", DecodeOptions(size=16), progress=False).out)
+    np.testing.assert_array_equal(ds.frames[:], smooth_frames(2, 16, 16))
+    ints = smooth_frames(2, 16, 16).astype(np.int64)
+    np.save(tmp_path / "i64.npy", ints)
+    ds = open_dataset(ingest([tmp_path / "i64.npy"], tmp_path / "c", DecodeOptions(size=16), progress=False).out)
+    np.testing.assert_array_equal(ds.frames[:], smooth_frames(2, 16, 16))
+
+
+def test_nan_inf_negative_and_out_of_range_pixels_are_refused_naming_the_frame(tmp_path, capsys):
+    def case(name, arr, *needles):
+        np.save(tmp_path / name, arr)
+        expect_cli_error(capsys, ["ingest", tmp_path / name, "--out", tmp_path / "ds", "--size", 8], name, *needles)
+
+    unit = np.full((4, 8, 8, 3), 0.5, np.float32)
+    with_inf = unit.copy()
+    with_inf[2, 3, 3, 0] = np.inf  # would have turned the whole frame black
+    case("inf.npy", with_inf, "frame 2: NaN or infinite")
+    with_nan = unit.copy()
+    with_nan[3, 0, 0, 1] = np.nan  # would have become 0 without a word
+    case("nan.npy", with_nan, "frame 3: NaN or infinite")
+    negative = np.full((3, 8, 8, 3), 10, np.int16)
+    negative[1, 0, 0, 0] = -4
+    case("neg.npy", negative, "frame 1: negative pixel values")
+    case("big.npy", np.full((2, 8, 8, 3), 300, np.int32), "reach 300")
+    case("range.npy", np.full((2, 8, 8, 3), -0.5, np.float32), "span [-0.5, -0.5]")
+    assert not (tmp_path / "ds").exists()
+
+
+def test_an_npz_ground_truth_key_that_is_not_a_plain_name_is_one_line(tmp_path, capsys):
+    np.savez(tmp_path / "og.npz", observations=index_frames(5), **{"agent-xy": np.zeros((5, 2), np.float32)})
+    expect_cli_error(capsys, ["ingest", tmp_path / "og.npz", "--out", tmp_path / "ds", "--size", 8], "og.npz",
+                     "'agent-xy'", "rename it")
+    assert not (tmp_path / "ds").exists()
