@@ -139,5 +139,5 @@ def test_protocol_config_needs_a_contiguous_range_of_training_levels():
 
 def test_move_actions_are_the_pure_directions():
     assert [move_action("procgen15", d) for d in ((0, -1), (1, 0), (-1, 0), (0, 1), (0, 0))] == [1, 3, 5, 7, 4]
-    assert moving_actions("procgen15").tolist() == [0, 1, 2, 3, 5, 6, 7, 8]
-    assert moving_actions("compact5").tolist() == [1, 2, 3, 4]
+    assert moving_actions("procgen15").tolist() == [1, 3, 5, 7]
+    assert sorted(moving_actions("compact5").tolist()) == [1, 2, 3, 4]

@@ -267,6 +267,19 @@ class OnlineConfig:
     """Uniform random actions for this many steps per worker before the policy acts (no updates before)."""
     batch_size: int = 256
     """Size of each of the two batches of a gradient step: online (replay) and offline (dataset)."""
+    update: Literal["full", "latent"] = "full"
+    """What a gradient step trains. "full": Algorithm 2, V, both SCPs, V_f and pi_l on online + offline batches of
+    frames (~1,000 CNN passes a step). "latent" (not the paper's; a CPU mode): V, phi and the SCPs stay frozen at
+    their pretrained values, each finished episode's inputs of Eqs. 11-12 are computed once (the value's state
+    features, the hindsight subgoal phi([s_{min(t+h, T)} ; s_t]), A_l, and r_f toward the episode's last frame),
+    and every step trains only pi_l and V_f, two small MLPs, on batches of those cached rows. Needs
+    policy_encoder=value and policy_goal_rep_grad=false; online_only and oracle_hiql need "full"."""
+    max_seconds: float = 0.0
+    """Stop collecting and updating after this much wall-clock time (then evaluate and save as at the end); 0: no
+    limit. Gives methods the same time budget rather than the same step count."""
+    fast_value_warm_start: bool = True
+    """Start V_f's output at the first batch's mean r_f instead of 0 (our choice; the paper only says V_f is
+    freshly initialised): a cold V_f makes every first Eq. 12 weight about exp(C_f * r_f), e^-6 here."""
     tune_value: bool = True
     """Fine-tune V online (Algorithm 2, line 10): expectile online_expectile on replay, expectile offline."""
     tune_scps: bool = True
@@ -287,7 +300,11 @@ class OnlineConfig:
     eval_episodes: int = 50
     """Evaluation episodes per split (the references: 50 on training levels and 50 on held-out ones)."""
     eval_random_action_prob: float = 0.05
-    """Evaluation: probability of a uniformly random action instead of the greedy one (references: 5%)."""
+    """Evaluation: probability of a random action instead of the greedy one (references: 5%)."""
+    random_actions: Literal["moving", "all"] = "moving"
+    """Maze only: what the warm-up's random actions and evaluation's random moves are drawn from. "moving": the four
+    directions, each w.p. 1/4 (the references' evaluation); "all": uniform over the action space, where 7 of
+    Procgen's 15 actions do nothing and left and right have 3 each."""
     eval_num_envs: int = 50
     """Evaluation episodes run side by side (a batch of the policy's forward pass)."""
     eval_goals: Literal["tasks", "random"] = "tasks"
@@ -312,6 +329,12 @@ class OnlineConfig:
                 raise ValueError(f"online.{name} must be >= 0, got {getattr(self, name)}")
         if self.update_ratio < 0.0:
             raise ValueError(f"online.update_ratio must be >= 0, got {self.update_ratio}")
+        if self.max_seconds < 0.0:
+            raise ValueError(f"online.max_seconds must be >= 0, got {self.max_seconds}")
+        if self.update == "latent" and self.policy_encoder != "value":
+            raise ValueError("online.update=latent trains pi_l on the value's frozen features: set online.policy_encoder=value")
+        if self.update == "latent" and self.policy_goal_rep_grad:
+            raise ValueError("online.update=latent keeps phi frozen: set online.policy_goal_rep_grad=false")
         if not 0.0 <= self.eval_random_action_prob <= 1.0:
             raise ValueError(f"online.eval_random_action_prob must be in [0, 1], got {self.eval_random_action_prob}")
         if self.max_episode_steps and self.replay_capacity < self.max_episode_steps + 1:

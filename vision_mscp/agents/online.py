@@ -31,6 +31,7 @@ offline true actions (oracle_hiql), no pretraining (online_only).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -137,6 +138,8 @@ class OnlineMSCP(GuardedOptimizers, nn.Module):
         net = base.net_cfg
         self.tune_value = self.online_cfg.tune_value if self.spec.tune_value is None else self.spec.tune_value
         self.tune_scps = self.online_cfg.tune_scps if self.spec.tune_scps is None else self.spec.tune_scps
+        if self.online_cfg.update == "latent":  # the frozen-trunk mode fine-tunes neither
+            self.tune_value = self.tune_scps = False
         self.fast_coef = float(self.cfg.fast_coef) if self.spec.fast_guidance else 0.0
         self.nonfinite_streak = 0
         self.num_updates = 0
@@ -351,9 +354,22 @@ class OnlineMSCP(GuardedOptimizers, nn.Module):
                 fast_mean = base.fast_scp(base._pair(gp, s))[0].float()
                 z1 = base.value_net.goal_rep(base._pair(s1, s)).float()
             r_f = fast_scp_reward(z1, fast_mean)
+        loss, adv_fast = self.fast_value_loss_and_advantage(enc_s, w, r_f)
+        return loss, adv_fast, r_f
+
+    def fast_value_loss_and_advantage(self, enc_s: torch.Tensor, w: torch.Tensor,
+                                      r_f: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(V_f's regression loss on r_f (Eq. 11), A_f = r_f - V_f(s_t, w) without gradient).
+
+        V_f sees stop-gradient features [enc_v(s_t) ; w]. Before the first update, with
+        ``online.fast_value_warm_start``, V_f's output bias is set to the batch's mean r_f."""
+        if self.num_updates == 0 and self.online_cfg.fast_value_warm_start:
+            start = float(r_f.float().mean())
+            if math.isfinite(start):  # a NaN batch is skipped whole and must leave V_f as it was
+                with torch.no_grad():
+                    self.fast_value.heads[0].net[-1].bias.fill_(start)
         v_f = self.fast_value(torch.cat([enc_s.detach(), w.detach()], dim=-1)).float()[0]
-        loss = fast_value_loss(v_f, r_f, expectile=0.5)
-        return loss, (r_f - v_f).detach(), r_f
+        return fast_value_loss(v_f, r_f, expectile=0.5), (r_f - v_f).detach()
 
     def policy_loss(
         self, tb: TorchBatch, actions: torch.Tensor, w: torch.Tensor, adv_low: torch.Tensor, adv_fast: torch.Tensor,
@@ -364,8 +380,13 @@ class OnlineMSCP(GuardedOptimizers, nn.Module):
         ``w`` is used as given (see :meth:`policy_input_goal`); the advantages are detached. ``enc_v``: the
         value's state features of the batch (reused when pi_l has no encoder of its own).
         """
+        return self.policy_loss_on_features(self._policy_features(tb.observations, w, enc_v), actions, adv_low, adv_fast)
+
+    def policy_loss_on_features(self, features: torch.Tensor, actions: torch.Tensor, adv_low: torch.Tensor,
+                                adv_fast: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """Eq. 12 on pi_l's input [enc_pi(s_t) ; w] already built (the advantages are detached)."""
         cfg = self.cfg
-        log_prob = self.policy_head.log_prob(self._policy_features(tb.observations, w, enc_v), actions)
+        log_prob = self.policy_head.log_prob(features, actions)
         loss, weights = policy_awr_loss(log_prob, adv_low, adv_fast, cfg.beta, self.fast_coef, cfg.awr_max_weight)
         info = {
             "policy_weight_mean": weights.mean().detach(),
@@ -432,6 +453,92 @@ class OnlineMSCP(GuardedOptimizers, nn.Module):
             metrics.update({"adv_low_mean": adv_low.mean(), "adv_fast_mean": adv_fast.mean(),
                             "fast_reward_mean": r_f.mean()})
         return losses, metrics
+
+    # ------------------------------------------------------------------ frozen-trunk updates (online.update: latent)
+
+    @torch.no_grad()
+    def episode_latents(self, frames: np.ndarray, chunk: int = 256) -> dict[str, np.ndarray]:
+        """What Eqs. 11 and 12 need of each transition of one recorded episode, from the frozen V, phi and fast SCP.
+
+        ``frames``: the episode's T + 1 observations. For t < T, with the hindsight goal g = s_T (the episode's
+        last frame) and the subgoal frame x_t = s_{min(t+h, T)} (g itself for the final-goal preset):
+
+        * ``features``: enc_v(s_t), pi_l's and V_f's state input, (T, D);
+        * ``goal_latent``: w_t = phi([x_t ; s_t]), (T, d);
+        * ``slow_advantage``: A_l = V(s_{t+1}, phi([x_t ; s_{t+1}])) - V(s_t, w_t) (Eq. 12), (T,);
+        * ``fast_reward``: r_f = -|| phi([s_{t+1} ; s_t]) - s~_{t+1} || with s~_{t+1} the fast SCP's mean for
+          (s_t, g) (Eq. 11), (T,).
+
+        These are the full update's quantities for a batch whose planner goal is the episode's last frame.
+        """
+        base = self.base
+        obs = base._as_tensor(frames, "frames")
+        n = len(obs) - 1
+        if n < 1:
+            raise ValueError("an episode needs two or more frames to hold a transition")
+        t = torch.arange(n, device=obs.device)
+        sub = obs[n].expand(n, *obs.shape[1:]) if self.spec.policy_goal == "goal" else \
+            obs[torch.clamp(t + self.cfg.slow_horizon, max=n)]
+        goal = obs[n].expand(n, *obs.shape[1:])
+        out: dict[str, list[torch.Tensor]] = {"features": [], "goal_latent": [], "slow_advantage": [],
+                                              "fast_reward": []}
+        with base._autocast():
+            for a in range(0, n, chunk):
+                b = min(a + chunk, n)
+                s, s1, x, g = obs[a:b], obs[a + 1 : b + 1], sub[a:b], goal[a:b]
+                m = len(s)
+                enc = base.value_net.state_encoder(base._obs(torch.cat([s, s1]))).float()
+                z = base.value_net.goal_rep(base._pair(torch.cat([x, x, s1]), torch.cat([s, s1, s]))).float()
+                w, z_next, z1 = z[:m], z[m : 2 * m], z[2 * m :]
+                fast_mean = base.fast_scp(base._pair(g, s))[0].float()
+                out["features"].append(enc[:m])
+                out["goal_latent"].append(w)
+                out["slow_advantage"].append(self.slow_advantage(enc[:m], enc[m:], w, z_next))
+                out["fast_reward"].append(fast_scp_reward(z1, fast_mean))
+        return {k: torch.cat(v).cpu().numpy() for k, v in out.items()}
+
+    def latent_losses(self, batch: dict[str, torch.Tensor]) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
+        """V_f's loss (Eq. 11) and pi_l's (Eq. 12) on cached transitions (:meth:`episode_latents` rows + actions)."""
+        enc, w = batch["features"], batch["goal_latent"]
+        r_f = batch["fast_reward"]
+        losses: dict[str, torch.Tensor] = {}
+        losses["fast_value_loss"], adv_fast = self.fast_value_loss_and_advantage(enc, w, r_f)
+        adv_low = batch["slow_advantage"] if self.spec.slow_guidance else torch.zeros_like(adv_fast)
+        features = torch.cat([enc, w], dim=-1)
+        losses["policy_loss"], metrics = self.policy_loss_on_features(features, batch["actions"], adv_low, adv_fast)
+        metrics.update({"adv_low_mean": adv_low.mean(), "adv_fast_mean": adv_fast.mean(),
+                        "fast_reward_mean": r_f.mean()})
+        return losses, metrics
+
+    def latent_update(self, batch: dict[str, np.ndarray]) -> dict[str, float]:
+        """One gradient step of pi_l and V_f on cached transitions; V, phi and the SCPs stay frozen.
+
+        Not the paper's Algorithm 2, which fine-tunes V and the SCPs at every step: a CPU mode whose
+        gradient steps cost two small MLPs instead of ~1,000 CNN passes (``online.update: latent``).
+        """
+        if self.policy_encoder is not None:
+            raise UserError("online.update=latent trains pi_l on the value's frozen features: "
+                            "set online.policy_encoder=value")
+        dev = self.device
+        tb = {k: torch.as_tensor(np.asarray(v)).to(dev) for k, v in batch.items()}
+        tb["actions"] = tb["actions"].to(torch.int64 if self.action_spec.kind == "discrete" else torch.float32)
+        self.train()
+        names = ["policy", "fast_value"]
+        for k in names:
+            self.optimizers[k].zero_grad(set_to_none=True)
+        losses, metrics = self.latent_losses(tb)
+        torch.stack(list(losses.values())).sum().backward()
+        groups = {k: self._own_groups[k] for k in names}
+        grad_norms = {f"grad_norm_{k}": _grad_norm(p).to(dev) for k, p in groups.items()}
+        out = self._figures({**losses, **metrics, **grad_norms})
+        if self._skip_nonfinite(out, [*losses, *grad_norms], "online (latent)", "lower agent.lr"):
+            return out
+        self._clip_gradients(groups, out)
+        for k in names:
+            self.optimizers[k].step()
+        self.nonfinite_streak = 0
+        self.num_updates += 1
+        return out
 
     # ------------------------------------------------------------------ one gradient step
 

@@ -30,7 +30,7 @@ from __future__ import annotations
 import json
 import os
 from collections import deque
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -72,6 +72,8 @@ class ReplayBuffer:
         value_n_step: the sampler's n-step value targets (``agent.value_n_step``).
         future_offset: the sampler's law of future-goal offsets (``data.future_offset``).
         seed: seed of the sampler's generator.
+        on_commit: called with (frames (n, ...), actions (n, ...)) of every episode as it is committed
+            (``actions[n - 1]`` is the fill action); the frozen-trunk online mode caches latents there.
     """
 
     def __init__(
@@ -89,6 +91,7 @@ class ReplayBuffer:
         seed: int | None = 0,
         value_n_step: int = 1,
         future_offset: str = "clipped_geometric",
+        on_commit: Callable[[np.ndarray, np.ndarray], None] | None = None,
     ):
         if capacity < 2:
             raise ValueError(f"replay capacity must be >= 2 frames, got {capacity}")
@@ -116,6 +119,7 @@ class ReplayBuffer:
         self._sampler: GoalSampler | None = None
         self._dirty = True
         self._view = _LogicalFrames(self)
+        self.on_commit = on_commit
 
     # ------------------------------------------------------------------ sizes
 
@@ -217,6 +221,8 @@ class ReplayBuffer:
         self._lengths.append(n)
         self.episodes_added += 1
         self._dirty = True
+        if self.on_commit is not None:
+            self.on_commit(frames, actions)
 
     # ------------------------------------------------------------------ sampling
 

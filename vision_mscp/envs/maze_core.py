@@ -107,8 +107,12 @@ def move_action(action_space_kind: str, delta: Sequence[int]) -> int:
 
 
 def moving_actions(action_space_kind: str) -> np.ndarray:
-    """Every action that moves the agent when no wall blocks it (8 of Procgen's 15, 4 of the compact 5)."""
-    return np.flatnonzero(np.abs(action_deltas(action_space_kind)).sum(axis=1) > 0)
+    """One action per direction of move, left, down, up, right (Procgen's 1, 3, 5, 7; the compact 1..4).
+
+    Random moves drawn from these go each way w.p. 1/4; of Procgen's 15 actions, 7 do nothing and 3 each
+    go left and right, 1 each up and down.
+    """
+    return np.array([move_action(action_space_kind, d) for d in MOVE_DELTAS])
 
 
 def level_seeds(split: str, num_levels: int, start: int = 0) -> np.ndarray:

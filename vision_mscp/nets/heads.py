@@ -17,6 +17,9 @@ from vision_mscp.nets.encoders import init_weights, mlp_layers
 
 _LOG_2PI = math.log(2.0 * math.pi)
 
+#: Scale of the policies' output layer at initialisation (the references' actors scale it by 1e-2).
+POLICY_OUTPUT_INIT_SCALE = 1e-2
+
 
 def length_normalize(z: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:
     """Scale each row of ``z`` to L2 length sqrt(d), d = z.shape[-1] (HIQL's goal-rep bottleneck)."""
@@ -153,6 +156,7 @@ class CategoricalPolicy(nn.Module):
     def __init__(self, in_dim: int, num_actions: int, hidden_dims: Sequence[int] = (512, 512, 512)):
         super().__init__()
         self.logits_net = MLP(in_dim, hidden_dims, num_actions, layer_norm=False)
+        self.logits_net.net[-1].weight.data.mul_(POLICY_OUTPUT_INIT_SCALE)  # the first policy is near uniform
         self.num_actions = num_actions
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
@@ -192,6 +196,7 @@ class TanhGaussianPolicy(nn.Module):
         self.state_dependent_std = state_dependent_std
         out = 2 * action_dim if state_dependent_std else action_dim
         self.net = MLP(in_dim, hidden_dims, out, layer_norm=False)
+        self.net.net[-1].weight.data.mul_(POLICY_OUTPUT_INIT_SCALE)  # the first means are near 0
         if not state_dependent_std:
             self.log_std_param = nn.Parameter(torch.zeros(action_dim))
         self.log_std_min, self.log_std_max = float(log_std_min), float(log_std_max)

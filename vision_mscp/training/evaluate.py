@@ -33,7 +33,7 @@ from gymnasium.vector import AutoresetMode
 
 from vision_mscp.atomic import atomic_write_json
 from vision_mscp.config import PretrainConfig
-from vision_mscp.envs.maze_core import TEST_LEVEL_START, level_seeds
+from vision_mscp.envs.maze_core import TEST_LEVEL_START, level_seeds, moving_actions
 from vision_mscp.errors import UserError
 from vision_mscp.training.rollout import (
     is_procgen_maze,
@@ -83,13 +83,23 @@ def _summary(success: np.ndarray, lengths: np.ndarray) -> dict[str, Any]:
     }
 
 
-def _mix_random(actions: np.ndarray, space: Any, rng: np.random.Generator, prob: float) -> np.ndarray:
-    """Replace each action w.p. ``prob`` by a uniformly random one (the references' 5% random moves)."""
+def random_moves(cfg: PretrainConfig, space: Any, rng: np.random.Generator, n: int) -> np.ndarray:
+    """``n`` random actions: in the maze with ``online.random_actions: moving`` one of the four directions each,
+    else uniform over ``space`` (the warm-up's actions and evaluation's random moves)."""
+    if is_procgen_maze(cfg.online.env_id) and cfg.online.random_actions == "moving":
+        return rng.choice(moving_actions(cfg.online.action_space_kind), size=n)
+    return random_actions(space, rng, n)
+
+
+def _mix_random(actions: np.ndarray, space: Any, rng: np.random.Generator, prob: float,
+                draw: Callable[[int], np.ndarray] | None = None) -> np.ndarray:
+    """Replace each action w.p. ``prob`` by a random one (the references' 5% random moves): ``draw(n)``'s, or
+    uniform over ``space``."""
     actions = np.array(actions, copy=True)
     n = len(actions)
     swap = rng.random(n) < prob
     if swap.any():
-        actions[swap] = random_actions(space, rng, n)[swap]
+        actions[swap] = (draw(n) if draw is not None else random_actions(space, rng, n))[swap]
     return actions
 
 
@@ -103,9 +113,14 @@ def _run_maze_chunk(act: ActFn, cfg: PretrainConfig, obs_shape: tuple[int, ...],
     obs, _ = env.reset(seed=reset_seed, options={"level_seeds": [int(s) for s in seeds]})
     n, limit = len(seeds), env.max_episode_steps
     active, success, lengths = np.ones(n, bool), np.zeros(n, bool), np.zeros(n, np.int64)
+    space = env.single_action_space
+
+    def draw(k: int) -> np.ndarray:
+        return random_moves(cfg, space, rng, k)
+
     for t in range(limit):
         env.evaluation_active = active
-        a = _mix_random(act(obs["image"], obs["goal"], env), env.single_action_space, rng, prob)
+        a = _mix_random(act(obs["image"], obs["goal"], env), space, rng, prob, draw)
         obs, _, term, trunc, _ = env.step(a)
         ended = (term | trunc) & active
         success |= term & active
@@ -181,15 +196,21 @@ def evaluate_policy(
     return results
 
 
-def agent_act_fn(agent: Any) -> ActFn:
-    """The greedy action function of an online agent (temperature 0: SCP mean, policy mode)."""
-    return lambda obs, goal, env: agent.act(obs, goal, temperature=0.0)
+def agent_act_fn(agent: Any, temperature: float = 0.0) -> ActFn:
+    """The action function of an online agent: greedy at temperature 0 (SCP mean, policy mode), else sampled."""
+    return lambda obs, goal, env: agent.act(obs, goal, temperature=temperature)
 
 
-def evaluate_agent(agent: Any, cfg: PretrainConfig, episodes: int | None = None) -> dict[str, dict[str, Any]]:
-    """:func:`evaluate_policy` of an :class:`~vision_mscp.agents.online.OnlineMSCP`, leaving every RNG as it was."""
+def evaluate_agent(agent: Any, cfg: PretrainConfig, episodes: int | None = None,
+                   temperature: float = 0.0) -> dict[str, dict[str, Any]]:
+    """:func:`evaluate_policy` of an :class:`~vision_mscp.agents.online.OnlineMSCP`, leaving every RNG as it was.
+
+    ``temperature`` 0 is the protocol's greedy policy; > 0 samples the SCP and the policy as when exploring.
+    """
     with torch.random.fork_rng(devices=[]):
-        return evaluate_policy(agent_act_fn(agent), cfg, agent.base.obs_shape, episodes)
+        if temperature > 0:
+            torch.manual_seed(cfg.online.eval_seed)
+        return evaluate_policy(agent_act_fn(agent, temperature), cfg, agent.base.obs_shape, episodes)
 
 
 def format_results(results: dict[str, dict[str, Any]]) -> str:
@@ -207,8 +228,9 @@ def cmd_evaluate(args) -> int:
 
     agent, cfg = load_online(args.run, device=args.device)
     t0 = time.perf_counter()
-    results = evaluate_agent(agent, cfg, args.episodes)
+    results = evaluate_agent(agent, cfg, args.episodes, temperature=args.temperature)
     out = {"run": str(Path(args.run)), "method": cfg.online.method, "env_id": cfg.online.env_id,
+           "temperature": args.temperature,
            "episodes_per_split": args.episodes or cfg.online.eval_episodes, "splits": results,
            "seconds": round(time.perf_counter() - t0, 2)}
     if args.output:
@@ -232,6 +254,9 @@ def register(subparsers) -> None:
     p.add_argument("--run", required=True, metavar="RUN", help="online run directory (model.pt or a checkpoint)")
     p.add_argument("--episodes", type=int, default=None, help="episodes per split (default: online.eval_episodes)")
     p.add_argument("--device", default="cpu", help="torch device (default cpu)")
+    p.add_argument("--temperature", type=float, default=0.0,
+                   help="0 (default): greedy actions, the protocol's; > 0: sample the slow SCP and the policy with "
+                        "their std / logits scaled by it, as when exploring (1.0)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--output", metavar="FILE", help="also write the JSON to FILE (atomically)")
     p.set_defaults(func=cmd_evaluate)

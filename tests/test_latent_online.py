@@ -1,0 +1,192 @@
+"""online.update=latent: cached per-transition latents on a frozen trunk give the full update's losses."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import vision_mscp.agents.online as online_module
+from data_tools.collect import CollectConfig, collect
+from vision_mscp.agents.mscp import MSCPAgent
+from vision_mscp.agents.presets import method_spec
+from vision_mscp.config import config_from_dict, load_config
+from vision_mscp.data.latent_replay import LatentReplay
+from vision_mscp.data.replay import ReplayBuffer
+from vision_mscp.errors import UserError
+from vision_mscp.training.online import build_online_config, load_online, online
+from vision_mscp.training.pretrain import pretrain
+
+ROOT = Path(__file__).resolve().parents[1]
+H = 3
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+
+def _agent(method: str = "mscp", **online_over) -> online_module.OnlineMSCP:
+    cfg = config_from_dict({"network": {"goal_rep_mlp_dims": [16], "value_hidden_dims": [16],
+                                        "scp_hidden_dims": [16], "policy_hidden_dims": [16]},
+                            "agent": {"slow_horizon": H, "fast_coef": 3.0},
+                            "online": {"method": method, "policy_encoder": "value", "tune_value": False,
+                                       "tune_scps": False, **online_over}})
+    base = MSCPAgent((4,), cfg.network, cfg.agent, seed=0)
+    return online_module.OnlineMSCP(base, online_module.ActionSpec("continuous", 2), method_spec(method),
+                                    cfg.online, seed=1)
+
+
+def _episode(n: int = 12, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    frames = np.cumsum(rng.normal(size=(n + 1, 4)), axis=0).astype(np.float32)
+    return frames, rng.uniform(-0.9, 0.9, size=(n, 2)).astype(np.float32)
+
+
+def _full_batch(frames: np.ndarray, goal_preset: bool):
+    """The sampler's batch of every transition of one episode, with the planner goal at its last frame."""
+    from vision_mscp.data.sampler import GoalBatch
+
+    n = len(frames) - 1
+    t = np.arange(n)
+    last = np.full(n, n)
+    b = GoalBatch(idx=t, next_idx=t + 1, value_goal_idx=last, planner_goal_idx=last,
+                  target_idx={1: np.minimum(t + 1, last), H: np.minimum(t + H, last)},
+                  rewards=-np.ones(n, np.float32), masks=np.ones(n, np.float32))
+    b.observations, b.next_observations = frames[t], frames[t + 1]
+    b.value_next_observations, b.value_goals, b.planner_goals = frames[t + 1], frames[last], frames[last]
+    b.targets = {k: frames[v] for k, v in b.target_idx.items()}
+    return b
+
+
+@pytest.mark.parametrize("method", ["mscp", "hiql", "mscp_no_Al", "mscp_no_slow"])
+def test_a_cached_update_equals_the_full_update_of_the_same_frozen_networks(method):
+    """Same networks, same transitions: the cached rows give the full path's losses and gradients."""
+    frames, actions = _episode()
+    full, cached = _agent(method), _agent(method, update="latent")
+    cached.load_state_dict(full.state_dict())
+    tb = full.base.batch_to_torch(_full_batch(frames, method == "mscp_no_slow"))
+    losses_full, metrics_full = full.online_losses(tb, None, torch.as_tensor(actions))
+    rows = cached.episode_latents(frames)
+    rows["actions"] = actions
+    losses_cached, metrics_cached = cached.latent_losses({k: torch.as_tensor(v) for k, v in rows.items()})
+    assert set(losses_full) == {"fast_value_loss", "policy_loss"} == set(losses_cached)
+    for k in losses_full:
+        torch.testing.assert_close(losses_cached[k], losses_full[k], rtol=1e-5, atol=1e-6)
+    for k in ("adv_low_mean", "adv_fast_mean", "fast_reward_mean", "policy_weight_mean"):
+        torch.testing.assert_close(metrics_cached[k], metrics_full[k], rtol=1e-5, atol=1e-6)
+    sum(losses_full.values()).backward()
+    sum(losses_cached.values()).backward()
+    for (name, a), b in zip(full.policy_head.named_parameters(), cached.policy_head.parameters(), strict=True):
+        torch.testing.assert_close(b.grad, a.grad, rtol=1e-4, atol=1e-7, msg=name)
+
+
+def test_latent_updates_move_only_the_policy_and_v_f():
+    agent = _agent(update="latent")
+    lr = LatentReplay(100, seed=0)
+    for seed in range(3):
+        frames, actions = _episode(seed=seed)
+        rows = agent.episode_latents(frames)
+        rows["actions"] = actions
+        lr.add_episode(rows)
+    frozen = {k: v.clone() for k, v in agent.base.state_dict().items()}
+    own = [p.detach().clone() for p in [*agent.policy_head.parameters(), *agent.fast_value.parameters()]]
+    for _ in range(5):
+        out = agent.latent_update(lr.sample(16))
+    assert out["skipped"] == 0.0 and agent.num_updates == 5
+    assert all(torch.equal(v, agent.base.state_dict()[k]) for k, v in frozen.items())
+    after = [*agent.policy_head.parameters(), *agent.fast_value.parameters()]
+    assert all(not torch.equal(a, b) for a, b in zip(own, after, strict=True))
+
+
+def test_v_f_starts_at_the_first_batch_mean_reward_only_when_asked():
+    frames, actions = _episode()
+    for warm in (True, False):
+        agent = _agent(update="latent", fast_value_warm_start=warm)
+        rows = agent.episode_latents(frames)
+        rows["actions"] = actions
+        batch = {k: torch.as_tensor(v) for k, v in rows.items()}
+        agent.latent_losses(batch)
+        bias = agent.fast_value.heads[0].net[-1].bias.item()
+        assert bias == (pytest.approx(float(rows["fast_reward"].mean()), rel=1e-5) if warm else 0.0)
+
+
+def test_latent_replay_evicts_whole_episodes_and_resumes_exactly(tmp_path):
+    lr = LatentReplay(10, seed=3)
+    for n, v in ((4, 1.0), (5, 2.0), (3, 3.0)):  # the third evicts the first: 5 + 3 rows left
+        lr.add_episode({"x": np.full((n, 2), v, np.float32), "a": np.arange(n)})
+    assert lr.num_episodes == 2 and lr.num_transitions == 8
+    assert sorted(set(lr.rows()["x"][:, 0].tolist())) == [2.0, 3.0]
+    lr.save(tmp_path / "lr")
+    back = LatentReplay.load(tmp_path / "lr")
+    for _ in range(3):
+        a, b = lr.sample(6), back.sample(6)
+        assert all(np.array_equal(a[k], b[k]) for k in a)
+    with pytest.raises(ValueError, match="share one positive length"):
+        lr.add_episode({"x": np.zeros((2, 2), np.float32), "a": np.arange(3)})
+    with pytest.raises(UserError, match="does not fit"):
+        lr.add_episode({"x": np.zeros((11, 2), np.float32), "a": np.arange(11)})
+
+
+def test_the_replay_hands_every_committed_episode_to_its_listener():
+    got = []
+    rb = ReplayBuffer(50, (1,), 2, obs_dtype=np.float32, action_shape=(), action_dtype=np.int64,
+                      on_commit=lambda f, a: got.append((f[:, 0].tolist(), a.tolist())))
+    rb.begin(np.array([[0.0], [10.0]], np.float32))
+    rb.add(np.array([1, 2]), np.array([[1.0], [11.0]], np.float32), np.array([False, False]))
+    rb.add(np.array([3, 4]), np.array([[100.0], [12.0]], np.float32), np.array([True, False]),
+           final_obs=np.array([[2.0], [0.0]], np.float32))
+    assert got == [([0.0, 1.0, 2.0], [1, 3, -1])]
+
+
+# ----------------------------------------------------------------------------- the loop
+
+
+MAZE_ONLINE = [
+    "online.num_envs=2", "online.num_levels=2", "online.distribution_mode=small", "online.max_episode_steps=6",
+    "online.env_steps=40", "online.warmup_steps=2", "online.batch_size=6", "online.replay_capacity=100",
+    "online.eval_every=0", "online.eval_episodes=2", "online.log_every=8", "online.checkpoint_every=16",
+    "online.update=latent", "online.policy_goal_rep_grad=false", "online.update_ratio=4",
+    "train.device=cpu", "train.cpu_bf16=false",
+]
+
+
+@pytest.fixture(scope="module")
+def pretrained(tmp_path_factory):
+    root = tmp_path_factory.mktemp("latent")
+    collect(CollectConfig(env="vision_mscp/ProcgenMaze-v0", levels=2, episodes=4, max_steps=30, frame_size=16,
+                          distribution="small"), root / "ds", fmt="dataset", progress=False)
+    tiny = ["network.pixel_encoder=impala_small", "network.encoder_proj_dim=16", "network.value_hidden_dims=[16]",
+            "network.scp_hidden_dims=[16]", "network.goal_rep_mlp_dims=[16]", "network.policy_hidden_dims=[16]",
+            "train.batch_size=8", "train.device=cpu", "train.log_every=2", "train.checkpoint_every=4"]
+    pretrain(load_config(ROOT / "configs/tiny_cpu.yaml", [*tiny, f"data.path={root / 'ds'}", "train.steps=4"]),
+             root / "pre", progress=False)
+    return root / "pre"
+
+
+def test_the_latent_loop_trains_the_policy_and_keeps_the_pretrained_networks(pretrained, tmp_path):
+    cfg = build_online_config(ROOT / "configs/online_procgen_maze_cpu.yaml", pretrained, MAZE_ONLINE)
+    summary = online(cfg, tmp_path / "run", pretrained=pretrained, progress=False)
+    assert summary["finished"] and summary["grad_steps"] > 0 and summary["grad_steps"] % 4 == 0  # 4 a round
+    assert {"train", "test"} == set(summary["final_eval"]) == set(summary["final_eval_sampled"])
+    agent, _ = load_online(tmp_path / "run")
+    from vision_mscp.training.pretrain import load_pretrained
+
+    base, _ = load_pretrained(pretrained)
+    assert all(torch.equal(v, agent.base.state_dict()[k]) for k, v in base.state_dict().items())
+
+
+def test_an_interrupted_latent_run_resumes_to_the_uninterrupted_one(pretrained, tmp_path):
+    cfg = build_online_config(ROOT / "configs/online_procgen_maze_cpu.yaml", pretrained, MAZE_ONLINE)
+    online(cfg, tmp_path / "a", pretrained=pretrained, progress=False)
+    online(cfg, tmp_path / "b", pretrained=pretrained, progress=False, stop_after=10)  # past the checkpoint at 16
+    online(cfg, tmp_path / "b", pretrained=pretrained, resume=True, progress=False)
+    a, _ = load_online(tmp_path / "a")
+    b, _ = load_online(tmp_path / "b")
+    assert all(torch.equal(v, b.state_dict()[k]) for k, v in a.state_dict().items())
+
+
+def test_methods_without_a_pretrained_trunk_are_refused_in_the_latent_mode(pretrained, tmp_path):
+    cfg = build_online_config(ROOT / "configs/online_procgen_maze_cpu.yaml", pretrained,
+                              [*MAZE_ONLINE, "online.method=online_only"])
+    with pytest.raises(UserError, match="online.update=full"):
+        online(cfg, tmp_path / "run", pretrained=pretrained, progress=False)
