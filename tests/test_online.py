@@ -278,7 +278,8 @@ def test_policy_gradient_reaches_the_goal_representation_only_when_asked(state_a
 def test_policy_on_the_value_encoder_trains_no_encoder_of_its_own(state_agent):
     """online.policy_encoder=value: pi_l is a head over [enc_v(s) ; w]; its loss never moves enc_v, yet it learns."""
     make, rb, offline = state_agent
-    own, shared = make("mscp"), make("mscp", policy_encoder="value", tune_value=False, tune_scps=False)
+    # hiql (C_f = 0) with V frozen: the Eq. 12 weights stay fixed, so a falling loss is the head's own learning
+    own, shared = make("mscp"), make("hiql", policy_encoder="value", tune_value=False, tune_scps=False)
     assert own.policy_encoder is not None and shared.policy_encoder is None
     head_params = {id(p) for p in shared.policy_head.parameters()}
     assert {id(p) for p in shared._own_groups["policy"]} == head_params
@@ -293,12 +294,17 @@ def test_policy_on_the_value_encoder_trains_no_encoder_of_its_own(state_agent):
     tb = shared.base.batch_to_torch(on)
     w, _ = shared.policy_goal_latents(tb)
     a = torch.as_tensor(on_a)
-    log_prob = lambda: shared.policy_head.log_prob(shared._policy_features(tb.observations, w), a).mean().item()  # noqa: E731
-    start = log_prob()
+
+    def policy_loss() -> float:  # Eq. 12 on this batch: what the head's steps minimise
+        with torch.no_grad():
+            losses, _ = shared.online_losses(tb, shared.base.batch_to_torch(off), a)
+        return losses["policy_loss"].item()
+
+    start = policy_loss()
     for _ in range(30):
         shared.online_update(on, off, on_a)
     assert all(torch.equal(b, p) for b, p in zip(enc_before, shared.base.value_net.parameters(), strict=True))
-    assert log_prob() > start + 0.1  # the head alone fits the batch's actions
+    assert policy_loss() < 0.99 * start  # the head alone fits the batch's weighted actions (3% in 30 steps)
 
 
 def test_nonfinite_updates_are_skipped_then_stop_the_run(state_agent):
@@ -311,7 +317,8 @@ def test_nonfinite_updates_are_skipped_then_stop_the_run(state_agent):
     with pytest.warns(RuntimeWarning, match="step skipped"):
         out = agent.online_update(on, off, on_a)
     assert out["skipped"] == 1.0 and all(torch.equal(a, b) for a, b in zip(before, agent.parameters(), strict=True))
-    with pytest.raises(online_module.NonFiniteLossError), pytest.warns(RuntimeWarning):
+    with (pytest.raises(online_module.NonFiniteLossError, match="gradient steps in a row"),
+          pytest.warns(RuntimeWarning, match="step skipped")):
         for _ in range(agent.cfg.max_consecutive_nonfinite):
             agent.online_update(on, off, on_a)
 

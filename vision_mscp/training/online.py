@@ -55,6 +55,7 @@ from vision_mscp.config import (
     seed_everything,
 )
 from vision_mscp.data import GoalSampler, open_dataset
+from vision_mscp.data.latent_replay import LatentReplay
 from vision_mscp.data.replay import ReplayBuffer
 from vision_mscp.errors import UserError
 from vision_mscp.training.checkpoint import (
@@ -68,14 +69,13 @@ from vision_mscp.training.checkpoint import (
     save_checkpoint,
     set_rng_state,
 )
-from vision_mscp.training.evaluate import evaluate_agent, format_results
+from vision_mscp.training.evaluate import evaluate_agent, format_results, random_moves
 from vision_mscp.training.logger import RunLogger, format_metrics
 from vision_mscp.training.pretrain import MODEL_FILE as PRETRAIN_MODEL_FILE
 from vision_mscp.training.pretrain import training_observations
 from vision_mscp.training.rollout import (
     VectorRollout,
     probe_state_shape,
-    random_actions,
     single_action_space,
 )
 from vision_mscp.training.stop import StopRequest, stopped_exit_status
@@ -85,6 +85,7 @@ RUN_INFO_FILE = "online_run.json"
 MODEL_FILE = "model.pt"
 SUMMARY_FILE = "summary.json"
 REPLAY_PREFIX = "replay_"
+LATENT_PREFIX = "latents_"
 BAR_KEYS = ["policy_loss", "value_loss", "adv_low_mean", "adv_fast_mean"]
 
 
@@ -231,7 +232,7 @@ def online(
     ks = agent.base.target_offsets
 
     offline_sampler = offline_actions = None
-    if spec.use_offline_data:
+    if spec.use_offline_data and o.update == "full":  # the latent mode fine-tunes nothing on the passive data
         if not cfg.data.path:
             raise UserError(f"online.method={o.method} uses the passive dataset: give --set data.path=DIR")
         dataset = open_dataset(cfg.data.path)
@@ -245,10 +246,23 @@ def online(
 
     env = VectorRollout(cfg, obs_shape, o.num_envs) if spec.collect_online else None
     action_shape = () if hasattr(action_space, "n") else tuple(action_space.shape)
+    # online.update=latent: frames are kept only until their episode's latents are cached (frozen trunk)
+    latent_mode = o.update == "latent"
+    if latent_mode and (blob is None or not spec.use_pretrained or not spec.collect_online):
+        raise UserError(f"online.update=latent trains on a frozen pretrained trunk: online.method={o.method} "
+                        "needs online.update=full" + ("" if blob is not None else " (or give --pretrained RUN)"))
+    latent = LatentReplay(o.replay_capacity, seed=seed * 1000 + 31) if latent_mode else None
+
+    def cache_latents(frames: np.ndarray, actions: np.ndarray) -> None:  # a finished episode enters the replay
+        rows = agent.episode_latents(frames)
+        rows["actions"] = actions[:-1]
+        latent.add_episode(rows)
+
     replay = ReplayBuffer(
-        o.replay_capacity, obs_shape, o.num_envs, obs_dtype=np.uint8 if len(obs_shape) == 3 else np.float32,
+        (o.max_episode_steps + 1 if latent_mode and o.max_episode_steps else o.replay_capacity), obs_shape,
+        o.num_envs, obs_dtype=np.uint8 if len(obs_shape) == 3 else np.float32,
         action_shape=action_shape, action_dtype=np.int64 if not action_shape else np.float32,
-        **cfg.goal_sampler_kwargs(), seed=seed * 1000 + 29,
+        **cfg.goal_sampler_kwargs(), seed=seed * 1000 + 29, on_commit=cache_latents if latent_mode else None,
     )
     # every input checked (pretrained run, dataset, env): only now is RUN2 written
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -276,6 +290,9 @@ def online(
         replay_dir = run_dir / CHECKPOINT_DIR / ckpt["replay_dir"] if ckpt.get("replay_dir") else None
         if replay_dir is not None and replay_dir.is_dir():
             replay = ReplayBuffer.load(replay_dir)
+            if latent_mode:
+                replay.on_commit = cache_latents
+                latent = LatentReplay.load(run_dir / CHECKPOINT_DIR / ckpt["latent_dir"])
         if env is not None and ckpt.get("env_state") is not None:
             env.set_state(ckpt["env_state"], source=ckpt_path)
             env_restored = True
@@ -298,6 +315,7 @@ def online(
                for k, v in r.items() if k in ("success_rate", "mean_success_length")}
         row["grad_steps"] = st["grad_steps"]
         row["eval_seconds"] = time.perf_counter() - t
+        st["eval_seconds"] = st.get("eval_seconds", 0.0) + row["eval_seconds"]
         eval_logger.log(st["env_steps"], row)
         st["last_eval"] = {"env_steps": st["env_steps"], "results": results}
         return results
@@ -305,19 +323,23 @@ def online(
     def checkpoint(elapsed: float) -> None:
         st["recent_success"], st["recent_length"] = list(recent_success), list(recent_length)
         loop = {**st, "elapsed": elapsed}  # st["elapsed"] stays the time before this call's t0
-        name = None
+        name = latent_name = None
         if o.save_replay and spec.collect_online:
             name = f"{REPLAY_PREFIX}{st['env_steps']:012d}"
             replay.save(run_dir / CHECKPOINT_DIR / name)
+            if latent is not None:
+                latent_name = f"{LATENT_PREFIX}{st['env_steps']:012d}"
+                latent.save(run_dir / CHECKPOINT_DIR / latent_name)
         save_checkpoint(run_dir, st["env_steps"], {
             "agent": agent.state_dict(), "optimizers": agent.optimizer_state_dict(),
             "num_updates": agent.num_updates, "rng": rng_state(named_rngs), "loop": loop,
-            "replay_dir": name, "env_state": env.get_state() if env is not None else None,
+            "replay_dir": name, "latent_dir": latent_name, "env_state": env.get_state() if env is not None else None,
             "config": config_to_dict(cfg), "obs_shape": list(obs_shape), "action_spec": agent.action_spec.to_dict(),
         }, keep=1)
-        for old in (run_dir / CHECKPOINT_DIR).glob(f"{REPLAY_PREFIX}*"):
-            if old.name != name:
-                shutil.rmtree(old, ignore_errors=True)
+        for prefix, keep in ((REPLAY_PREFIX, name), (LATENT_PREFIX, latent_name)):
+            for old in (run_dir / CHECKPOINT_DIR).glob(f"{prefix}*"):
+                if old.name != keep:
+                    shutil.rmtree(old, ignore_errors=True)
 
     # ---- the loop
     n = o.num_envs
@@ -335,7 +357,7 @@ def online(
                 if env is not None:
                     obs, goal = env.current
                     if st["round"] < o.warmup_steps:
-                        actions = random_actions(action_space, act_rng, n)
+                        actions = random_moves(cfg, action_space, act_rng, n)
                     else:
                         actions = agent.act(obs, goal, temperature=cfg.agent.exploration_temperature)
                     res = env.step(actions)
@@ -349,9 +371,17 @@ def online(
                 bar.update(n)
 
                 # 2. update at the update ratio (lines 7-16), once past the warm-up and with replay data
-                ready = (env is None) or (st["round"] > o.warmup_steps and replay.can_sample)
+                has_data = latent.num_transitions > 0 if latent is not None else replay.can_sample
+                ready = (env is None) or (st["round"] > o.warmup_steps and has_data)
                 if ready:
                     st["grad_due"] += o.update_ratio
+                    while st["grad_due"] >= 1.0 and latent is not None:  # frozen trunk: MLP-only steps
+                        out = agent.latent_update(latent.sample(o.batch_size))
+                        st["grad_due"] -= 1.0
+                        st["grad_steps"] += 1
+                        for k, v in out.items():
+                            st["accum"][k] = st["accum"].get(k, 0.0) + v
+                        st["accum_n"] += 1
                     while st["grad_due"] >= 1.0:
                         on_batch = on_actions = off_batch = off_actions = None
                         if env is not None:
@@ -394,17 +424,25 @@ def online(
                     checkpoint(st["elapsed"] + time.perf_counter() - t0)  # a stop loses nothing
                 if stopping:
                     break
+                # online.max_seconds: the time budget (learning-curve evaluations excluded) ends the run
+                spent = st["elapsed"] + time.perf_counter() - t0 - st.get("eval_seconds", 0.0)
+                if o.max_seconds and spent >= o.max_seconds and st["round"] < total_rounds:
+                    st["out_of_time"] = True
+                    break
         finally:
             bar.close()
 
     elapsed = st["elapsed"] + time.perf_counter() - t0
-    finished = st["round"] >= total_rounds
+    finished = st["round"] >= total_rounds or bool(st.get("out_of_time"))
     summary: dict[str, Any] = {"method": o.method, "env_id": o.env_id, "env_steps": st["env_steps"],
                                "grad_steps": st["grad_steps"], "finished": finished, "seconds": round(elapsed, 2),
                                "pretrained": str(Path(pretrained).resolve()) if pretrained else None}
     if finished:
         results = evaluate_now()
-        summary["final_eval"] = results
+        summary["final_eval"] = results  # greedy, the protocol's; and the policy as it explores:
+        summary["final_eval_sampled"] = evaluate_agent(agent, cfg, temperature=cfg.agent.exploration_temperature)
+        if st.get("out_of_time"):
+            summary["stopped_by"] = f"online.max_seconds={o.max_seconds:g}"
         checkpoint(elapsed)
         save_online_model(agent, cfg, run_dir / MODEL_FILE)
     if stop.signal is not None and not finished:
@@ -450,7 +488,10 @@ def cmd_online(args) -> int:
     line = f"online {summary['method']} {state} at {summary['env_steps']} env steps, {summary['grad_steps']} " \
            f"gradient steps, after {summary['seconds']:.1f} s"
     if "final_eval" in summary:
-        line += "; " + format_results(summary["final_eval"])
+        line += "; greedy " + format_results(summary["final_eval"])
+    if "final_eval_sampled" in summary:
+        line += "; sampled at temperature " + f"{cfg.agent.exploration_temperature:g} " + \
+            format_results(summary["final_eval_sampled"])
     print(line)
     print(json.dumps({k: v for k, v in summary.items() if k != "last_metrics"}))
     return stopped_exit_status(summary, f"{summary['env_steps']} env steps", f"vision-mscp online --out {args.out} --resume")
