@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import os
+import tempfile
 
 os.environ.setdefault("MUJOCO_GL", "egl")
+# the sha256 cache of dataset files (vision_mscp.data.dataset.verified_cache_path): not the user's
+os.environ.setdefault("VISION_MSCP_CACHE_DIR", tempfile.mkdtemp(prefix="vision-mscp-test-cache-"))
 os.environ.setdefault("OPENCV_LOG_LEVEL", "ERROR")
 os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
 

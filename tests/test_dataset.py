@@ -105,7 +105,9 @@ def test_check_reports_a_flipped_byte(tmp_path, capsys):
     raw = bytearray(frames.read_bytes())
     raw[-5] ^= 0xFF
     frames.write_bytes(bytes(raw))
-    assert open_dataset(ds.root).num_frames == 13  # opening checks sizes only
+    assert open_dataset(ds.root, checksums=False).num_frames == 13  # sizes and shapes only
+    with pytest.raises(DatasetError, match=r"frames\.npy: sha256 differs from the one in meta/info\.json"):
+        open_dataset(ds.root)
     assert data_tools_main(["check", str(ds.root)]) == 1
     out = capsys.readouterr().out
     assert "CORRUPT" in out and "frames.npy: sha256 mismatch" in out
@@ -210,7 +212,108 @@ def test_a_sidecar_file_linking_outside_the_dataset_is_not_read(tmp_path, capsys
     link = ds.root / "sidecar" / "agent_xy.npy"
     link.unlink()
     link.symlink_to(outside)
-    with pytest.raises(DatasetError, match="leads outside the dataset's sidecar/ folder"):
+    with pytest.raises(DatasetError, match="agent_xy.npy: leads outside the dataset"):
         open_dataset(ds.root).sidecar("agent_xy")
     assert data_tools_main(["export", str(ds.root), "--out", str(tmp_path / "x.npz"), "--with-sidecar"]) == 1
     assert "leads outside" in capsys.readouterr().err
+
+
+# ----------------------------------------------------------------------------- corrupt datasets are refused on open
+
+
+def _rewrite_info(root, **changes):
+    path = root / "meta/info.json"
+    info = json.loads(path.read_text())
+    info.update(changes)
+    path.write_text(json.dumps(info))
+    return info
+
+
+def _age(path, seconds=3600):
+    """Give a file an old mtime, as a dataset written long ago has (fresh files are hashed on every open)."""
+    import os
+
+    st = path.stat()
+    os.utime(path, ns=(st.st_atime_ns, st.st_mtime_ns - int(seconds * 1e9)))
+
+
+def test_one_channel_frames_where_info_says_three_are_refused(tmp_path):
+    ds = make(tmp_path, sidecar=False)
+    np.save(ds.root / "frames.npy", index_frames(13)[..., :1])  # (13, 8, 8, 1)
+    from vision_mscp.data.dataset import sha256_file
+
+    fp = ds.root / "frames.npy"
+    info = json.loads((ds.root / "meta/info.json").read_text())
+    info["files"]["frames.npy"] = {"bytes": fp.stat().st_size, "sha256": sha256_file(fp)}
+    _rewrite_info(ds.root, files=info["files"])
+    with pytest.raises(DatasetError, match=r"frames\.npy: frames are \(8, 8, 1\), meta/info\.json says \(8, 8, 3\)"):
+        open_dataset(ds.root, checksums=False)
+
+
+def test_an_empty_files_list_is_corrupt_for_open_and_check(tmp_path, capsys):
+    ds = make(tmp_path)
+    _rewrite_info(ds.root, files={})
+    with pytest.raises(DatasetError, match="no size and sha256 recorded for episodes.npy"):
+        open_dataset(ds.root, checksums=False)
+    assert data_tools_main(["check", str(ds.root)]) == 1
+    assert "CORRUPT" in capsys.readouterr().out
+
+
+def test_a_wrong_sha256_or_retiled_episodes_are_refused_unless_checksums_are_off(tmp_path):
+    ds = make(tmp_path, lengths=(4, 4, 5), sidecar=False)
+    np.save(ds.root / "episodes.npy", np.array([[0, 6], [6, 8], [8, 13]], np.int64))  # tiles, same size
+    with pytest.raises(DatasetError, match=r"episodes\.npy: sha256 differs"):
+        open_dataset(ds.root)
+    assert open_dataset(ds.root, checksums=False).episodes.lengths.tolist() == [6, 2, 5]
+
+    ds = make(tmp_path, name="ds2", sidecar=False)
+    info = json.loads((ds.root / "meta/info.json").read_text())
+    info["files"]["frames.npy"]["sha256"] = "0" * 64
+    _rewrite_info(ds.root, files=info["files"])
+    with pytest.raises(DatasetError, match=r"frames\.npy: sha256 differs"):
+        open_dataset(ds.root)
+
+
+def test_a_recorded_byte_size_or_sidecar_shape_that_disagrees_is_refused(tmp_path):
+    ds = make(tmp_path)
+    info = json.loads((ds.root / "meta/info.json").read_text())
+    info["files"]["episodes.npy"]["bytes"] += 8
+    _rewrite_info(ds.root, files=info["files"])
+    with pytest.raises(DatasetError, match=r"episodes\.npy: \d+ bytes, meta/info\.json says \d+"):
+        open_dataset(ds.root, checksums=False)
+    ds = make(tmp_path, name="ds2")
+    _rewrite_info(ds.root, sidecar={"agent_xy": {"shape": [3], "dtype": "<f4"}})
+    with pytest.raises(DatasetError, match=r"agent_xy\.npy: <f4 rows of shape \[2\], meta/info\.json says <f4 \[3\]"):
+        open_dataset(ds.root, checksums=False).sidecar("agent_xy")
+
+
+def test_frames_are_hashed_once_after_each_change(tmp_path, monkeypatch):
+    from vision_mscp.data import dataset as dataset_mod
+
+    ds = make(tmp_path, sidecar=False)
+    frames = ds.root / "frames.npy"
+    _age(frames)
+    hashed = []
+    real = dataset_mod.sha256_file
+    monkeypatch.setattr(dataset_mod, "sha256_file", lambda p, *a: (hashed.append(p.name), real(p, *a))[1])
+    open_dataset(ds.root)
+    open_dataset(ds.root)
+    assert hashed == ["episodes.npy", "frames.npy", "episodes.npy"]  # the small file on every open
+    raw = bytearray(frames.read_bytes())
+    raw[-3] ^= 0x01
+    frames.write_bytes(bytes(raw))
+    _age(frames, 1800)  # changed: a new mtime (even an old one) means hashing it again
+    with pytest.raises(DatasetError, match=r"frames\.npy: sha256 differs"):
+        open_dataset(ds.root)
+
+
+def test_a_fresh_file_is_not_trusted_from_the_cache(tmp_path, monkeypatch):
+    from vision_mscp.data import dataset as dataset_mod
+
+    ds = make(tmp_path, sidecar=False)  # its frames.npy was written just now
+    hashed = []
+    real = dataset_mod.sha256_file
+    monkeypatch.setattr(dataset_mod, "sha256_file", lambda p, *a: (hashed.append(p.name), real(p, *a))[1])
+    open_dataset(ds.root)
+    open_dataset(ds.root)
+    assert hashed.count("frames.npy") == 2  # a change within its mtime's tick could go unseen: hash again

@@ -229,3 +229,26 @@ def test_resume_of_a_finished_run_says_so_and_keeps_its_summary(dataset, tmp_pat
     s = pretrain(tiny_cfg(dataset, "train.steps=4"), run, resume=True, progress=False)
     assert s["finished"] and s["last_metrics"] == summary["last_metrics"]
     assert json.loads((run / "summary.json").read_text())["last_metrics"] == summary["last_metrics"]
+
+
+def test_a_corrupt_dataset_is_refused_before_the_run_and_no_verify_skips_the_sha256(dataset, tmp_path, capsys):
+    import os
+    import shutil
+
+    from vision_mscp.cli import main
+
+    copy = Path(shutil.copytree(dataset, tmp_path / "ds"))
+    frames = copy / "frames.npy"
+    raw = bytearray(frames.read_bytes())
+    raw[-7] ^= 0x10  # one flipped bit in a pixel
+    frames.write_bytes(bytes(raw))
+    st = frames.stat()
+    os.utime(frames, ns=(st.st_atime_ns, st.st_mtime_ns - 3600 * 10**9))
+    args = ["pretrain", "--config", str(ROOT / "configs/tiny_cpu.yaml"), "--dataset", str(copy), "-q",
+            *[x for kv in [*TINY, "train.steps=1"] for x in ("--set", kv)]]
+    assert main([*args, "--out", str(tmp_path / "r1")]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "frames.npy: sha256 differs" in err[0], err
+    assert not (tmp_path / "r1").exists()
+    assert main([*args, "--out", str(tmp_path / "r2"), "--no-verify"]) == 0
+    assert json.loads((tmp_path / "r2" / "summary.json").read_text())["finished"]

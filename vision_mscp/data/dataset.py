@@ -28,6 +28,7 @@ import hashlib
 import json
 import os
 import shutil
+import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -44,6 +45,9 @@ FRAMES_FILE = "frames.npy"
 EPISODES_FILE = "episodes.npy"
 SIDECAR_DIR = "sidecar"
 INFO_FILE = "meta/info.json"
+_CACHED_FILES = (FRAMES_FILE,)  # hashed once after each change; every other file on every open
+_RACY_NS = 1_000_000_000  # a file changed within this long before it was hashed may change again unseen
+_CACHE_ENTRIES = 2000
 DATASET_FORMAT = "vision-mscp passive dataset"
 """The ``format`` that :class:`DatasetWriter` records in ``meta/info.json``."""
 _HASH_CHUNK = 8 << 20
@@ -135,6 +139,15 @@ def _read_info(root: Path) -> dict[str, Any]:
         if rel not in allowed:
             raise DatasetError(f"{info_path}: lists {rel!r}, which is not a file of the dataset (only "
                                f"{', '.join(sorted(allowed))}); the dataset metadata is corrupt or was edited, re-create it")
+    for rel in sorted(allowed):
+        meta = info["files"].get(rel)
+        if not isinstance(meta, dict) or not isinstance(meta.get("bytes"), int) or not isinstance(meta.get("sha256"), str):
+            raise DatasetError(f"{info_path}: no size and sha256 recorded for {rel}; the dataset metadata is corrupt "
+                               "or was edited, re-create the dataset")
+    for key in ("num_frames", "num_episodes", "height", "width"):
+        if not isinstance(info[key], int) or isinstance(info[key], bool) or info[key] < 0:
+            raise DatasetError(f"{info_path}: {key} must be a non-negative integer, got {info[key]!r}; the dataset "
+                               "metadata is corrupt")
     return info
 
 
@@ -182,6 +195,9 @@ def check_replaceable_dataset(path: str | os.PathLike, flag: str = "--overwrite"
             rel = (rel_dir / name).as_posix()
             is_dir = name in dirnames and not (Path(dirpath) / name).is_symlink()
             if (rel in folders) if is_dir else (rel in ours):
+                continue
+            if not is_dir and name.startswith(".tmp-") and any(  # a killed atomic write of one of our files
+                    name.startswith(f".tmp-{Path(n).name}.") and str(Path(n).parent) == str(rel_dir) for n in ours):
                 continue
             raise UserError(f"{root / rel}: is not part of the dataset {root}, and {flag} would delete it; move it "
                             "out of the dataset folder first (nothing was touched)")
@@ -279,39 +295,127 @@ class PassiveDataset:
                 f"{self.root}: no sidecar {name!r} (has: {', '.join(self.sidecar_names) or 'none'}); "
                 "collect with data-tools collect to get ground truth"
             )
-        path = self.root / SIDECAR_DIR / f"{name}.npy"
-        inside = Path(os.path.realpath(self.root)) / SIDECAR_DIR
-        if not _plain_name(name) or inside not in Path(os.path.realpath(path)).parents:
-            raise DatasetError(f"{path}: leads outside the dataset's {SIDECAR_DIR}/ folder (a link?); a sidecar is a "
-                               "plain file inside the dataset: re-create the dataset")
+        path = _inside_dataset(self.root, f"{SIDECAR_DIR}/{name}.npy")
         arr = _open_npy(path, mmap=mmap)
-        if arr.shape[0] != self.num_frames:
-            raise DatasetError(f"{self.root}: sidecar {name!r} has {arr.shape[0]} rows for {self.num_frames} frames")
+        if arr.ndim == 0 or arr.shape[0] != self.num_frames:
+            raise DatasetError(f"{path}: {arr.shape[0] if arr.ndim else 0} rows for {self.num_frames} frames; the "
+                               "dataset is corrupt, re-create it")
+        meta = self.info["sidecar"][name]
+        recorded = (list(meta.get("shape", [])), meta.get("dtype")) if isinstance(meta, dict) else None
+        if recorded != ([int(d) for d in arr.shape[1:]], arr.dtype.str):
+            raise DatasetError(f"{path}: {arr.dtype.str} rows of shape {list(arr.shape[1:])}, {INFO_FILE} says "
+                               f"{recorded[1] if recorded else '?'} {recorded[0] if recorded else '?'}; the dataset is "
+                               "corrupt, re-create it")
         return arr
 
     def __repr__(self) -> str:
         return f"PassiveDataset({str(self.root)!r}, frames={self.num_frames}, episodes={self.num_episodes}, shape={self.frame_shape})"
 
 
-def open_dataset(path: str | os.PathLike) -> PassiveDataset:
-    """Open a dataset directory, checking schema version, file presence and sizes (not checksums).
+def open_dataset(path: str | os.PathLike, checksums: bool = True) -> PassiveDataset:
+    """Open a dataset directory: check its schema, then every file against ``meta/info.json``.
 
-    Raises :class:`DatasetError` with a one-line message on any problem.
+    On every open: schema version, the listed files present with their recorded byte sizes,
+    frames of the recorded count, size, channels and dtype, episodes that tile them. With
+    ``checksums`` (the default) also the sha256 of every file: ``frames.npy``'s only on the first
+    open after it changed (cached by size, mtime and inode in :func:`verified_cache_path`), the
+    small ones on every open. Raises :class:`DatasetError` with a one-line message on any problem.
     """
     root = Path(path)
     info = _read_info(root)
     frames = _open_npy(root / FRAMES_FILE, mmap=True)
     n = int(info["num_frames"])
+    channels = info.get("channels", 3)
     if frames.dtype != np.uint8 or frames.ndim != 4 or frames.shape[0] != n:
         raise DatasetError(
             f"{root / FRAMES_FILE}: expected uint8 ({n}, H, W, C), found {frames.dtype} {frames.shape}; the dataset is corrupt"
         )
-    if frames.shape[1:3] != (info["height"], info["width"]):
-        raise DatasetError(f"{root / FRAMES_FILE}: frame size {frames.shape[1:3]} disagrees with meta/info.json")
-    episodes = _validate_episodes(_open_npy(root / EPISODES_FILE, mmap=False), n, root / EPISODES_FILE)
+    if frames.shape[1:] != (info["height"], info["width"], channels):
+        raise DatasetError(f"{root / FRAMES_FILE}: frames are {tuple(frames.shape[1:])}, {INFO_FILE} says "
+                           f"{(info['height'], info['width'], channels)}; the dataset is corrupt, re-create it")
+    episodes_raw = _open_npy(root / EPISODES_FILE, mmap=False)
+    if episodes_raw.dtype != np.int64:
+        raise DatasetError(f"{root / EPISODES_FILE}: {episodes_raw.dtype} boundaries, expected int64; the dataset is corrupt")
+    episodes = _validate_episodes(episodes_raw, n, root / EPISODES_FILE)
     if len(episodes) != int(info["num_episodes"]):
         raise DatasetError(f"{root / EPISODES_FILE}: {len(episodes)} episodes, meta/info.json says {info['num_episodes']}")
+    for rel, meta in sorted(info["files"].items()):
+        fp = _inside_dataset(root, rel)
+        try:
+            size = fp.stat().st_size
+        except FileNotFoundError:
+            raise DatasetError(f"{fp}: file is missing; the dataset is incomplete, re-create it") from None
+        if size != meta["bytes"]:
+            raise DatasetError(f"{fp}: {size} bytes, {INFO_FILE} says {meta['bytes']}; the dataset is damaged, "
+                               "re-create it or restore a copy")
+    if checksums:
+        _check_sha256(root, info)
     return PassiveDataset(root, info, frames, episodes)
+
+
+def _inside_dataset(root: Path, rel: str) -> Path:
+    """``root / rel``, or a DatasetError where its real path (through links) leaves ``root``'s own folders."""
+    path = root / rel
+    real_parent = Path(os.path.realpath(root)) / Path(rel).parent
+    if real_parent != Path(os.path.realpath(path)).parent:
+        raise DatasetError(f"{path}: leads outside the dataset (a link?); a dataset's files are plain files inside "
+                           "its folder: re-create the dataset")
+    return path
+
+
+def _file_key(stat: os.stat_result) -> list[int]:
+    return [stat.st_size, stat.st_mtime_ns, stat.st_ino]
+
+
+def verified_cache_path() -> Path:
+    """Where the sha256 results of large dataset files are cached: ``$VISION_MSCP_CACHE_DIR``, else
+    ``$XDG_CACHE_HOME/vision-mscp``, else ``~/.cache/vision-mscp`` (``verified-datasets.json``).
+    Datasets themselves are never written by reading them."""
+    base = os.environ.get("VISION_MSCP_CACHE_DIR")
+    if not base:
+        base = str(Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "vision-mscp")
+    return Path(base) / "verified-datasets.json"
+
+
+def _read_verified_cache() -> dict[str, Any]:
+    try:
+        cache = json.loads(verified_cache_path().read_text())
+    except (OSError, ValueError):
+        return {}
+    return cache if isinstance(cache, dict) else {}
+
+
+def _write_verified_cache(entries: dict[str, Any]) -> None:
+    cache = _read_verified_cache()  # again: another process may have added entries meanwhile
+    cache.update(entries)
+    cache = {k: v for k, v in cache.items() if isinstance(v, dict) and os.path.exists(k)}
+    newest = sorted(cache, key=lambda k: int(cache[k].get("verified_at_ns", 0)), reverse=True)[:_CACHE_ENTRIES]
+    with contextlib.suppress(OSError):  # no cache (read-only home): the file is simply hashed again next time
+        atomic_write_json(verified_cache_path(), {k: cache[k] for k in sorted(newest)})
+
+
+def _check_sha256(root: Path, info: dict[str, Any]) -> None:
+    """Hash every listed file against ``meta/info.json``; the large ones only where the cache has no
+    result for the file as it is now (same size, mtime and inode, hashed over a second after its mtime)."""
+    cache = _read_verified_cache()
+    fresh: dict[str, Any] = {}
+    for rel, meta in sorted(info["files"].items()):
+        fp = root / rel
+        stat = fp.stat()
+        key = os.path.realpath(fp)
+        entry = cache.get(key)
+        if (rel in _CACHED_FILES and isinstance(entry, dict) and entry.get("file") == _file_key(stat)
+                and entry.get("sha256") == meta["sha256"]
+                and stat.st_mtime_ns + _RACY_NS < int(entry.get("verified_at_ns", 0))):
+            continue
+        started = time.time_ns()
+        if sha256_file(fp) != meta["sha256"]:
+            raise DatasetError(f"{fp}: sha256 differs from the one in {INFO_FILE}: the file changed or is corrupt; "
+                               "restore a copy or re-create the dataset ('data-tools check' lists every problem)")
+        if rel in _CACHED_FILES and stat.st_mtime_ns + _RACY_NS < started:  # else a later change could go unseen
+            fresh[key] = {"file": _file_key(stat), "sha256": meta["sha256"], "verified_at_ns": started}
+    if fresh:
+        _write_verified_cache(fresh)
 
 
 def verify_dataset(path: str | os.PathLike, checksums: bool = True) -> list[str]:
@@ -322,7 +426,7 @@ def verify_dataset(path: str | os.PathLike, checksums: bool = True) -> list[str]
     root = Path(path)
     problems: list[str] = []
     try:
-        ds = open_dataset(root)
+        ds = open_dataset(root, checksums=False)
         info = ds.info
     except DatasetError as exc:
         problems.append(str(exc))
@@ -332,10 +436,10 @@ def verify_dataset(path: str | os.PathLike, checksums: bool = True) -> list[str]
             return problems
     for rel, meta in info.get("files", {}).items():
         fp = root / rel
+        if any(p.startswith(f"{fp}:") for p in problems):
+            continue  # already reported by the structural checks
         if not fp.exists():
-            msg = f"{fp}: missing"
-            if not any(msg in p for p in problems):
-                problems.append(msg)
+            problems.append(f"{fp}: missing")
             continue
         size = fp.stat().st_size
         if size != meta.get("bytes"):

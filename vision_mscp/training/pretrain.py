@@ -127,11 +127,14 @@ def pretrain(
     resume: bool = False,
     progress: bool = True,
     stop_after: int | None = None,
+    verify: bool = True,
 ) -> dict[str, Any]:
     """Run (or resume) MSCP pretraining; returns the summary written to ``RUN/summary.json``.
 
     ``stop_after`` ends the loop early after that many steps in this call (tests use it to
-    simulate an interruption); the checkpoint schedule is unchanged.
+    simulate an interruption); the checkpoint schedule is unchanged. ``verify``: check the
+    dataset's sha256 sums on opening it (``frames.npy`` once after each change; see
+    :func:`~vision_mscp.data.dataset.open_dataset`).
     """
     run_dir = Path(run_dir)
     cfg.validate()
@@ -143,7 +146,7 @@ def pretrain(
     # an absolute dataset path: the run's config (read again by eval-pretrain, online, viz) must not
     # depend on the directory the command was started from
     cfg.data.path = str(Path(cfg.data.path).resolve())
-    dataset = open_dataset(cfg.data.path)  # bad data fails here, before RUN is created
+    dataset = open_dataset(cfg.data.path, checksums=verify)  # bad data fails here, before RUN is created
     observations = training_observations(dataset, cfg.data.observations)
     dinfo = init_distributed(device)
     if dinfo.is_main:
@@ -301,7 +304,7 @@ def cmd_pretrain(args) -> int:
         cfg = load_config(saved if saved.exists() else None, overrides)
     else:
         cfg = load_config(args.config, overrides)
-    summary = pretrain(cfg, args.out, resume=args.resume, progress=not args.quiet)
+    summary = pretrain(cfg, args.out, resume=args.resume, progress=not args.quiet, verify=not args.no_verify)
     main_rank = int(os.environ.get("RANK", "0")) == 0
     if summary.get("already_finished"):
         if main_rank:
@@ -331,6 +334,8 @@ def register(subparsers) -> None:
     p.add_argument("--out", required=True, metavar="RUN", help="run directory")
     p.add_argument("--resume", action="store_true", help="continue the run in RUN from its last checkpoint")
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config key, e.g. train.steps=1000")
+    p.add_argument("--no-verify", action="store_true",
+                   help="skip the sha256 check of the dataset's files (sizes, shapes and episodes are still checked)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_pretrain)
 
