@@ -20,6 +20,7 @@ from vision_mscp.errors import UserError
 N = 8  # states on the chain 0 -> 1 -> ... -> N-1
 H = 3  # slow horizon
 SIZE = 16  # frame size of the pixel chain
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # shared cores: see conftest.py
 
 
 def one_hot(i: np.ndarray) -> np.ndarray:
@@ -118,14 +119,32 @@ def test_pixel_agent_learns_value_ordering_on_rendered_chain():
 
 
 def test_slow_and_fast_scps_fit_their_latent_targets():
-    batch, _, _ = chain_batch(one_hot)
+    """Each SCP's mean approaches phi([s_{min(t+k, g)} ; s_t]) for its own k (h for the slow, 1 for the fast),
+    computed here from the chain's indices and the value's goal representation, not from the batch's targets
+    or the agent's own metrics; and it ends nearer its own target than the other SCP's where the two differ."""
+    batch, t, g = chain_batch(one_hot)
+    pg = np.minimum(np.maximum(g, t + 1), N - 1)  # the chain's planner goals, by hand
+    s = one_hot(t)
+    ahead = pg > t + 1  # here the 1-step and the h-step targets are different states
     agent = state_agent()
-    first = agent.pretrain_update(batch)
+
+    def errors() -> dict[str, dict[int, float]]:
+        out = {}
+        for name in ("slow", "fast"):
+            pred = agent.plan(s, one_hot(pg), name)
+            out[name] = {k: (pred - agent.goal_rep(one_hot(np.minimum(t + k, pg)), s)).pow(2).sum(-1)[ahead].mean().item()
+                         for k in (1, H)}
+        return out
+
+    first = errors()
     for _ in range(150):
-        last = agent.pretrain_update(batch)
-    for name in ("slow", "fast"):
-        assert last[f"{name}_latent_mse"] < 0.5 * first[f"{name}_latent_mse"]
-        assert last[f"{name}_log_std_mean"] < first[f"{name}_log_std_mean"]  # more confident
+        agent.pretrain_update(batch)
+    last = errors()
+    for name, k, other in (("slow", H, 1), ("fast", 1, H)):
+        assert last[name][k] < 0.5 * first[name][k], name
+        assert last[name][k] < 0.5 * last[name][other], f"{name} SCP fits the other SCP's target"
+    last_metrics = agent.pretrain_update(batch)
+    assert last_metrics["slow_log_std_mean"] < 0.0 and last_metrics["fast_log_std_mean"] < 0.0  # more confident than 1
 
 
 def test_update_steps_every_network_and_moves_target_by_the_polyak_rate():

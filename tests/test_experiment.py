@@ -7,6 +7,7 @@ import csv
 import io
 import json
 import math
+import re
 import threading
 from pathlib import Path
 
@@ -369,7 +370,7 @@ def test_experiment_yaml_errors_name_the_key(tmp_path, changes, message):
 def test_parse_seeds():
     assert parse_seeds("3") == [0, 1, 2] and parse_seeds("0,2") == [0, 2] and parse_seeds("4,") == [4]
     for bad in ("0", "x", "1,1", "-1,"):
-        with pytest.raises(UserError):
+        with pytest.raises(UserError, match=rf"^--seeds {re.escape(bad)}: give a "):
             parse_seeds(bad)
 
 
@@ -444,8 +445,11 @@ def test_tiny_real_experiment_end_to_end(tmp_path, capsys):
     rows = list(csv.DictReader((out / "results.csv").open()))
     assert [(r["method"], r["seed"], r["env_steps"]) for r in rows] == [("online_only", "0", "24"),
                                                                         ("mscp", "0", "24")]
-    for r in rows:
-        assert 0.0 <= float(r["train_success_rate"]) <= 1.0 and r["test_success_rate"] != ""
+    for r in rows:  # each row is its run's own final evaluation: successes / episodes on each split
+        final = json.loads((out / "online" / r["method"] / "seed_0" / "summary.json").read_text())["final_eval"]
+        for split in ("train", "test"):
+            assert final[split]["num_episodes"] == 2
+            assert float(r[f"{split}_success_rate"]) == final[split]["num_successes"] / 2
     info = json.loads((out / "online/mscp/seed_0/online_run.json").read_text())
     assert Path(info["pretrained"]) == (out / "pretrain/seed_0").resolve()
     assert json.loads((out / "online/online_only/seed_0/online_run.json").read_text())["pretrained"] is None

@@ -200,9 +200,9 @@ def test_fixed_tasks_start_and_goal_in_their_cells(make_env):
         _, info = env.reset(seed=task_id, options={"task_id": task_id})
         assert tuple(info["agent_cell"]) == task.start_cell
         assert tuple(info["goal_cell"]) == task.goal_cell and info["task_id"] == task_id
-    with pytest.raises(UserError):
+    with pytest.raises(UserError, match="task_id 6: out of range; use 1..5"):
         env.reset(options={"task_id": 6})
-    with pytest.raises(UserError):
+    with pytest.raises(UserError, match=r"goal_cell \(0, 0\): not a free cell of layout 'large'"):
         env.reset(options={"goal_cell": (0, 0)})  # a wall
 
 
@@ -285,7 +285,7 @@ def test_backend_chooser_error_names_both_failures_and_packages(monkeypatch):
     monkeypatch.delenv("MUJOCO_GL", raising=False)
     monkeypatch.delenv("PYOPENGL_PLATFORM", raising=False)
     failures = {"egl": "libEGL.so.1: cannot open shared object file", "osmesa": "libOSMesa.so.8 not found"}
-    with pytest.raises(UserError) as raised:
+    with pytest.raises(UserError, match="MUJOCO_GL=egl failed") as raised:
         gl_backend.ensure_gl_backend(probe=failures.get)
     message = str(raised.value)
     assert "\n" not in message

@@ -10,14 +10,19 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
+import numpy as np
 import pytest
 import torch
 
 from data_tools.collect import CollectConfig, collect
 from vision_mscp.config import load_config
+from vision_mscp.data import open_dataset
+from vision_mscp.envs.mujoco_maze import maze_layout
 from vision_mscp.errors import UserError
 from vision_mscp.training.checkpoint import latest_checkpoint, list_checkpoints, load_checkpoint
+from vision_mscp.training.eval_pretrain import evaluate_state_maze
 from vision_mscp.training.pretrain import load_pretrained, pretrain
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -163,8 +168,29 @@ def test_state_observations_from_the_sidecar(tmp_path):
     assert main(["eval-pretrain", "--run", str(tmp_path / "run"), "--env", "vision_mscp/PointMaze-UMaze-v0",
                  "--pairs", "300"]) == 0
     report = json.loads((tmp_path / "run" / "eval_pretrain.json").read_text())
-    assert report["pairs"] > 250 and -1.0 <= report["value_spearman_geodesic"] <= 1.0
+    assert report["pairs"] > 250
     assert report["euclidean_spearman_geodesic"] > 0.5  # the UMaze geodesic is mostly Euclidean-ordered
+    # the command scored the run's agent on the dataset's states: the same figure, computed here
+    ds = open_dataset(tmp_path / "pm")
+    states = np.asarray(ds.sidecar("state"))
+    direct = evaluate_state_maze(agent, ds, states, "umaze", pairs=300, seed=0)
+    assert report["value_spearman_geodesic"] == pytest.approx(direct["value_spearman_geodesic"], abs=1e-9)
+    # and the score is the value's: minus the geodesic distance scores 1, minus the Euclidean distance the baseline
+    maze = maze_layout("umaze")
+
+    def oracle(kind):
+        def value(s, g):
+            s, g = np.asarray(s), np.asarray(g)
+            if kind == "euclidean":
+                return torch.as_tensor(-np.linalg.norm(s[:, :2] - g[:, :2], axis=1))
+            return torch.as_tensor([-maze.bfs_distances(maze.xy_to_cell(b[:2]))[maze.xy_to_cell(a[:2])] * maze.unit
+                                    for a, b in zip(s, g, strict=True)])
+        return SimpleNamespace(value=value)
+
+    assert evaluate_state_maze(oracle("geodesic"), ds, states, "umaze", pairs=300)["value_spearman_geodesic"] == 1.0
+    euclid = evaluate_state_maze(oracle("euclidean"), ds, states, "umaze", pairs=300)
+    assert euclid["value_spearman_geodesic"] == pytest.approx(euclid["euclidean_spearman_geodesic"])
+    assert euclid["value_spearman_geodesic"] < 0.999  # the walls make the two differ
     with pytest.raises(UserError, match="no sidecar 'qpos'"):
         pretrain(load_config(ROOT / "configs/pointmaze_state.yaml", [f"data.path={tmp_path / 'pm'}",
                                                                      "data.observations=qpos"]),

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import warnings
 from collections import deque
 
@@ -296,7 +297,7 @@ def test_train_and_test_levels_are_disjoint():
     assert train_seen == set(range(10))
     assert test_seen == set(level_seeds("test", 10).tolist())
     assert max(unlimited_seen) < TEST_LEVEL_START and len(unlimited_seen) == 80
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="train levels must stay below TEST_LEVEL_START"):
         level_seeds("train", TEST_LEVEL_START + 1)
 
 
@@ -310,9 +311,9 @@ def test_reset_options_pin_level_start_and_goal():
     assert info["distance"] == level.distance(start, goal)
     assert np.array_equal(obs["image"], level.render_agent_at(start))
     wall = tuple(np.argwhere(level.walls)[0])
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match=rf"goal_cell {re.escape(str(tuple(map(int, wall))))} is not a free tile of level {level.seed}"):
         env.reset(options={"level_seed": level.seed, "goal_cell": wall})
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="goal_cell and start_cell are the same tile"):
         env.reset(options={"level_seed": level.seed, "start_cell": goal, "goal_cell": goal})
 
 

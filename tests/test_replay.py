@@ -89,7 +89,7 @@ def test_sampled_transitions_never_cross_episodes_and_actions_align():
 def test_running_episodes_are_not_sampled_before_they_end():
     rb, w = make(n=2)
     assert not rb.can_sample
-    with pytest.raises(RuntimeError):
+    with pytest.raises(RuntimeError, match="no finished episode with a transition yet"):
         rb.sample(4)
     while not rb.can_sample:
         rb.add(*w.step())

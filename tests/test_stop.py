@@ -17,7 +17,7 @@ def test_first_signal_is_recorded_and_the_handlers_come_back(sig, capsys):
         signal.raise_signal(sig)
         assert stop.signal == sig and stop.name == signal.Signals(sig).name
         assert "pretraining stops after this step" in capsys.readouterr().err
-        with pytest.raises(KeyboardInterrupt):  # the second one aborts
+        with pytest.raises(KeyboardInterrupt, match="^$"):  # the second one aborts (a bare KeyboardInterrupt)
             signal.raise_signal(sig)
     assert signal.getsignal(sig) is before
     assert exit_code(sig) == 128 + sig
@@ -26,7 +26,7 @@ def test_first_signal_is_recorded_and_the_handlers_come_back(sig, capsys):
 def test_the_default_handlers_rule_outside_the_block():
     with StopRequest():
         pass
-    with pytest.raises(KeyboardInterrupt):
+    with pytest.raises(KeyboardInterrupt, match="^$"):  # Python's own handler: a bare KeyboardInterrupt
         signal.raise_signal(signal.SIGINT)
 
 

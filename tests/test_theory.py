@@ -7,9 +7,10 @@ from collections import deque
 
 import numpy as np
 import pytest
+from PIL import Image
 
 from vision_mscp.cli import main
-from vision_mscp.theory.experiment import loglog_slope, measure_crossover
+from vision_mscp.theory.experiment import loglog_slope, measure_crossover, render_markdown
 from vision_mscp.theory.online import OptimisticLSVI, PassiveAdvantageBandit, run_online
 from vision_mscp.theory.passive import (
     PessimisticValueIteration,
@@ -311,9 +312,15 @@ def test_theory_command_quick_writes_outputs(tmp_path, capsys):
     out = tmp_path / "theory"
     assert main(["theory", "--out", str(out), "--quick", "--seeds", "1", "--json"]) == 0
     printed = json.loads(capsys.readouterr().out)
-    for name in ("regret.png", "regret_table.md", "results.json"):
-        assert (out / name).stat().st_size > 0
     saved = json.loads((out / "results.json").read_text())
+    # the table is the rendering of the saved results, under the command that made them
+    table = (out / "regret_table.md").read_text()
+    assert table == render_markdown(saved, f"vision-mscp theory --out {out} --seeds 1 --quick")
+    first = saved["problems"]["maze"]["regret_at_T"]["passive"][str(saved["config"]["passive_sizes"][0])]
+    assert f"{first['mean']:.0f} ± {first['std']:.0f}" in table
+    # the figure: 3 rows x 4 problems of 4.2 x 10.5 inches at 100 dpi, with curves drawn on it
+    img = np.asarray(Image.open(out / "regret.png").convert("RGB"))
+    assert img.shape == (1050, 4 * 420, 3) and img.std() > 20
     assert saved["config"] == printed["config"] and saved["config"]["seeds"] == 1
     assert set(saved["problems"]) == {"maze", "slippery_maze", "lqg", "river_maze"}
     assert saved["failure_case"]["identifiable_from_passive_data"] is False

@@ -9,10 +9,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from data_tools.collect import CollectConfig, collect
 from vision_mscp.data import open_dataset
-from vision_mscp.envs.maze_core import generate_level
+from vision_mscp.envs.maze_core import generate_level, level_seeds
+from vision_mscp.training.eval_pretrain import LevelStates
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -53,16 +55,49 @@ def test_true_distance_is_the_maze_distance_between_the_agent_cells(maze_data):
     assert np.all(truth(t, t + 1) <= 1)
 
 
-@pytest.mark.parametrize("mode", ["td", "supervised"])
-def test_a_short_run_prints_the_value_metrics(maze_data, mode, monkeypatch, capsys):
+@pytest.mark.parametrize(("mode", "oracle"), [("td", "true"), ("supervised", "manhattan")])
+def test_a_short_run_prints_the_value_metrics(maze_data, mode, oracle, monkeypatch, capsys):
+    """Two steps of each mode, scored with an oracle in place of V: minus the true maze distance must score
+    1 on both splits, minus the Manhattan distance exactly the Manhattan baseline and 0 within equal
+    Manhattan distances (hand-derived values the probe can only print if it scores V on the right pairs)."""
+    from vision_mscp.agents import MSCPAgent
+
     probe = load_probe()
+    ds = open_dataset(maze_data)
+    size, dist = ds.frame_shape[0], "small"
+    seeds = [*np.unique(np.asarray(ds.sidecar("level_id")))[:10].tolist(), *level_seeds("test", 20).tolist()]
+    where = {}  # rendered frame -> (level, cell index), for the levels the probe scores on
+    for seed in seeds:
+        lv = LevelStates.build(int(seed), dist, size)
+        for k, frame in enumerate(lv.frames):
+            where[frame.tobytes()] = (lv, k)
+
+    def oracle_value(self, s, g):
+        out = []
+        for a, b in zip(np.asarray(s), np.asarray(g), strict=True):
+            if a.tobytes() not in where or b.tobytes() not in where:  # the greedy ceiling's env frames
+                out.append(0.0)
+                continue
+            (lv, i), (lv_g, j) = where[a.tobytes()], where[b.tobytes()]
+            assert lv_g is lv, "a pair across levels"
+            d = lv.dist[i, j] if oracle == "true" else np.abs(lv.cells[i] - lv.cells[j]).sum()
+            out.append(-float(d))
+        return torch.tensor(out)
+
+    monkeypatch.setattr(MSCPAgent, "value", oracle_value)
     monkeypatch.setattr(sys, "argv", ["value_probe.py", "--data", str(maze_data), "--mode", mode, "--steps", "2",
-                                      "--eval-every", "1", "--batch-size", "8", "--threads", "1"])
+                                      "--eval-every", "1", "--batch-size", "8", "--threads", "1",
+                                      "--greedy-episodes", "2"])
     probe.main()
     rows = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
     assert rows[0]["mode"] == mode
     assert [r["step"] for r in rows[1:]] == [1, 2]
     for r in rows[1:]:
         assert np.isfinite(r["loss"])
-        for key in ("train", "test", "train_manhattan", "test_manhattan"):
-            assert -1.0 <= r[key] <= 1.0
+        for split in ("train", "test"):
+            assert 0.5 < r[f"{split}_manhattan"] < 0.99  # the wall-blind baseline: good, not perfect
+            if oracle == "true":  # and V's best neighbour is always a step closer
+                assert r[split] == 1.0 and r[f"{split}_wall"] == 1.0 and r[f"step_acc_{split}"] == 1.0
+            else:
+                assert r[split] == r[f"{split}_manhattan"] and r[f"{split}_wall"] == 0.0
+    assert rows[1]["test_manhattan"] == rows[2]["test_manhattan"]  # the baseline does not depend on V

@@ -433,11 +433,22 @@ def test_value_map_of_an_oracle_value_is_monotone_along_shortest_paths(tmp_path)
     assert img.shape == (560, 1200, 3) and img.std() > 20
 
 
-def test_value_map_cli(tiny_run, tmp_path):
+def test_value_map_cli(tiny_run, agent, tmp_path, capsys):
+    """The command draws the run's own V on the level and goal it was given: the same figure and Spearman
+    as a value map made here from the loaded agent (and not those of another goal)."""
     png = tmp_path / "vm.png"
     assert run_cli(["value-map", "--run", str(tiny_run[0]), "--env", MAZE_ID, "--level", "9", "--goal", "6,6",
                     "--png", str(png)]) == 0
-    assert read_png(png).shape == (560, 1200, 3)
+    printed = capsys.readouterr().out
+    world = make_world(MAZE_ID, 9, frame_size=agent.obs_shape[0], goal=(6, 6), distribution_mode="easy")
+    vmap = figures.value_map_figure(world, figures.value_map(world, figures.agent_value_fn(agent)), tmp_path / "d.png")
+    assert f"Spearman(V, -true distance) = {vmap.spearman:.3f}" in printed
+    img = read_png(png)
+    assert img.shape == (560, 1200, 3) and np.array_equal(img, read_png(vmap.path))
+    other = make_world(MAZE_ID, 9, frame_size=agent.obs_shape[0], distribution_mode="easy")  # its default goal
+    assert tuple(other.goal_cell) != (6, 6)
+    figures.value_map_figure(other, figures.value_map(other, figures.agent_value_fn(agent)), tmp_path / "o.png")
+    assert not np.array_equal(img, read_png(tmp_path / "o.png"))
     with pytest.raises(UserError, match="not a free cell"):
         run_cli(["value-map", "--run", str(tiny_run[0]), "--env", MAZE_ID, "--level", "9", "--goal", "0,0",
                  "--png", str(png)])
@@ -478,4 +489,23 @@ def test_viz_rolls_out_an_online_runs_policy(tmp_path, capsys):
                  "--png", str(png), "--max-steps", "4"]) == 0
     out = capsys.readouterr().out
     assert out.startswith("policy:") and "scp-chain" not in out
-    assert png.stat().st_size > 10_000
+    # the same rollout by hand: the run's policy, greedy, in the real env from the level's start
+    from vision_mscp.training.online import load_online
+
+    policy, _ = load_online(tmp_path / "on")
+    world = make_world("vision_mscp/ProcgenMaze-v0", 0, frame_size=16, distribution_mode="small")
+    env = world.make_env()
+    obs, info = env.reset(seed=0, options=world.env_reset_options())
+    distances = [float(world.true_distance(world.position_from_info(info)[None])[0])]
+    for _ in range(4):
+        if distances[-1] == 0:
+            break
+        obs, _, term, trunc, info = env.step(policy.act(obs["image"][None], world.goal_frame[None], temperature=0.0)[0])
+        distances.append(float(world.true_distance(world.position_from_info(info)[None])[0]))
+        if term or trunc:
+            break
+    states = int(out.split(":")[1].split("states")[0])
+    printed = out.split("true distance ")[1].split("\n")[0]
+    assert (states, printed) == (len(distances), f"{distances[0]:g} -> {distances[-1]:g}"), out
+    img = read_png(png)  # the summary figure of that rollout
+    assert img.shape == (950, 1500, 3) and img.std() > 20
