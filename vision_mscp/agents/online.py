@@ -483,17 +483,18 @@ class OnlineMSCP(GuardedOptimizers, nn.Module):
         out: dict[str, list[torch.Tensor]] = {"features": [], "goal_latent": [], "slow_advantage": [],
                                               "fast_reward": []}
         with base._autocast():
+            enc_all = torch.cat([base.value_net.state_encoder(base._obs(obs[a : a + chunk])).float()
+                                 for a in range(0, n + 1, chunk)])
             for a in range(0, n, chunk):
                 b = min(a + chunk, n)
                 s, s1, x, g = obs[a:b], obs[a + 1 : b + 1], sub[a:b], goal[a:b]
                 m = len(s)
-                enc = base.value_net.state_encoder(base._obs(torch.cat([s, s1]))).float()
                 z = base.value_net.goal_rep(base._pair(torch.cat([x, x, s1]), torch.cat([s, s1, s]))).float()
                 w, z_next, z1 = z[:m], z[m : 2 * m], z[2 * m :]
                 fast_mean = base.fast_scp(base._pair(g, s))[0].float()
-                out["features"].append(enc[:m])
+                out["features"].append(enc_all[a:b])
                 out["goal_latent"].append(w)
-                out["slow_advantage"].append(self.slow_advantage(enc[:m], enc[m:], w, z_next))
+                out["slow_advantage"].append(self.slow_advantage(enc_all[a:b], enc_all[a + 1 : b + 1], w, z_next))
                 out["fast_reward"].append(fast_scp_reward(z1, fast_mean))
         return {k: torch.cat(v).cpu().numpy() for k, v in out.items()}
 
