@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 
 from data_tools import collect
 from vision_mscp import __version__
@@ -30,8 +31,18 @@ def _positive_int(text: str) -> int:
 
 def _positive_float(text: str) -> float:
     value = float(text)
-    if value <= 0:
-        raise argparse.ArgumentTypeError(f"must be > 0, got {value}")
+    if not math.isfinite(value) or value <= 0:
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
+    return value
+
+
+MAX_SIZE = 4096
+
+
+def _frame_size(text: str) -> int:
+    value = _positive_int(text)
+    if value > MAX_SIZE:
+        raise argparse.ArgumentTypeError(f"at most {MAX_SIZE} pixels, got {value}")
     return value
 
 
@@ -114,7 +125,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("sources", nargs="+", metavar="SRC", help="video files, image folders, .npy/.npz files, or folders of them")
     p.add_argument("--out", required=True, metavar="DIR", help="dataset directory to create")
-    p.add_argument("--size", type=_positive_int, default=64, metavar="S", help="output frames are SxS (default 64)")
+    p.add_argument("--size", type=_frame_size, default=64, metavar="S",
+                   help=f"output frames are SxS (default 64, at most {MAX_SIZE})")
     p.add_argument("--fit", choices=["crop", "pad"], default="crop",
                    help="non-square frames: centre-crop (default) or pad with black")
     p.add_argument("--stride", type=_positive_int, default=1, metavar="K", help="keep every K-th frame (default 1)")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 import os
 from pathlib import Path
 
@@ -32,7 +33,15 @@ def export_npz(path: str | os.PathLike, out: str | os.PathLike, compress: bool =
             if name in arrays:
                 raise UserError(f"{ds.root}: sidecar {name!r} clashes with an export key; rename it")
             arrays[name] = np.asarray(ds.sidecar(name))
-    with atomic_output_file(out) as tmp:
-        # np.savez appends .npz to names without it; our temporary name already ends in .npz
-        (np.savez_compressed if compress else np.savez)(tmp, **arrays)
+    if out.exists() and not out.is_file():
+        raise UserError(f"{out}: is a folder, not a file; choose another --out (nothing was touched)")
+    try:
+        with atomic_output_file(out) as tmp:
+            # np.savez appends .npz to names without it; our temporary name already ends in .npz
+            (np.savez_compressed if compress else np.savez)(tmp, **arrays)
+    except OSError as exc:
+        if exc.errno != errno.ENOSPC:
+            raise
+        raise UserError(f"{out}: no space left on the device; free some space and export again "
+                        "(nothing was written)") from None
     return out

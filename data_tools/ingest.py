@@ -30,6 +30,7 @@ from data_tools.readers import (
     SourceResult,
     decode_source,
     discover_sources,
+    frames_per_batch,
 )
 from vision_mscp.atomic import make_temp_dir_beside
 from vision_mscp.data.dataset import DatasetWriter, PassiveDataset, check_replaceable_dataset, open_dataset
@@ -108,9 +109,41 @@ def decoder_threads(workers: int, cpus: int) -> int:
     return 1 if per_worker == 1 else per_worker + 1
 
 
-def _strip_message(exc: BaseException) -> str:
+def _file_and_reason(source: Source, exc: BaseException) -> tuple[str, str]:
+    """(the file at fault, the reason) of a source's error: a frame of an image folder, not the folder."""
     msg = str(exc)
-    return msg.split(": ", 1)[1] if ": " in msg else msg
+    for path in (*source.files, source.path):
+        if msg.startswith(f"{path}: "):
+            return str(path), msg[len(f"{path}: "):]
+    return str(source.path), msg
+
+
+def available_memory() -> int | None:
+    """Bytes of memory available to new allocations (Linux's MemAvailable), or None where unknown."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        return None
+    return None
+
+
+def check_memory(size: int, workers: int, available: int | None = None) -> None:
+    """Refuse a frame size whose decoding would not fit in memory, before anything is decoded.
+
+    Each worker holds a batch of processed frames (:func:`~data_tools.readers.frames_per_batch`),
+    the frame being fitted and the copies made while stacking and writing them: about
+    ``batch + 4`` frames of ``size * size * 3`` bytes.
+    """
+    available = available_memory() if available is None else available
+    frame = size * size * 3
+    need = workers * (frames_per_batch(size) + 4) * frame
+    if available is not None and need > 0.8 * available:
+        raise UserError(f"--size {size}: {workers} worker(s) would need about {need / 2**30:.1f} GiB for frames of "
+                        f"{size}x{size}, but {available / 2**30:.1f} GiB of memory is available; choose a smaller "
+                        "--size or fewer --workers")
 
 
 def _resolved(path: str | os.PathLike) -> Path:
@@ -192,9 +225,14 @@ def ingest(
     elif append:
         raise UserError(f"{out}: no dataset to append to; drop --append to create it")
 
-    found, ignored = discover_sources(sources)
+    check_memory(options.size, workers)
+    bad_links: list[tuple[str, str]] = []
+    repeats: list[tuple[Path, Path]] = []
+    found, ignored = discover_sources(sources, on_bad=(lambda p, why: bad_links.append((str(p), why))) if skip_bad
+                                      else None, duplicates=repeats)
     check_sources_outside_output([s.path for s in found] + [f for s in found for f in s.files], out)
-    summary = IngestSummary(out=str(out), ignored=[(str(p), r) for p, r in ignored])
+    summary = IngestSummary(out=str(out), ignored=[(str(p), r) for p, r in ignored], skipped=bad_links)
+    summary.notes += [f"{again}: the same recording as {first}; ingested once" for again, first in repeats]
     parts_dir = make_temp_dir_beside(out.parent / f"{out.name}-parts")
     try:
         jobs = [(s, options, parts_dir / f"{i:06d}.npy") for i, s in enumerate(found)]
@@ -209,7 +247,7 @@ def ingest(
             except BadSourceError as exc:
                 if not skip_bad:
                     raise
-                summary.skipped.append((str(jobs[i][0].path), _strip_message(exc)))
+                summary.skipped.append(_file_and_reason(jobs[i][0], exc))
             else:
                 results[i] = res
                 frames_done += res.num_frames

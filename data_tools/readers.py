@@ -88,16 +88,25 @@ def natural_key(path: Path | str) -> list:
     return [int(tok) if tok.isdigit() else tok for tok in re.split(r"(\d+)", name)]
 
 
-def discover_sources(paths: Sequence[str | os.PathLike]) -> tuple[list[Source], list[tuple[Path, str]]]:
+def discover_sources(
+    paths: Sequence[str | os.PathLike],
+    on_bad: Callable[[Path, str], None] | None = None,
+    duplicates: list[tuple[Path, Path]] | None = None,
+) -> tuple[list[Source], list[tuple[Path, str]]]:
     """Sources under the given paths (folders searched recursively), and files ignored, with reasons.
 
     Raises :class:`UserError` for a path that does not exist, a folder with nothing to ingest,
-    and a non-image file inside a folder of images.
+    and a non-image file inside a folder of images. A broken or looping link inside a folder is a
+    :class:`BadSourceError`, or, with ``on_bad``, reported to it (path, reason) and left out. A
+    recording reached twice (a file given twice, a folder and a file or folder inside it, links to
+    one file) is taken once; with ``duplicates``, each repeat is appended as (repeat, first).
     """
     sources: list[Source] = []
     ignored: list[tuple[Path, str]] = []
     for raw in paths:
         p = Path(raw)
+        if p.is_symlink() and not p.exists():
+            raise UserError(f"{p}: a broken or looping link ({os.readlink(p)}); fix or remove it")
         if not p.exists():
             raise UserError(f"{p}: no such file or folder; check the path")
         if p.is_file():
@@ -118,7 +127,15 @@ def discover_sources(paths: Sequence[str | os.PathLike]) -> tuple[list[Source], 
                 dirnames[:] = [d for d in dirnames if d != "ground_truth"]
                 filenames = [f for f in filenames if f != COLLECTION_MARKER]
             d = Path(dirpath)
-            files = sorted((d / f for f in filenames if not f.startswith(".")), key=natural_key)
+            files = []
+            for f in sorted((d / f for f in filenames if not f.startswith(".")), key=natural_key):
+                if f.is_symlink() and not f.exists():
+                    reason = f"a broken or looping link ({os.readlink(f)})"
+                    if on_bad is None:
+                        raise BadSourceError(f"{f}: {reason}; fix or remove it (or pass --skip-bad)")
+                    on_bad(f, reason)
+                    continue
+                files.append(f)
             images = [f for f in files if f.suffix.lower() in IMAGE_EXTS]
             others = [f for f in files if f.suffix.lower() not in IMAGE_EXTS]
             for f in others:
@@ -139,7 +156,22 @@ def discover_sources(paths: Sequence[str | os.PathLike]) -> tuple[list[Source], 
         if len(sources) == found_before:
             what = "is empty" if not any(p.iterdir()) else "holds no videos, image folders or .npy/.npz arrays"
             raise UserError(f"{p}: the folder {what}; nothing to ingest")
-    return sources, ignored
+    return _unique_sources(sources, duplicates), ignored
+
+
+def _unique_sources(sources: list[Source], duplicates: list[tuple[Path, Path]] | None) -> list[Source]:
+    """The sources without repeats of a recording (same real path), first occurrence kept."""
+    seen: dict[Path, Path] = {}
+    out = []
+    for s in sources:
+        key = Path(os.path.realpath(s.path))
+        if key in seen:
+            if duplicates is not None:
+                duplicates.append((s.path, seen[key]))
+            continue
+        seen[key] = s.path
+        out.append(s)
+    return out
 
 
 def _file_kind(p: Path) -> str | None:
@@ -373,6 +405,14 @@ def _split_lengths(total: int, boundaries: Sequence[int], max_len: int | None) -
     return lengths
 
 
+_BATCH_BYTES = 64 << 20
+
+
+def frames_per_batch(size: int) -> int:
+    """Processed frames a decoder holds before writing them out: 256, fewer where that passes 64 MiB."""
+    return max(1, min(256, _BATCH_BYTES // (size * size * 3)))
+
+
 def decode_source(source: Source, options: DecodeOptions, part_path: Path, decoder_threads: int = 1,
                   cancel: threading.Event | None = None) -> SourceResult:
     """Decode and process one source into ``part_path`` (a .npy of uint8 (T, S, S, 3)).
@@ -419,7 +459,7 @@ def decode_source(source: Source, options: DecodeOptions, part_path: Path, decod
             except FrameFormatError as exc:
                 raise BadSourceError(f"{where}: frame {i}: {exc}") from None
             kept.append(i)
-            if len(batch) >= 256:
+            if len(batch) >= frames_per_batch(options.size):
                 out.append(np.stack(batch))
                 batch.clear()
         if batch:

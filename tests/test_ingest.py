@@ -764,3 +764,50 @@ def test_an_npz_ground_truth_key_that_is_not_a_plain_name_is_one_line(tmp_path, 
     expect_cli_error(capsys, ["ingest", tmp_path / "og.npz", "--out", tmp_path / "ds", "--size", 8], "og.npz",
                      "'agent-xy'", "rename it")
     assert not (tmp_path / "ds").exists()
+
+
+# ---------------------------------------------------------------- skipped, repeated and linked sources; memory; full disk
+
+
+def test_skip_bad_names_the_file_it_skipped_not_its_folder(tmp_path, capsys):
+    write_image_folder(tmp_path / "rec" / "good", smooth_frames(3, 16, 16))
+    bad = write_image_folder(tmp_path / "rec" / "bad", smooth_frames(3, 16, 16))
+    (bad / "frame_2.png").write_bytes(b"\x89PNG garbage")
+    (tmp_path / "rec" / "gone.mp4").symlink_to(tmp_path / "nowhere.mp4")
+    assert run_cli("ingest", tmp_path / "rec", "--out", tmp_path / "ds", "--size", 16, "--skip-bad", "--json", "-q") == 0
+    skipped = {s["path"]: s["reason"] for s in json.loads(capsys.readouterr().out)["skipped"]}
+    assert set(skipped) == {str(bad / "frame_2.png"), str(tmp_path / "rec" / "gone.mp4")}
+    assert "not a readable image" in skipped[str(bad / "frame_2.png")]
+    assert "broken or looping link" in skipped[str(tmp_path / "rec" / "gone.mp4")]
+
+
+def test_a_recording_given_twice_is_ingested_once_with_a_note(tmp_path):
+    rec = tmp_path / "rec"
+    write_image_folder(rec / "sub", smooth_frames(3, 16, 16))
+    np.save(rec / "a.npy", index_frames(4, size=16))
+    (tmp_path / "link.npy").symlink_to(rec / "a.npy")
+    s = ingest([rec / "a.npy", rec, rec / "sub", tmp_path / "link.npy"], tmp_path / "ds", DecodeOptions(size=16),
+               progress=False)
+    assert (s.files, s.episodes, s.frames) == (2, 2, 7)
+    assert sorted(n.split(": ")[0] for n in s.notes if "ingested once" in n) == sorted(
+        [str(rec / "a.npy"), str(rec / "sub"), str(tmp_path / "link.npy")])
+
+
+def test_a_frame_size_that_would_not_fit_in_memory_is_refused_before_decoding():
+    from data_tools.ingest import check_memory
+
+    check_memory(64, 2, available=1 << 30)
+    with pytest.raises(UserError, match=r"--size 4096: 8 worker\(s\) would need about 1\.9 GiB .* 1\.0 GiB of memory"):
+        check_memory(4096, 8, available=1 << 30)
+
+
+def test_export_onto_a_full_disk_is_one_line_and_leaves_nothing(tmp_path, monkeypatch, capsys):
+    np.save(tmp_path / "a.npy", index_frames(4))
+    ingest([tmp_path / "a.npy"], tmp_path / "ds", DecodeOptions(size=8), progress=False)
+
+    def full(*a, **k):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(np, "savez", full)
+    expect_cli_error(capsys, ["export", tmp_path / "ds", "--out", tmp_path / "x.npz"], "x.npz", "no space left")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.npy", "ds"]

@@ -11,11 +11,13 @@ checkpoints are kept. Loading checks that the file is complete and says plainly 
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import pickle
 import random
 import re
+import shutil
 import zipfile
 from pathlib import Path
 from typing import Any
@@ -130,12 +132,27 @@ def list_checkpoints(run_dir: str | os.PathLike) -> list[tuple[int, Path]]:
     return sorted(found)
 
 
+def save_torch_file(blob: dict[str, Any], path: str | os.PathLike) -> None:
+    """``torch.save`` ``blob`` to ``path`` atomically; a full disk is an ``OSError(ENOSPC)`` naming ``path``.
+
+    (PyTorch's archive writer reports a failed write as a RuntimeError; the previous file stays.)
+    """
+    path = Path(path)
+    try:
+        with atomic_output_file(path) as tmp:
+            torch.save(blob, tmp)
+    except RuntimeError as exc:
+        if "write" not in str(exc).lower():
+            raise
+        free = shutil.disk_usage(path.parent).free
+        raise OSError(errno.ENOSPC if free < (64 << 20) else errno.EIO,
+                      f"could not be written ({_first_sentence(exc)})", str(path)) from None
+
+
 def save_checkpoint(run_dir: str | os.PathLike, step: int, state: dict[str, Any], keep: int = 3) -> Path:
     """Write ``state`` (plus the step) atomically; prune to the newest ``keep`` checkpoints."""
     path = checkpoint_path(run_dir, step)
-    blob = plain_data({"step": int(step), **state})
-    with atomic_output_file(path) as tmp:
-        torch.save(blob, tmp)
+    save_torch_file(plain_data({"step": int(step), **state}), path)
     atomic_write_text(path.parent / "latest", path.name + "\n")
     for _, old in list_checkpoints(run_dir)[:-keep] if keep > 0 else []:
         old.unlink(missing_ok=True)
@@ -252,6 +269,8 @@ def check_run_dir(cfg: PretrainConfig, run_dir: Path, resume: bool, may_change: 
     (e.g. "train.steps", which may grow). A new run: RUN must not already hold a config or a checkpoint.
     """
     saved = run_dir / config_file
+    if run_dir.exists() and not run_dir.is_dir():
+        raise UserError(f"{run_dir}: is a file, not a run directory; choose another --out (nothing was touched)")
     if resume:
         if not saved.exists():
             raise UserError(f"{run_dir}: nothing to resume (no {config_file}); drop --resume to start a new run")

@@ -17,7 +17,9 @@ Rank 0 alone writes logs and checkpoints.
 
 from __future__ import annotations
 
+import errno
 import json
+import math
 import os
 import signal
 import time
@@ -30,7 +32,7 @@ import torch.distributed as dist
 from tqdm import tqdm
 
 from vision_mscp.agents.mscp import MSCPAgent
-from vision_mscp.atomic import atomic_output_file, atomic_write_json
+from vision_mscp.atomic import atomic_write_json
 from vision_mscp.config import (
     PretrainConfig,
     config_from_dict,
@@ -51,6 +53,7 @@ from vision_mscp.training.checkpoint import (
     plain_data,
     rng_state,
     save_checkpoint,
+    save_torch_file,
     set_rng_state,
 )
 from vision_mscp.training.logger import RunLogger, format_metrics
@@ -138,6 +141,7 @@ def pretrain(
     """
     run_dir = Path(run_dir)
     cfg.validate()
+    check_finite_settings(cfg)
     if not cfg.data.path:
         raise UserError("no dataset: give --dataset DIR (or --set data.path=DIR)")
     device = resolve_device(cfg.train.device)
@@ -154,21 +158,27 @@ def pretrain(
     done = finished_run_summary(run_dir, SUMMARY_FILE, MODEL_FILE, "steps", cfg.train.steps) if resume else None
     if done is not None:  # nothing to do: the run, its model and its summary stay as they are
         return {**done, "already_finished": True}
+
+    # ---- data, agent, optimisers (all of them built before RUN is written: a failure leaves nothing)
+    seed_everything(cfg.train.seed + dinfo.rank)
+    try:
+        sampler = GoalSampler(
+            observations, dataset.episodes, **cfg.goal_sampler_kwargs(), seed=cfg.train.seed * 1000 + dinfo.rank
+        )
+    except ValueError as exc:
+        raise UserError(f"{dataset.root}: {exc}; pretraining needs episodes of two frames or more") from None
+    try:
+        agent = MSCPAgent.from_config(cfg, observations.shape[1:], device=device)
+    except ValueError as exc:
+        raise UserError(f"the run's settings cannot build the agent ({exc}); fix the config or --set") from None
+    if dinfo.world_size > 1:
+        agent.grad_sync = allreduce_mean_gradients
+    ks = agent.target_offsets
     if dinfo.is_main:
         run_dir.mkdir(parents=True, exist_ok=True)
         save_config(cfg, run_dir / CONFIG_FILE)
     if dinfo.world_size > 1:
         dist.barrier()
-
-    # ---- data, agent, optimisers
-    seed_everything(cfg.train.seed + dinfo.rank)
-    sampler = GoalSampler(
-        observations, dataset.episodes, **cfg.goal_sampler_kwargs(), seed=cfg.train.seed * 1000 + dinfo.rank
-    )
-    agent = MSCPAgent.from_config(cfg, observations.shape[1:], device=device)
-    if dinfo.world_size > 1:
-        agent.grad_sync = allreduce_mean_gradients
-    ks = agent.target_offsets
 
     # ---- resume
     # per-figure sums and counts since the last log row (SCP figures come every agent.scp_update_every steps)
@@ -260,6 +270,15 @@ def pretrain(
     return summary
 
 
+def check_finite_settings(cfg: PretrainConfig) -> None:
+    """Refuse a NaN or infinite number anywhere in the config (one line naming the key), before anything runs."""
+    for section, values in config_to_dict(cfg).items():
+        for key, value in (values.items() if isinstance(values, dict) else ()):
+            items = value if isinstance(value, list) else [value]
+            if any(isinstance(v, float) and not math.isfinite(v) for v in items):
+                raise UserError(f"{section}.{key}={value}: not a finite number; fix it in the config or --set")
+
+
 def _agreed_stop_signal(stop: StopRequest, world_size: int, device: torch.device) -> int:
     """The stop signal any rank caught, 0 for none: every rank leaves the loop at the same step and
     reports the same signal, also a rank that did not catch it itself."""
@@ -273,9 +292,8 @@ def _agreed_stop_signal(stop: StopRequest, world_size: int, device: torch.device
 
 def save_model(agent: MSCPAgent, cfg: PretrainConfig, path: Path) -> None:
     """Weights and the config that built them (what eval, online and viz load)."""
-    with atomic_output_file(path) as tmp:
-        torch.save(plain_data({"agent": agent.state_dict(), "config": config_to_dict(cfg),
-                               "obs_shape": list(agent.obs_shape)}, str(path)), tmp)
+    save_torch_file(plain_data({"agent": agent.state_dict(), "config": config_to_dict(cfg),
+                                "obs_shape": list(agent.obs_shape)}, str(path)), path)
 
 
 def load_pretrained(run_dir: str | os.PathLike, device: str | torch.device = "cpu") -> tuple[MSCPAgent, PretrainConfig]:
@@ -304,7 +322,13 @@ def cmd_pretrain(args) -> int:
         cfg = load_config(saved if saved.exists() else None, overrides)
     else:
         cfg = load_config(args.config, overrides)
-    summary = pretrain(cfg, args.out, resume=args.resume, progress=not args.quiet, verify=not args.no_verify)
+    try:
+        summary = pretrain(cfg, args.out, resume=args.resume, progress=not args.quiet, verify=not args.no_verify)
+    except OSError as exc:
+        if exc.errno != errno.ENOSPC:
+            raise
+        raise UserError(f"{exc.filename or args.out}: no space left on the device; free some space and continue with "
+                        f"vision-mscp pretrain --out {args.out} --resume (the last checkpoint is intact)") from None
     main_rank = int(os.environ.get("RANK", "0")) == 0
     if summary.get("already_finished"):
         if main_rank:
