@@ -196,10 +196,26 @@ def _folder(path: Path, tag: str = "old") -> Path:
     return path
 
 
+def kernel_exchanges(tmp_path: Path) -> bool:
+    """Whether renameat2(RENAME_EXCHANGE) works here, asked of libc directly (not through atomic.py)."""
+    import ctypes
+
+    a, b = _folder(tmp_path / "probe_a", "a"), _folder(tmp_path / "probe_b", "b")
+    try:
+        fn = ctypes.CDLL("libc.so.6").renameat2
+    except (OSError, AttributeError):
+        return False
+    ok = fn(-100, os.fsencode(str(a)), -100, os.fsencode(str(b)), 2) == 0  # AT_FDCWD, RENAME_EXCHANGE
+    shutil.rmtree(a)
+    shutil.rmtree(b)
+    return ok
+
+
 def test_renameat2_exchange_swaps_two_folders_in_one_call(tmp_path):
+    if not kernel_exchanges(tmp_path):
+        pytest.skip("this libc, kernel or filesystem has no renameat2 RENAME_EXCHANGE")
     a, b = _folder(tmp_path / "a", "A"), _folder(tmp_path / "b", "B")
-    if not atomic._renameat2_exchange(a, b):
-        pytest.skip("this kernel or filesystem has no renameat2 RENAME_EXCHANGE")
+    assert atomic._renameat2_exchange(a, b) is True
     assert (a / "a.txt").read_text() == "B" and (b / "a.txt").read_text() == "A"
     assert atomic._renameat2_exchange(a, tmp_path / "missing") is False  # a failed call says so
     assert (a / "a.txt").read_text() == "B"
@@ -243,6 +259,7 @@ def test_replace_dir_refuses_a_file_or_a_link_and_leaves_it(tmp_path, kind):
     with pytest.raises(NotADirectoryError, match="not a folder; only a folder is replaced") as e:
         atomic.replace_dir(new_dir, target)
     assert e.value.errno == errno.ENOTDIR and e.value.filename == str(target)
+    assert e.value.strerror == "not a folder; only a folder is replaced"
     if kind == "file":
         assert target.read_text() == "a file"
     else:
