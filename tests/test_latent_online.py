@@ -185,8 +185,23 @@ def test_an_interrupted_latent_run_resumes_to_the_uninterrupted_one(pretrained, 
     assert all(torch.equal(v, b.state_dict()[k]) for k, v in a.state_dict().items())
 
 
-def test_methods_without_a_pretrained_trunk_are_refused_in_the_latent_mode(pretrained, tmp_path):
-    cfg = build_online_config(ROOT / "configs/online_procgen_maze_cpu.yaml", pretrained,
-                              [*MAZE_ONLINE, "online.method=online_only"])
-    with pytest.raises(UserError, match="online.update=full"):
-        online(cfg, tmp_path / "run", pretrained=pretrained, progress=False)
+def test_methods_without_a_pretrained_trunk_run_the_full_update(pretrained, tmp_path):
+    """online_only has no trunk to freeze: its preset forces Algorithm 2's full update, which trains V."""
+    cfg = build_online_config(ROOT / "configs/online_procgen_maze_cpu.yaml", None,
+                              [*MAZE_ONLINE, "online.method=online_only", f"data.path={pretrained.parent / 'ds'}"])
+    summary = online(cfg, tmp_path / "run", progress=False)
+    assert summary["finished"] and summary["grad_steps"] > 0
+    agent, _ = load_online(tmp_path / "run")
+    assert agent.update_mode == "full" and agent.tune_value and agent.tune_scps
+    from vision_mscp.training.online import build_agent
+
+    new = build_agent(cfg, agent.base.obs_shape, agent.action_spec, torch.device("cpu"), None)  # the start
+    assert any(not torch.equal(v, new.base.value_net.state_dict()[k])
+               for k, v in agent.base.value_net.state_dict().items())
+
+
+def test_the_latent_mode_needs_a_pretrained_run(pretrained, tmp_path):
+    cfg = build_online_config(ROOT / "configs/online_procgen_maze_cpu.yaml", None,
+                              [*MAZE_ONLINE, f"data.path={pretrained.parent / 'ds'}"])
+    with pytest.raises(UserError, match="--pretrained"):
+        online(cfg, tmp_path / "run", progress=False)

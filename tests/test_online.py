@@ -37,6 +37,7 @@ MAZE_ONLINE = [
     "online.num_envs=2", "online.num_levels=2", "online.distribution_mode=small", "online.max_episode_steps=6",
     "online.env_steps=24", "online.warmup_steps=2", "online.batch_size=6", "online.replay_capacity=100",
     "online.eval_every=0", "online.eval_episodes=2", "online.log_every=8", "online.checkpoint_every=1000",
+    "online.update=full", "online.policy_goal_rep_grad=true", "online.update_ratio=0.25",  # Algorithm 2 itself
 ]
 
 

@@ -50,7 +50,7 @@ from vision_mscp.agents.losses import (
     value_loss,
 )
 from vision_mscp.agents.mscp import MSCPAgent, TorchBatch, _grad_norm
-from vision_mscp.agents.presets import MethodSpec
+from vision_mscp.agents.presets import MethodSpec, update_mode
 from vision_mscp.config import OnlineConfig
 from vision_mscp.errors import UserError
 from vision_mscp.nets.heads import CategoricalPolicy, TanhGaussianPolicy, ValueEnsemble, length_normalize
@@ -138,7 +138,8 @@ class OnlineMSCP(GuardedOptimizers, nn.Module):
         net = base.net_cfg
         self.tune_value = self.online_cfg.tune_value if self.spec.tune_value is None else self.spec.tune_value
         self.tune_scps = self.online_cfg.tune_scps if self.spec.tune_scps is None else self.spec.tune_scps
-        if self.online_cfg.update == "latent":  # the frozen-trunk mode fine-tunes neither
+        self.update_mode = update_mode(self.spec, self.online_cfg.update)
+        if self.update_mode == "latent":  # the frozen-trunk mode fine-tunes neither
             self.tune_value = self.tune_scps = False
         self.fast_coef = float(self.cfg.fast_coef) if self.spec.fast_guidance else 0.0
         self.nonfinite_streak = 0

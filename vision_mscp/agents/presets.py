@@ -39,6 +39,9 @@ class MethodSpec:
     """Act in the environment and learn from replay (False: purely offline training, evaluation only)."""
     policy_data: Literal["online", "offline"] = "online"
     """Where pi_l learns from: replay (online actions) or the dataset with its TRUE actions (oracle only)."""
+    update: Literal["full", "latent"] | None = None
+    """Force ``online.update`` (None follows the config): a method with no pretrained trunk to freeze, or no online
+    transitions to cache, always runs Algorithm 2's full update."""
 
 
 #: name -> overrides of MethodSpec's defaults. Each line is one method of the paper's tables.
@@ -55,15 +58,21 @@ PRESETS: dict[str, dict] = {
     "mscp_no_scp_tuning": {"tune_scps": False},
     # Offline HIQL with the dataset's TRUE actions (Table 2's oracle): no env interaction, the policy
     # learns from offline batches with A_l from V. The only method that may read actions.
-    "oracle_hiql": {"fast_guidance": False, "collect_online": False, "policy_data": "offline"},
+    "oracle_hiql": {"fast_guidance": False, "collect_online": False, "policy_data": "offline", "update": "full"},
     # No pretraining and no passive data: the same learner from scratch, V and SCPs learnt from replay.
-    "online_only": {"use_pretrained": False, "use_offline_data": False, "tune_scps": True, "tune_value": True},
+    "online_only": {"use_pretrained": False, "use_offline_data": False, "tune_scps": True, "tune_value": True,
+                    "update": "full"},
 }
 
 _FIELDS = {f.name for f in fields(MethodSpec)}
 for _name, _overrides in PRESETS.items():  # a typo in the table is a bug, caught at import
     assert set(_overrides) <= _FIELDS, (_name, set(_overrides) - _FIELDS)
 assert tuple(PRESETS) == METHOD_NAMES, "config.METHOD_NAMES and PRESETS must list the same methods"
+
+
+def update_mode(spec: MethodSpec, configured: str) -> str:
+    """The online update a method runs: its preset's forced mode, else ``online.update``."""
+    return spec.update or configured
 
 
 def method_spec(name: str) -> MethodSpec:

@@ -41,7 +41,7 @@ from tqdm import tqdm
 
 from vision_mscp.agents.mscp import MSCPAgent
 from vision_mscp.agents.online import ActionSpec, OnlineMSCP
-from vision_mscp.agents.presets import method_spec
+from vision_mscp.agents.presets import method_spec, update_mode
 from vision_mscp.atomic import atomic_output_file, atomic_write_json
 from vision_mscp.config import (
     PretrainConfig,
@@ -232,7 +232,7 @@ def online(
     ks = agent.base.target_offsets
 
     offline_sampler = offline_actions = None
-    if spec.use_offline_data and o.update == "full":  # the latent mode fine-tunes nothing on the passive data
+    if spec.use_offline_data and update_mode(spec, o.update) == "full":  # latent: nothing trains on passive data
         if not cfg.data.path:
             raise UserError(f"online.method={o.method} uses the passive dataset: give --set data.path=DIR")
         dataset = open_dataset(cfg.data.path)
@@ -247,7 +247,7 @@ def online(
     env = VectorRollout(cfg, obs_shape, o.num_envs) if spec.collect_online else None
     action_shape = () if hasattr(action_space, "n") else tuple(action_space.shape)
     # online.update=latent: frames are kept only until their episode's latents are cached (frozen trunk)
-    latent_mode = o.update == "latent"
+    latent_mode = update_mode(spec, o.update) == "latent"
     if latent_mode and (blob is None or not spec.use_pretrained or not spec.collect_online):
         raise UserError(f"online.update=latent trains on a frozen pretrained trunk: online.method={o.method} "
                         "needs online.update=full" + ("" if blob is not None else " (or give --pretrained RUN)"))
