@@ -211,12 +211,15 @@ def kernel_exchanges(tmp_path: Path) -> bool:
     return ok
 
 
-def test_renameat2_exchange_swaps_two_folders_in_one_call(tmp_path):
+def test_renameat2_exchange_swaps_two_folders_in_one_call(tmp_path, monkeypatch):
     if not kernel_exchanges(tmp_path):
         pytest.skip("this libc, kernel or filesystem has no renameat2 RENAME_EXCHANGE")
     a, b = _folder(tmp_path / "a", "A"), _folder(tmp_path / "b", "B")
     assert atomic._renameat2_exchange(a, b) is True
     assert (a / "a.txt").read_text() == "B" and (b / "a.txt").read_text() == "A"
+    monkeypatch.chdir(tmp_path)  # relative paths: resolved against the working directory (AT_FDCWD)
+    assert atomic._renameat2_exchange(Path("a"), Path("b")) is True
+    assert (a / "a.txt").read_text() == "A" and (b / "a.txt").read_text() == "B"
     assert atomic._renameat2_exchange(a, tmp_path / "missing") is False  # a failed call says so
     assert (a / "a.txt").read_text() == "B"
 
