@@ -221,7 +221,7 @@ def test_renameat2_exchange_swaps_two_folders_in_one_call(tmp_path, monkeypatch)
     assert atomic._renameat2_exchange(Path("a"), Path("b")) is True
     assert (a / "a.txt").read_text() == "A" and (b / "a.txt").read_text() == "B"
     assert atomic._renameat2_exchange(a, tmp_path / "missing") is False  # a failed call says so
-    assert (a / "a.txt").read_text() == "B"
+    assert (a / "a.txt").read_text() == "A"
 
 
 def test_renameat2_exchange_is_false_without_a_usable_libc(tmp_path, monkeypatch):
