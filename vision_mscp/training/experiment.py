@@ -879,17 +879,20 @@ def markdown_tables(agg: dict[str, MethodResult], name: str, splits: Sequence[st
     if "mscp_no_scp_tuning" in agg:
         parts += ["## Table 8: tuning the SCPs online", "", caption + ".", "",
                   paper_table(agg, TABLE8_COLUMNS, name, splits), ""]
-    header = (["Method", "n"] + [f"{s} success (%)" for s in splits]
+    sampled = [sp for sp in splits if any(r.get(f"{sp}_sampled_success_rate") for r in agg.values())]
+    header = (["Method", "n"] + [f"{s} success (%)" for s in splits] + [f"{s} sampled (%)" for s in sampled]
               + [f"{s} mean success length" for s in splits] + ["env steps", "minutes"])
     body = []
     for m, r in agg.items():
         minutes, steps = r.get("seconds"), r.get("env_steps")  # env steps: the mean (a config quantity)
         body.append([f"{METHOD_LABELS.get(m, m)} (`{m}`)", str(r.n)]
                     + [format_stat(r.get(f"{sp}_success_rate")) for sp in splits]
+                    + [format_stat(r.get(f"{sp}_sampled_success_rate")) for sp in sampled]
                     + [format_stat(r.get(f"{sp}_mean_success_length"), 1.0) for sp in splits]
                     + [format_stat(steps and Stat(steps.mean, float("nan"), steps.n), 1.0, decimals=0),
                        format_stat(minutes and Stat(minutes.mean / 60, minutes.std / 60, minutes.n), 1.0)])
-    parts += ["## All methods", "", caption + "; mean success length in steps, over the successful episodes.",
+    parts += ["## All methods", "", caption + "; \"sampled\": the same evaluation with actions sampled at the "
+              "exploration temperature instead of greedy; mean success length in steps, over the successful episodes.",
               "", _table(header, body), ""]
     return "\n".join(parts)
 
@@ -971,6 +974,9 @@ def run_row(method: str, seed: int, summary: dict[str, Any]) -> dict[str, Any] |
     for split, r in summary["final_eval"].items():
         row[f"{split}_success_rate"] = r.get("success_rate")
         row[f"{split}_mean_success_length"] = r.get("mean_success_length")
+        row[f"{split}_episodes"] = r.get("num_episodes")
+    for split, r in (summary.get("final_eval_sampled") or {}).items():  # the policy as it explores
+        row[f"{split}_sampled_success_rate"] = r.get("success_rate")
     for k in ("env_steps", "grad_steps", "seconds"):
         row[k] = summary.get(k)
     return row
@@ -1022,19 +1028,77 @@ def collect_curves(out: Path, rows: Sequence[dict[str, Any]]) -> dict[str, dict[
     return {m: {s: (*aggregate_curves(cs), len(cs)) for s, cs in by.items()} for m, by in per.items()}
 
 
+#: eval-pretrain's ceilings shown beside the tables: (key prefix, column label); ``_train``/``_test`` appended.
+CEILING_COLUMNS = (("value_greedy_success", "V-greedy"), ("slow_greedy_success", "slow-SCP-greedy"),
+                   ("fast_greedy_success", "fast-SCP-greedy"), ("value_step_accuracy", "V step accuracy"))
+
+
 def _pretrain_table(out: Path) -> str:
-    body = []
+    """One row a seed: the pretraining run, its value Spearman and the ceilings of eval-pretrain (in %)."""
+    body, ceilings = [], False
     for seed, d in _seed_dirs(Path(out) / "pretrain"):
         s = _read_json(d / SUMMARY_FILE) or {}
         ev = _read_json(d / PRETRAIN_EVAL_FILE) or {}
         sp = [ev.get(k) for k in ("value_spearman_train", "value_spearman_test", "value_spearman_geodesic")]
+        ceil = [ev.get(f"{k}_{split}") for k, _ in CEILING_COLUMNS for split in ("train", "test")]
+        ceilings |= any(isinstance(v, (int, float)) for v in ceil)
         body.append([str(seed), "yes" if s.get("finished") else "no", str(s.get("steps", "–")),
                      f"{s['seconds'] / 60:.1f}" if isinstance(s.get("seconds"), (int, float)) else "–",
-                     *[f"{v:.3f}" if isinstance(v, (int, float)) else "–" for v in sp]])
+                     *[f"{v:.3f}" if isinstance(v, (int, float)) else "–" for v in sp],
+                     *[f"{100 * v:.0f}" if isinstance(v, (int, float)) else "–" for v in ceil]])
     if not body:
         return ""
-    return _table(["seed", "finished", "steps", "minutes", "value Spearman train", "value Spearman test",
-                   "value Spearman geodesic"], body)
+    header = ["seed", "finished", "steps", "minutes", "value Spearman train", "value Spearman test",
+              "value Spearman geodesic", *(f"{label} {split} (%)" for _, label in CEILING_COLUMNS
+                                           for split in ("train", "test"))]
+    if not ceilings:
+        header, body = header[:7], [row[:7] for row in body]
+    return _table(header, body)
+
+
+#: Method pairs whose success difference the report gives with a 95% interval (the paper's ordering).
+ORDERING_PAIRS = (("mscp", "hiql"), ("hiql", "online_only"), ("mscp", "online_only"))
+
+
+def difference_intervals(rows: Sequence[dict[str, Any]], pairs: Sequence[tuple[str, str]] = ORDERING_PAIRS,
+                         splits: Sequence[str] = ("train", "test"), draws: int = 20_000,
+                         seed: int = 0) -> list[dict[str, Any]]:
+    """The mean success difference of each method pair over their common seeds, with a 95% bootstrap interval.
+
+    Two-level bootstrap over seeds and episodes: a draw resamples the common seeds with replacement, then
+    each method's episodes of each drawn seed (a binomial draw of its episodes at its observed rate), and
+    takes the difference of the two means. ``lo``/``hi``: the 2.5% and 97.5% quantiles of the draws.
+    """
+    by = {(r["method"], int(r["seed"])): r for r in rows}
+    rng = np.random.default_rng(seed)
+    out = []
+    for a, b in pairs:
+        seeds = sorted({s for m, s in by if m == a} & {s for m, s in by if m == b})
+        for split in splits:
+            key = f"{split}_success_rate"
+            ok = [s for s in seeds if _is_number(by[(a, s)].get(key)) and _is_number(by[(b, s)].get(key))]
+            if not ok:
+                continue
+            p = np.array([[by[(m, s)][key] for s in ok] for m in (a, b)], dtype=np.float64)
+            n = np.array([[int(by[(m, s)].get(f"{split}_episodes") or 50) for s in ok] for m in (a, b)])
+            pick = rng.integers(0, len(ok), size=(draws, len(ok)))
+            sampled = rng.binomial(n[:, pick], p[:, pick]) / n[:, pick]  # (2, draws, seeds)
+            diff = sampled[0].mean(axis=1) - sampled[1].mean(axis=1)
+            out.append({"a": a, "b": b, "split": split, "seeds": len(ok), "difference": float((p[0] - p[1]).mean()),
+                        "lo": float(np.quantile(diff, 0.025)), "hi": float(np.quantile(diff, 0.975))})
+    return out
+
+
+def _differences_text(rows: Sequence[dict[str, Any]], splits: Sequence[str]) -> str:
+    found = difference_intervals(rows, splits=splits)
+    if not found:
+        return ""
+    body = []
+    for d in found:
+        verdict = "higher" if d["lo"] > 0 else "lower" if d["hi"] < 0 else "not separated"
+        body.append([f"`{d['a']}` − `{d['b']}`", d["split"], str(d["seeds"]), f"{100 * d['difference']:+.1f}",
+                     f"[{100 * d['lo']:+.1f}, {100 * d['hi']:+.1f}]", verdict])
+    return _table(["difference", "split", "seeds", "points", "95% interval", "first method"], body)
 
 
 def _timing_text(out: Path) -> str:
@@ -1068,10 +1132,19 @@ def write_report(exp: Experiment, out: Path, expected: Sequence[Job] = ()) -> li
     if timing:
         md += [timing, ""]
     md.append(markdown_tables(agg, exp.name, splits) if rows else "No online run has finished yet.\n")
+    diffs = _differences_text(rows, splits)
+    if diffs:
+        md += ["## The paper's ordering", "",
+               "Success differences in percentage points, mean over the seeds both methods finished, with a 95% "
+               "interval from a bootstrap over seeds and evaluation episodes. \"higher\": the interval lies above 0.",
+               "", diffs, ""]
     pre = _pretrain_table(out)
     if pre:
-        md += ["## Pretraining runs (Algorithm 3, shared by the methods of a seed)", "",
-               f"Value Spearman from `{PRETRAIN_EVAL_FILE}` where `vision-mscp eval-pretrain` was run.", "", pre, ""]
+        md += ["## Pretraining runs (Algorithm 3, shared by the methods of a seed) and their ceilings", "",
+               f"Value Spearman and ceilings from `{PRETRAIN_EVAL_FILE}` (`vision-mscp eval-pretrain`). The ceilings "
+               "are success rates of agents that know the maze's one-step dynamics and walk up V, toward the slow "
+               "SCP's decoded subgoal, or along the fast SCP's prediction, under the evaluation protocol: what the "
+               "pretrained parts allow before any policy is learned.", "", pre, ""]
     if missing:
         rec = _load_records(out)["jobs"]
         md += ["## Not finished", ""]

@@ -1,0 +1,62 @@
+"""The experiment report's ordering intervals and the pretraining ceilings beside the tables."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from vision_mscp.training.experiment import _pretrain_table, difference_intervals, run_row
+
+
+def _rows(rates: dict[str, list[float]], episodes: int = 100) -> list[dict]:
+    return [{"method": m, "seed": s, "train_success_rate": p, "train_episodes": episodes}
+            for m, ps in rates.items() for s, p in enumerate(ps)]
+
+
+def test_a_clear_gap_gets_an_interval_above_zero_and_no_gap_one_around_it():
+    rows = _rows({"mscp": [0.62, 0.70, 0.66], "hiql": [0.40, 0.45, 0.38], "online_only": [0.40, 0.46, 0.37]})
+    found = {(d["a"], d["b"]): d for d in difference_intervals(rows, splits=("train",), draws=4000)}
+    gap, none = found[("mscp", "hiql")], found[("hiql", "online_only")]
+    assert gap["difference"] == pytest.approx(np.mean([0.22, 0.25, 0.28]))
+    assert 0 < gap["lo"] < gap["difference"] < gap["hi"]
+    assert none["lo"] < 0 < none["hi"]
+    assert gap["seeds"] == 3
+
+
+def test_more_episodes_and_seeds_narrow_the_interval():
+    few = _rows({"mscp": [0.6, 0.5], "hiql": [0.4, 0.45]}, episodes=20)
+    many = _rows({"mscp": [0.6, 0.5] * 4, "hiql": [0.4, 0.45] * 4}, episodes=400)
+    w = lambda rows: [d["hi"] - d["lo"] for d in difference_intervals(rows, [("mscp", "hiql")], ("train",), 4000)][0]  # noqa: E731
+    assert w(many) < 0.5 * w(few)
+
+
+def test_only_seeds_both_methods_finished_are_compared():
+    rows = _rows({"mscp": [0.9, 0.9, 0.9], "hiql": [0.1]})
+    (d,) = difference_intervals(rows, [("mscp", "hiql")], ("train",), 1000)
+    assert d["seeds"] == 1 and d["difference"] == pytest.approx(0.8)
+
+
+def test_run_rows_carry_the_sampled_evaluation_and_episode_counts():
+    summary = {"finished": True, "env_steps": 10, "grad_steps": 3, "seconds": 1.0,
+               "final_eval": {"train": {"success_rate": 0.5, "mean_success_length": 7.0, "num_episodes": 4}},
+               "final_eval_sampled": {"train": {"success_rate": 0.25}}}
+    row = run_row("mscp", 0, summary)
+    assert (row["train_success_rate"], row["train_sampled_success_rate"], row["train_episodes"]) == (0.5, 0.25, 4)
+
+
+def test_the_pretraining_table_shows_the_ceilings_when_eval_pretrain_measured_them(tmp_path):
+    d = tmp_path / "pretrain" / "seed_0"
+    d.mkdir(parents=True)
+    (d / "summary.json").write_text(json.dumps({"finished": True, "steps": 8, "seconds": 60.0}))
+    (d / "eval_pretrain.json").write_text(json.dumps({"value_spearman_train": 0.9, "value_spearman_test": 0.8}))
+    assert "V-greedy" not in _pretrain_table(tmp_path)
+    (d / "eval_pretrain.json").write_text(json.dumps({
+        "value_spearman_train": 0.9, "value_spearman_test": 0.8, "value_greedy_success_train": 0.84,
+        "value_greedy_success_test": 0.61, "slow_greedy_success_train": 0.5, "slow_greedy_success_test": 0.25,
+        "fast_greedy_success_train": 0.1, "fast_greedy_success_test": 0.0,
+        "value_step_accuracy_train": 0.97, "value_step_accuracy_test": 0.9}))
+    table = _pretrain_table(tmp_path)
+    assert "V-greedy train (%)" in table
+    assert "| 84 | 61 | 50 | 25 | 10 | 0 | 97 | 90 |" in table
