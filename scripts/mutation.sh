@@ -28,17 +28,26 @@
 #   MUTATION_JOBS=2 MUTATION_REV=HEAD MUTATION_WORK=/tmp/vision-mscp-mutation MUTATION_OUT=/tmp/vision-mscp-mutation/results \
 #       bash scripts/mutation.sh agents        # the defaults, spelled out
 #
-#   Time on 2 cores (MUTATION_JOBS=2): atomic 219 mutants, 4 min measured on 2026-12-17 beside a
-#   running experiment. The others were estimated from their mutant counts (at HEAD then: sampler 349,
-#   replay 480, evaluate 601, agents 1774; 3,423 in all) and their tests' durations: sampler and replay
-#   5-10 min each, evaluate 10-15, agents 25-40 (most of the run; its survivors each rerun every unit
-#   test that reaches the changed function, up to ~40 s). About 50-75 minutes in all: run the groups on
-#   separate occasions if an hour is the budget, and note the first full run's times here.
+#   Time on 2 cores (MUTATION_JOBS=2), measured for atomic only: 214 mutants in 2.5 min (2026-12-17, the 2
+#   cores shared with a running experiment, load ~5). Mutant counts at that commit: atomic 219 (mutmut
+#   drops a few), sampler 349, replay 480, evaluate 601, agents 1774 (3,423 in all). Estimated from those
+#   counts and the tests' durations (the agents selection runs in 24 s whole; a killed mutant stops at its
+#   first failing test, a survivor reruns every selected test that reaches the changed function, up to
+#   ~15 s): sampler and replay 5-10 min each, evaluate 10-20, agents 30-50. About 60-90 minutes in all on
+#   a busy machine, less on an idle one; if an hour is the budget, run agents on its own occasion.
+#   Record the first full run's times here.
+#
+# LAST RESULT (atomic, commit 9262b86): 214 mutants, 200 killed, 14 survived, all equivalent:
+#   _default_mode umask(1) for umask(0) (os.umask returns the old mask either way); "UTF-8" for "utf-8";
+#   json.dumps sort_keys None or left out (False either way); is_dir(follow_symlinks=None) (falsy, as
+#   False); and in _renameat2_exchange, on glibc, the libc name and use_errno mutants (9 of them:
+#   CDLL(None) still finds renameat2, find_library("c") finds libc so the fallback name is unused, and
+#   errno is never read). Non-equivalent mutants killed: 200 of 200.
 #
 # READ THE RESULTS ($MUTATION_OUT, default $MUTATION_WORK/results: outside the checkout, so nothing to commit;
 # copy summary.md's rows into the docs)
 #   summary.md           one row per group: mutants, killed, survived, no tests, timeout, suspicious, minutes,
-#                        and the score killed / (killed + survived + no tests + timeout)
+#                        and the score (killed + timeout) / (killed + survived + no tests + timeout)
 #   GROUP/results.txt    every mutant and its fate: killed (a test failed: good), survived (every test
 #                        passed with the change: a missing test, or an equivalent mutant), no tests (no
 #                        selected test reaches that function), timeout (the tests ran 15x longer than
@@ -47,7 +56,7 @@
 #   GROUP/survivors.diff the diff of every mutant that was not killed, ready to read
 #   GROUP/stats.json     the counts (mutmut export-cicd-stats)
 #   For each survivor either write a test that fails on its diff (then rerun the group, or just that mutant:
-#   cd $MUTATION_WORK/GROUP && ../../path/to/.venv/bin/mutmut run NAME) or record it as equivalent (the
+#   cd $MUTATION_WORK/GROUP && REPO/.venv/bin/mutmut run NAME) or record it as equivalent (the
 #   same behaviour: e.g. "UTF-8" for "utf-8", a use_errno flag nothing reads) with a reason in the docs.
 #   The issue's target: at least 90% of the non-equivalent mutants killed in these modules.
 #   The scratch copies stay in $MUTATION_WORK for `mutmut show NAME`, `mutmut browse` (a terminal UI) and
