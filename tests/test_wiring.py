@@ -170,18 +170,26 @@ def test_fast_value_regresses_onto_the_fast_scp_reward_not_its_negative(monkeypa
         on, off = hand_batch(rng, 10, 0.0), hand_batch(rng, 10, 5.0)
         actions = torch.as_tensor(rng.uniform(-0.9, 0.9, (10, 2)), dtype=torch.float32)
         losses, metrics = agent.online_losses(agent.base.batch_to_torch(on), agent.base.batch_to_torch(off), actions)
-        base, s = agent.base, on.observations
-        pred = planner_mean(base.fast_scp, s, on.planner_goals)
-        pred = pred / pred.norm(dim=-1, keepdim=True) * pred.shape[-1] ** 0.5
-        r_f = -(phi(base, on.next_observations, s) - pred).norm(dim=-1)
-        assert (r_f < 0).all()
-        with torch.no_grad():
-            enc = base.value_net.state_encoder(torch.as_tensor(s))
-            v_f = agent.fast_value(torch.cat([enc, phi(base, on.targets[H], s)], dim=-1))[0]
+        base = agent.base
+
+        def r_f_and_v_f(b):  # by hand, for one batch
+            s = b.observations
+            pred = planner_mean(base.fast_scp, s, b.planner_goals)
+            pred = pred / pred.norm(dim=-1, keepdim=True) * pred.shape[-1] ** 0.5
+            r = -(phi(base, b.next_observations, s) - pred).norm(dim=-1)
+            with torch.no_grad():
+                enc = base.value_net.state_encoder(torch.as_tensor(s))
+                v = agent.fast_value(torch.cat([enc, phi(base, b.targets[H], s)], dim=-1))[0]
+            return r, v
+
+        (r_on, v_on), (r_off, v_off) = r_f_and_v_f(on), r_f_and_v_f(off)
+        assert (r_on < 0).all()
+        # V_f regresses on the online rows, then the offline ones (online.fast_value_offline, as the references)
+        r_f, v_f = torch.cat([r_on, r_off]), torch.cat([v_on, v_off])
         seen = calls[-1]
         assert close(seen["fast_reward"], r_f) and close(seen["v_fast"], v_f) and seen["expectile"] == 0.5
         torch.testing.assert_close(losses["fast_value_loss"], 0.5 * (r_f - v_f).pow(2).mean(), rtol=1e-4, atol=1e-6)
-        assert metrics["fast_reward_mean"] == pytest.approx(r_f.mean().item(), rel=1e-4)
+        assert metrics["fast_reward_mean"] == pytest.approx(r_on.mean().item(), rel=1e-4)  # the policy's rows
 
 
 def test_fast_value_learns_the_negative_reward():

@@ -29,7 +29,7 @@ from vision_mscp.errors import UserError
 
 @dataclass
 class DataConfig:
-    """The passive dataset and the goal-relabelling sampler (ALGORITHM.md, "Notation")."""
+    """The passive dataset and the goal-relabelling sampler (docs/algorithm.md, "Goal relabelling")."""
 
     path: str = ""
     """Dataset directory. Empty means "not set": give it with ``--set data.path=DIR``."""
@@ -60,7 +60,7 @@ class DataConfig:
 
 @dataclass
 class NetworkConfig:
-    """Network sizes (ALGORITHM.md, "Networks"). Frames use the IMPALA CNN, state vectors MLPs."""
+    """Network sizes (docs/algorithm.md, "Networks"). Frames use the IMPALA CNN, state vectors MLPs."""
 
     pixel_encoder: Literal["impala", "impala_small"] = "impala"
     """CNN for frames: "impala" (16, 32, 32 channels, 2 residual blocks a stack) or "impala_small" (1 block)."""
@@ -140,7 +140,7 @@ class AgentConfig:
     scp_max_grad_norm: float = -1.0
     """The same clip for the slow and fast SCPs only (0: no clipping; negative: ``max_grad_norm``).
     The SCPs' gradients (norms of 20-150 on the CPU maze config) are larger than the value's; leaving
-    them unclipped there changed the SCPs' metrics little (README, "Pretraining quality")."""
+    them unclipped there changed the SCPs' metrics little (docs/benchmarks.md, "Pretraining quality on the CPU")."""
     trajectory_value_bound: bool = False
     """Not in the paper: Eq. 5's target becomes max(r + gamma * mask * V'(s', g), -(1 - gamma^k) / (1 - gamma)) where
     the goal lies k >= 0 frames ahead in the same episode. The recorded path reached g in k steps, so under
@@ -149,7 +149,7 @@ class AgentConfig:
     value_n_step: int = 1
     """Value targets (Eq. 5) bootstrap from V(s_{t+n}, g) after n dataset steps of reward -1, stopping
     early at the goal's index or the episode's end. 1 is Eq. 5; n > 1 is not the paper's. On the CPU
-    maze config 4-step targets learned more slowly than 1-step ones (README, value-only probes)."""
+    maze config 4-step targets learned more slowly than 1-step ones (docs/benchmarks.md, "Value-only probes")."""
     max_consecutive_nonfinite: int = 5
     """Stop with an error after this many gradient steps in a row with a NaN/Inf loss or gradient."""
     fast_coef: float = 3.0
@@ -280,6 +280,9 @@ class OnlineConfig:
     fast_value_warm_start: bool = True
     """Start V_f's output at the first batch's mean r_f instead of 0 (our choice; the paper only says V_f is
     freshly initialised): a cold V_f makes every first Eq. 12 weight about exp(C_f * r_f), e^-6 here."""
+    fast_value_offline: bool = True
+    """online.update=full: V_f (Eq. 11) regresses r_f on the offline batch as well as the online one, as the references
+    do (r_f needs no actions); false: the online batch only."""
     tune_value: bool = True
     """Fine-tune V online (Algorithm 2, line 10): expectile online_expectile on replay, expectile offline."""
     tune_scps: bool = True

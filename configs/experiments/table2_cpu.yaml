@@ -1,9 +1,9 @@
-# The paper's Table 2 at CPU scale: small Procgen-style mazes (5..9 cells), 50 training levels,
-# 64x64 frames; MSCP against passive HIQL, the "w/o slow SCP" ablation (Table 3) and online-only RL.
+# The paper's Table 2 at CPU scale: small Procgen-style mazes (5..9 cells), 50 training levels, 64x64
+# frames; MSCP against passive HIQL, the "w/o slow SCP" ablation (Table 3) and online-only RL.
 #   vision-mscp experiment configs/experiments/table2_cpu.yaml --seeds 3 --out runs/table2_cpu
 # Rerun the same command to resume (finished jobs are skipped, interrupted ones continue from their
-# checkpoint). Budget: 3 seeds in at most 3 hours on 2 cores, one seed in about an hour (the step
-# counts live in the two configs below). Relative paths here resolve against this file's folder.
+# checkpoint). Relative paths here resolve against this file's folder. The report (results.md) puts the
+# pretraining's ceilings (eval-pretrain) beside the tables and the paper's ordering with 95% intervals.
 
 name: table2_cpu                  # the experiment's name: the rows of the tables read table2_cpu-TRAIN / -TEST
 
@@ -15,17 +15,16 @@ dataset:                          # collected once and shared by every seed: the
 
 pretrain:                         # Algorithm 3, once a seed, shared by the methods of that seed
   config: ../procgen_maze_cpu.yaml  # pretraining YAML (relative to this file)
-  # the settings the README's Table 2 was measured with (5,000 steps of batch 32 at lr 5e-4, both
-  # SCPs every step, whole 64x64 frames, no gradient clipping: the CPU config's defaults of then): one
-  # seed in about an hour
-  set: [train.steps=5000, train.batch_size=32, agent.lr=5.0e-4, agent.scp_update_every=1, network.frame_crop=0,
-        agent.max_grad_norm=0.0]
-                                  # (train.seed and data.path are the runner's)
+  set: []                         # (train.seed and data.path are the runner's)
 
 online:                           # Algorithm 2, once a method and seed, on that seed's pretraining
-  config: ../online_procgen_maze_cpu.yaml  # online YAML (relative to this file)
+  config: ../online_procgen_maze_cpu.yaml  # online YAML (relative to this file): the latent update
   set: []                         # extra KEY=VALUE overrides for every method (online.method is the runner's)
 
 methods: [mscp, hiql, mscp_no_slow, online_only]   # presets of vision_mscp/agents/presets.py
 
-method_set: {}                    # per-method overrides, e.g. {online_only: [online.update_ratio=0.5]}
+method_set:                       # per-method overrides
+  # online-only RL has no pretrained trunk, so it runs Algorithm 2's full update (its preset), and it gets the
+  # same wall-clock budget as mscp, not the same step count: far fewer steps fit in that time.
+  online_only: [online.max_seconds=420, online.env_steps=1000000, online.update_ratio=0.5, online.batch_size=32,
+                online.policy_goal_rep_grad=true]

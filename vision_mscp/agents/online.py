@@ -6,7 +6,7 @@ target, the slow and the fast SCP) it adds
 * the low-level policy pi_l(a | s, w): a state encoder enc_pi(s) (its own, as the references, or with
   ``online.policy_encoder: value`` the value's enc_v(s) with its gradient stopped), then a categorical
   head (discrete actions) or a tanh-Gaussian head (continuous ones) over [enc_pi(s) ; w], where w is a
-  latent goal in the space of phi (ALGORITHM.md: input [enc(s) ; phi([w ; s])]);
+  latent goal in the space of phi (docs/algorithm.md, "Networks");
 * V_f(s, w): a single LayerNorm-MLP head over the stop-gradient features [enc_v(s) ; w] (the value's
   state encoder), freshly initialised, regressing the one-step fast-SCP reward (Eq. 11).
 
@@ -339,7 +339,8 @@ class OnlineMSCP(GuardedOptimizers, nn.Module):
             return self._mean_value(enc_s1, z_next) - self._mean_value(enc_s, w)
 
     def fast_guidance(
-        self, tb: TorchBatch, enc_s: torch.Tensor, w: torch.Tensor, shared: dict[str, torch.Tensor] | None = None
+        self, tb: TorchBatch, enc_s: torch.Tensor, w: torch.Tensor, shared: dict[str, torch.Tensor] | None = None,
+        policy_rows: int | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """(V_f loss (Eq. 11), A_f = r_f - V_f(s_t, w) (no grad), r_f) for the policy batch.
 
@@ -355,17 +356,18 @@ class OnlineMSCP(GuardedOptimizers, nn.Module):
                 fast_mean = base.fast_scp(base._pair(gp, s))[0].float()
                 z1 = base.value_net.goal_rep(base._pair(s1, s)).float()
             r_f = fast_scp_reward(z1, fast_mean)
-        loss, adv_fast = self.fast_value_loss_and_advantage(enc_s, w, r_f)
+        loss, adv_fast = self.fast_value_loss_and_advantage(enc_s, w, r_f, policy_rows)
         return loss, adv_fast, r_f
 
-    def fast_value_loss_and_advantage(self, enc_s: torch.Tensor, w: torch.Tensor,
-                                      r_f: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def fast_value_loss_and_advantage(self, enc_s: torch.Tensor, w: torch.Tensor, r_f: torch.Tensor,
+                                      policy_rows: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """(V_f's regression loss on r_f (Eq. 11), A_f = r_f - V_f(s_t, w) without gradient).
 
         V_f sees stop-gradient features [enc_v(s_t) ; w]. Before the first update, with
-        ``online.fast_value_warm_start``, V_f's output bias is set to the batch's mean r_f."""
+        ``online.fast_value_warm_start``, V_f's output bias is set to the mean r_f of the first ``policy_rows``
+        rows (all by default): the policy's own batch, so the offline rows never reach the first policy step."""
         if self.num_updates == 0 and self.online_cfg.fast_value_warm_start:
-            start = float(r_f.float().mean())
+            start = float(r_f[:policy_rows].float().mean())
             if math.isfinite(start):  # a NaN batch is skipped whole and must leave V_f as it was
                 with torch.no_grad():
                     self.fast_value.heads[0].net[-1].bias.fill_(start)
@@ -426,7 +428,7 @@ class OnlineMSCP(GuardedOptimizers, nn.Module):
 
         losses: dict[str, torch.Tensor] = {}
         metrics: dict[str, torch.Tensor] = {}
-        shared: dict[str, torch.Tensor] | None = None
+        shared = shared_all = None
         with self.base._autocast():
             if self.tune_value:  # Alg. 2 line 10 (Eq. 5, expectile 0.5 online / 0.7 offline)
                 losses["value_loss"], info = self.value_finetune_loss(parts)
@@ -437,14 +439,20 @@ class OnlineMSCP(GuardedOptimizers, nn.Module):
                 metrics.update(info)
                 shared = {k: v[policy_rows] for k, v in shared_all.items()}
 
-            w, z_next = self.policy_goal_latents(policy_tb, shared)
+            # V_f's rows: the policy batch, then (online.fast_value_offline) the offline batch as well
+            vf_tb, vf_shared = policy_tb, shared
+            if self.online_cfg.fast_value_offline and spec.policy_data == "online" and offline is not None:
+                vf_tb, vf_shared = _cat(online, offline), (shared_all if shared is not None else None)
+            n_pol = len(policy_tb)
+            w_all, z_next_all = self.policy_goal_latents(vf_tb, vf_shared)
             with torch.no_grad():
-                enc = self.base.value_net.state_encoder(
-                    self.base._obs(torch.cat([policy_tb.observations, policy_tb.next_observations]))
-                ).float()
-            enc_s, enc_s1 = enc[: len(policy_tb)], enc[len(policy_tb) :]
-            # Alg. 2 line 11 (Eq. 11) and A_f
-            losses["fast_value_loss"], adv_fast, r_f = self.fast_guidance(policy_tb, enc_s, w, shared)
+                enc_all = self.base.value_net.state_encoder(self.base._obs(vf_tb.observations)).float()
+                enc_s1 = self.base.value_net.state_encoder(self.base._obs(policy_tb.next_observations)).float()
+            w, z_next, enc_s = w_all[:n_pol], z_next_all[:n_pol], enc_all[:n_pol]
+            # Alg. 2 line 11 (Eq. 11) on V_f's rows, and A_f of the policy's
+            losses["fast_value_loss"], adv_fast_all, r_f_all = self.fast_guidance(vf_tb, enc_all, w_all, vf_shared,
+                                                                                   n_pol)
+            adv_fast, r_f = adv_fast_all[:n_pol], r_f_all[:n_pol]
             adv_low = (self.slow_advantage(enc_s, enc_s1, w, z_next) if spec.slow_guidance
                        else torch.zeros_like(adv_fast))
             # Alg. 2 line 12 (Eq. 12)
