@@ -172,7 +172,7 @@ def test_fast_value_regresses_onto_the_fast_scp_reward_not_its_negative(monkeypa
         losses, metrics = agent.online_losses(agent.base.batch_to_torch(on), agent.base.batch_to_torch(off), actions)
         base = agent.base
 
-        def r_f_and_v_f(b):  # by hand, for one batch
+        def r_f_and_v_f(b, base=base, agent=agent):  # by hand, for one batch
             s = b.observations
             pred = planner_mean(base.fast_scp, s, b.planner_goals)
             pred = pred / pred.norm(dim=-1, keepdim=True) * pred.shape[-1] ** 0.5
