@@ -11,7 +11,7 @@ For each encoder, batch size and precision, in one run:
   (memory-mapped frames, goal relabelling, conversion, logging, progress), timed over its second
   logging interval so that start-up is excluded;
 * the trainer's overhead over raw (issue 4: at most 15%), and the ratio to OGBench's JAX HIQL
-  (value plus two actors) measured earlier on this machine with both cores to itself (ALGORITHM.md):
+  (value plus two actors) measured on the same kind of 2-core machine (docs/benchmarks.md, "Pretraining throughput"):
   impala_small 0.24 / 1.16 and impala 0.21 / 0.97 gradient steps/s at batch 256 / 64 (target: 1.5x).
 
 bf16 is autocast on CPUs with native bf16 (AVX512-BF16/AMX); fp32 otherwise. Torch uses 2 threads.

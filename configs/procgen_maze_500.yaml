@@ -1,5 +1,5 @@
 # MSCP pretraining on Procgen maze with 500 training levels, paper scale (paper Table 6,
-# Appendix B/C.1; ALGORITHM.md). Data, for example:
+# Appendix B/C.1; docs/algorithm.md). Data, for example:
 #   data-tools collect --env vision_mscp/ProcgenMaze-v0 --levels 500 --episodes 5000 --max-steps 500 \
 #     --policy noisy-oracle --format dataset --out data/maze500
 # Needs a GPU: about 0.2 gradient steps/s on the 2-core CPU machine at batch 256.

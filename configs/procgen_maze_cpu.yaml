@@ -5,7 +5,7 @@
 # Keys not given keep the paper-scale defaults of vision_mscp/config.py (configs/procgen_maze_500.yaml).
 
 data:
-  p_current: 0.2          # value goal = the current state (ALGORITHM.md)
+  p_current: 0.2          # value goal = the current state (docs/algorithm.md)
   p_future: 0.5           # value goal = a future state of the same episode, geometric offset
   p_random: 0.3           # value goal = a random dataset state
 
@@ -33,7 +33,7 @@ agent:
                                   # the value is what learns slowly, and an SCP update costs more than a value one
   max_grad_norm: 20.0             # clip each network's gradient norm (usual: 8-15): without it this recipe's value
                                   # blew up at step ~9,400 (loss 1.5 -> 112, phi's spread 0.96 -> 0.29), and with it the
-                                  # value learned faster (test Spearman 0.898 against 0.851 at step 9,000). Not in the paper or ALGORITHM.md
+                                  # value learned faster (test Spearman 0.898 against 0.851 at step 9,000). Not in the paper or the references
   fast_coef: 3.0                  # C_f (Table 6; online phase)
 
 train:

@@ -75,12 +75,10 @@ def area_resize_square(frame: np.ndarray, size: int) -> np.ndarray:
     interpolation: at exactly half size each output pixel is the mean of a 2x2 block, and every
     output pixel's boundary then falls between whole 2x2 blocks, so the result is the same area
     average (to the rounding of each halving, at most 1 level). OpenCV 5's INTER_AREA is slow at
-    large ratios (~450 us for 480 -> 64, where halvings 480 -> 240 -> 120 and INTER_AREA 120 -> 64 take
-    ~135 us); those halvings were used here until 2026-12-15, but they are not exact when the side
-    is not such a multiple (up to 5 levels on a smoothed 480x480 frame, ~28 at a sharp edge), so
-    such frames now take the one INTER_AREA. Videos do not come here (see
-    :class:`VideoFrameFitter`); image folders spend longer decoding each frame anyway (a 480x480
-    JPEG ~1 ms, a PNG ~4 ms in a one-off measurement).
+    large ratios, and the halvings plus a last small INTER_AREA cost about a third of it. Halvings are
+    not exact when the side is not such a multiple (off by whole levels), so such frames take the
+    one INTER_AREA. Videos do not come here (see :class:`VideoFrameFitter`); image folders spend
+    longer decoding each frame than resizing it. Timings: docs/benchmarks.md, "Ingest".
     """
     while frame.shape[0] > size and frame.shape[0] % (2 * size) == 0:
         half = frame.shape[0] // 2
@@ -155,9 +153,9 @@ class VideoFrameFitter:
     (libswscale's ``area``) and converts it to RGB, in one pass over the decoder's own YUV planes,
     in FFmpeg's C code. With ``size=None`` it only turns the frame upright and converts it, at
     native size; frames no larger than ``size`` are converted here and fitted by
-    :func:`fit_square`. Where OpenCV takes 113-126 us to convert a decoded 480x480 frame to BGR and
-    :func:`process_frame` 117-136 us more to fit it, this takes 63-86 us for both
-    (``benchmarks/bench_ingest.py``, 2026-12-15). It is also closer to the recorded frames (see
+    :func:`fit_square`. It does in one pass what OpenCV's BGR conversion and :func:`process_frame`
+    do in two, in less time than either (``benchmarks/bench_ingest.py``; docs/benchmarks.md,
+    "Ingest"). It is also closer to the recorded frames (see
     ``tests/test_ingest.py::test_video_frames_are_as_close_to_the_recording_as_opencv_decoding``).
     The graph is built for the first frame and rebuilt when the size, pixel format or rotation
     changes.
@@ -214,8 +212,8 @@ class VideoFrameFitter:
 
         graph = av.filter.Graph()
         # One thread: FFmpeg's default (one per core) slices each small scale across threads and
-        # waits on them; on 2 cores, decoding + fitting a 480x480 frame took 348 us that way and
-        # 243 us with one (a one-off measurement, 2026-12-15). Ingest's workers share out the cores.
+        # waits on them, which made decoding + fitting slower on 2 cores (docs/benchmarks.md,
+        # "Ingest"). Ingest's workers share out the cores.
         graph.threads = 1
         nodes = [graph.add_buffer(width=frame.width, height=frame.height, format=frame.format.name,
                                   time_base=frame.time_base or Fraction(1, 1000))]

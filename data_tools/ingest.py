@@ -100,10 +100,9 @@ def decoder_threads(workers: int, cpus: int) -> int:
 
     A worker with a core to itself decodes on one thread and fits frames in the same thread.
     A worker with more cores gets one FFmpeg thread more than its cores: its own thread fits the
-    frames (FFmpeg's filter graph, one thread) beside them. Measured on 2 cores, one worker
-    decoding and fitting 480x480 MPEG-4 (``benchmarks/bench_ingest.py --thread-sweep``): against
-    plain OpenCV decoding, 1 FFmpeg thread ran 1.07-1.19x as fast, 2 threads 1.16-1.30x, 3 threads
-    1.31-1.37x, 4 threads 1.31-1.43x, 5 threads 1.26-1.41x (three runs, 2026-12-15).
+    frames (FFmpeg's filter graph, one thread) beside them. On 2 cores a lone worker decodes and
+    fits faster with 3 or more FFmpeg threads than with 1 or 2 (``benchmarks/bench_ingest.py
+    --thread-sweep``; the figures are in docs/benchmarks.md, "Ingest").
     """
     per_worker = max(1, cpus // max(1, workers))
     return 1 if per_worker == 1 else per_worker + 1

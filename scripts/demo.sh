@@ -5,8 +5,8 @@
 #   fine-tuning (Eq. 12) -> evaluate on training and held-out levels -> pictures -> theory.
 # Everything lands in demo_out/. Pass --quick for a smoke run of about a minute (default: ~10 minutes
 # after the set-up). Five minutes of pretraining with the CPU recipe (configs/procgen_maze_cpu.yaml)
-# and a minute online check the pipeline; they do not make a good agent (the README's "Measured
-# figures" has the results of longer runs).
+# and a minute online check the pipeline; they do not make a good agent (docs/benchmarks.md has the
+# results of longer runs).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh

@@ -28,14 +28,10 @@
 #   MUTATION_JOBS=2 MUTATION_REV=HEAD MUTATION_WORK=/tmp/vision-mscp-mutation MUTATION_OUT=/tmp/vision-mscp-mutation/results \
 #       bash scripts/mutation.sh agents        # the defaults, spelled out
 #
-#   Time on 2 cores (MUTATION_JOBS=2), measured for atomic only: 214 mutants in 2.5 min (2026-12-17, the 2
-#   cores shared with a running experiment, load ~5). Mutant counts at that commit: atomic 219 (mutmut
-#   drops a few), sampler 349, replay 480, evaluate 601, agents 1774 (3,423 in all). Estimated from those
-#   counts and the tests' durations (the agents selection runs in 24 s whole; a killed mutant stops at its
-#   first failing test, a survivor reruns every selected test that reaches the changed function, up to
-#   ~15 s): sampler and replay 5-10 min each, evaluate 10-20, agents 30-50. About 60-90 minutes in all on
-#   a busy machine, less on an idle one; if an hour is the budget, run agents on its own occasion.
-#   Record the first full run's times here.
+#   Time on 2 cores (MUTATION_JOBS=2): minutes for atomic, most of an hour for agents, whose survivors
+#   each rerun every selected test that reaches the changed function (a killed mutant stops at its first
+#   failing test). If an hour is the budget, run agents on its own occasion. The measured and estimated
+#   times are in docs/benchmarks.md, "Mutation testing"; record a full run's times there.
 #
 # LAST RESULT (atomic, commit 9262b86): 214 mutants, 200 killed, 14 survived, all equivalent:
 #   _default_mode umask(1) for umask(0) (os.umask returns the old mask either way); "UTF-8" for "utf-8";

@@ -1,6 +1,6 @@
 """The online replay buffer: whole episodes of frames (uint8) and actions, sampled by :class:`GoalSampler`.
 
-One sampler serves offline data and replay (ARCHITECTURE.md): the buffer shows the sampler a
+One sampler serves offline data and replay: the buffer shows the sampler a
 *logical* array of its committed frames, oldest first, and the episode boundaries in that order,
 so goal relabelling (value goals, planner goals, k-step targets) works exactly as on a dataset and
 never crosses an episode boundary.

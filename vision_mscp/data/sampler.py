@@ -1,6 +1,6 @@
 """Goal-relabelled batches from frame sequences: the one sampler for offline data and replay.
 
-The scheme (ALGORITHM.md, "Notation"; paper Sec. 4 and Appendix C):
+The scheme (docs/algorithm.md, "Goal relabelling"; paper Sec. 4 and Appendix C):
 
 * ``t`` is uniform over frames that have a successor in their episode (so s_{t+1} exists);
 * **value goals** (for V, Eq. 5): the current state w.p. 0.2, a future state of the same

@@ -25,7 +25,7 @@ Observations (``obs_type``):
   (point: ``D = 4``: x, y, vx, vy; ant: ``D = 29``: torso xyz, torso quaternion wxyz, 8 joint angles,
   6 torso velocities, 8 joint velocities); ``goal`` is the canonical state at the goal position.
 
-Reward is ``0`` on success and ``-1`` otherwise (the goal-reaching reward of ALGORITHM.md); success is
+Reward is ``0`` on success and ``-1`` otherwise (the goal-reaching reward, docs/algorithm.md); success is
 ``||agent_xy - goal_xy|| <= success_radius`` and terminates the episode (``terminate_at_goal``). The
 ``info`` dict carries ground truth: ``agent_xy``, ``goal_xy``, ``success``, ``distance`` (Euclidean),
 ``geodesic_distance`` (BFS steps between the agent's cell and the goal cell, times the cell size),

@@ -1,8 +1,8 @@
 """Observation encoders: the IMPALA CNN for frames and an MLP for state vectors.
 
 Frames arrive as uint8 (B, H, W, C); :func:`frames_to_input` turns them into float (B, C, H, W)
-in [0, 1], in ``torch.channels_last`` memory layout when asked (about 1.9x faster for these CNNs
-on the project's CPUs, ALGORITHM.md). The layout never changes the numbers a network computes,
+in [0, 1], in ``torch.channels_last`` memory layout when asked (faster for these CNNs on CPU;
+docs/benchmarks.md, "Pretraining throughput"). The layout never changes the numbers a network computes,
 only the speed, so checkpoints move freely between layouts.
 """
 
@@ -14,7 +14,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-#: Named IMPALA variants. "impala" is the reference network (ALGORITHM.md: stacks of 16, 32, 32
+#: Named IMPALA variants. "impala" is the reference network (docs/algorithm.md: stacks of 16, 32, 32
 #: channels, two residual blocks a stack). "impala_small" keeps the channels and uses one residual
 #: block a stack (OGBench's ``impala_small``), for CPU runs.
 IMPALA_VARIANTS: dict[str, dict] = {

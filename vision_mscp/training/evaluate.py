@@ -1,6 +1,6 @@
 """Goal-reaching evaluation with the references' protocol; ``vision-mscp evaluate --run RUN --json``.
 
-Procgen maze (ALGORITHM.md, "How the references evaluate the maze"):
+Procgen maze (docs/algorithm.md, "Evaluation protocol"):
 
 * ``train``: ``online.eval_episodes`` (50) episodes on training levels (drawn from the run's
   ``num_levels`` levels from ``start_level``), ``test``: as many on held-out levels (seeds from

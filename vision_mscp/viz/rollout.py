@@ -8,7 +8,7 @@ At each visited state s (goal frame g) a :class:`StepRecord` holds:
   || phi([x ; s]) - latent || (candidates: every rendered state of the level, or dataset frames),
   with their true positions and true distances to the goal;
 * V(s, w): V takes a goal *frame*, so w is represented by the frame of its nearest neighbour;
-* r_f = -|| phi([s_{t+1} ; s_t]) - s~_{t+1} || (ALGORITHM.md, fast-SCP guidance), once s_{t+1} is known
+* r_f = -|| phi([s_{t+1} ; s_t]) - s~_{t+1} || (Eq. 11's reward, docs/algorithm.md), once s_{t+1} is known
   (NaN on the last step).
 
 How the next state is chosen is a :class:`Transition`:
@@ -223,7 +223,7 @@ def analyse_state(
 
 
 def fast_reward(model: LatentModel, frame: np.ndarray, next_frame: np.ndarray, fast_latent: np.ndarray) -> float:
-    """r_f = -|| phi([s_{t+1} ; s_t]) - s~_{t+1} ||_2 (ALGORITHM.md, fast-SCP guidance)."""
+    """r_f = -|| phi([s_{t+1} ; s_t]) - s~_{t+1} ||_2 (Eq. 11's reward, docs/algorithm.md)."""
     z = to_numpy(model.goal_rep(np.asarray(next_frame)[None], np.asarray(frame)[None]))[0]
     return -float(np.linalg.norm(z - np.asarray(fast_latent, dtype=np.float64)))
 
@@ -302,7 +302,7 @@ class LatentCloud:
 def sample_future_pairs(starts: np.ndarray, stops: np.ndarray, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     """``n`` (state, goal) frame index pairs: a uniform state, its goal uniform over the rest of its episode.
 
-    This is the planners' goal distribution (ALGORITHM.md: uniform over the future of the episode).
+    This is the planners' goal distribution (docs/algorithm.md, "Goal relabelling": uniform over the future of the episode).
     """
     starts = np.asarray(starts, dtype=np.int64)
     stops = np.asarray(stops, dtype=np.int64)
