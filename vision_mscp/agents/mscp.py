@@ -8,7 +8,7 @@ A CleanRL-style loop drives it::
         metrics = agent.pretrain_update(batch)          # one gradient step of V and both SCPs
     torch.save({"agent": agent.state_dict(), "optim": agent.optimizer_state_dict()}, path)
 
-Roles and their encoders (separate, as in the references; ALGORITHM.md, "Networks"):
+Roles and their encoders (separate, as in the references; docs/algorithm.md, "Networks"):
 
 * value: a state encoder enc_v(s) and the goal representation phi([g ; s]) (its own encoder of
   the 6-channel concatenation, then Linear(d), length sqrt(d)); two LayerNorm-MLP heads over
@@ -352,7 +352,7 @@ class MSCPAgent(GuardedOptimizers, nn.Module):
             losses = {"value_loss": v_loss}
             metrics = dict(v_info)
             # per-dimension spread of phi([g ; s]) over the value goals; a fall signals a collapsing
-            # representation (ALGORITHM.md saw 0.62 -> 0.19 and back in a 32x32 prototype)
+            # representation (it can fall for a while and recover; docs/algorithm.md, "Networks")
             metrics["goal_rep_std"] = phi_g.detach().float().std(dim=0).mean()
             if not with_scps:
                 return losses, metrics
