@@ -370,7 +370,7 @@ def test_bf16_autocast_path_keeps_float32_losses_and_parameters(monkeypatch):
     # dtype handling here (the agent itself enables autocast on CUDA only).
     batch, _, _ = chain_batch(render)
     agent = pixel_agent()
-    monkeypatch.setattr(agent, "_autocast", lambda: torch.autocast("cpu", dtype=torch.bfloat16))
+    monkeypatch.setattr(agent, "autocast", lambda: torch.autocast("cpu", dtype=torch.bfloat16))
     losses, _ = agent.pretrain_losses(agent.batch_to_torch(batch))
     assert all(loss.dtype == torch.float32 for loss in losses.values())
     for _ in range(3):

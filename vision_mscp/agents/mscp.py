@@ -95,7 +95,7 @@ class TorchBatch:
         return self.observations.shape[0]
 
 
-def _grad_norm(params: Sequence[nn.Parameter]) -> torch.Tensor:
+def gradient_norm(params: Sequence[nn.Parameter]) -> torch.Tensor:
     """L2 norm of all gradients of ``params`` (0 when none has a gradient)."""
     grads = [p.grad for p in params if p.grad is not None]
     if not grads:
@@ -168,13 +168,13 @@ class MSCPAgent(GuardedOptimizers, nn.Module):
             for m in (self.value_net, self.target_value_net, self.slow_scp, self.fast_scp):
                 m.compile()
 
-        self._param_groups: dict[str, list[nn.Parameter]] = {
+        self.param_groups: dict[str, list[nn.Parameter]] = {
             "value": list(self.value_net.parameters()),
             "slow_scp": list(self.slow_scp.parameters()),
             "fast_scp": list(self.fast_scp.parameters()),
         }
         self.optimizers: dict[str, torch.optim.Optimizer] = {
-            name: torch.optim.Adam(params, lr=self.cfg.lr) for name, params in self._param_groups.items()
+            name: torch.optim.Adam(params, lr=self.cfg.lr) for name, params in self.param_groups.items()
         }
 
     @classmethod
@@ -191,7 +191,9 @@ class MSCPAgent(GuardedOptimizers, nn.Module):
 
     # ------------------------------------------------------------------ construction
 
-    def _encoder(self, num_inputs: int, proj_dim: int, mlp_dims: Sequence[int]) -> nn.Module:
+    def role_encoder(self, num_inputs: int, proj_dim: int, mlp_dims: Sequence[int]) -> nn.Module:
+        """A fresh encoder of ``num_inputs`` observations concatenated, as this agent's roles have (the network
+        config's CNN or MLP, crop and pool)."""
         n = self.net_cfg
         return make_encoder(
             self.obs_shape, num_inputs=num_inputs, pixel_encoder=n.pixel_encoder, proj_dim=proj_dim,
@@ -200,9 +202,9 @@ class MSCPAgent(GuardedOptimizers, nn.Module):
 
     def _build_value(self) -> GoalConditionedValue:
         n = self.net_cfg
-        state_enc = self._encoder(1, n.encoder_proj_dim, n.mlp_encoder_dims)
+        state_enc = self.role_encoder(1, n.encoder_proj_dim, n.mlp_encoder_dims)
         # phi: the CNN flatten goes straight to Linear(d) (no 512 layer), as in the references
-        goal_enc = self._encoder(2, 0, n.goal_rep_mlp_dims)
+        goal_enc = self.role_encoder(2, 0, n.goal_rep_mlp_dims)
         goal_rep = GoalRepresentation(goal_enc, n.latent_dim)
         ensemble = ValueEnsemble(state_enc.out_dim + n.latent_dim, n.value_hidden_dims, n.value_num_heads)
         return GoalConditionedValue(state_enc, goal_rep, ensemble)
@@ -211,20 +213,23 @@ class MSCPAgent(GuardedOptimizers, nn.Module):
         n = self.net_cfg
         # One encoder of [g ; s] per planner (OGBench HIQL's high actor); the concatenation
         # already shows s, and a second CNN per planner would double its cost on CPU.
-        enc = self._encoder(2, n.encoder_proj_dim, n.mlp_encoder_dims)
+        enc = self.role_encoder(2, n.encoder_proj_dim, n.mlp_encoder_dims)
         head = GaussianSCP(enc.out_dim, n.latent_dim, n.scp_hidden_dims, n.log_std_min, n.log_std_max)
         return Planner(enc, head)
 
     # ------------------------------------------------------------------ inputs
 
-    def _autocast(self) -> contextlib.AbstractContextManager:
+    def autocast(self) -> contextlib.AbstractContextManager:
+        """The forward passes' precision context: bf16 autocast on CUDA (amp) or a native-bf16 CPU, else none."""
         if self.use_amp:
             return torch.autocast(device_type="cuda", dtype=torch.bfloat16)
         if self.use_cpu_bf16:
             return torch.autocast(device_type="cpu", dtype=torch.bfloat16)
         return contextlib.nullcontext()
 
-    def _as_tensor(self, x: Any, name: str) -> torch.Tensor:
+    def as_tensor(self, x: Any, name: str) -> torch.Tensor:
+        """A batch of raw observations (numpy or torch) on the agent's device; UserError naming ``name`` when its
+        shape is not (B, *obs_shape)."""
         t = torch.as_tensor(np.ascontiguousarray(x)) if isinstance(x, np.ndarray) else torch.as_tensor(x)
         if tuple(t.shape[1:]) != self.obs_shape:
             raise UserError(
@@ -233,15 +238,15 @@ class MSCPAgent(GuardedOptimizers, nn.Module):
             )
         return t.to(self.device, non_blocking=True)
 
-    def _obs(self, x: torch.Tensor) -> torch.Tensor:
+    def obs_input(self, x: torch.Tensor) -> torch.Tensor:
         """Raw observations (uint8 NHWC frames / float vectors) -> encoder input."""
         if self.pixels:
             return frames_to_input(x, self.channels_last)
         return x.float()
 
-    def _pair(self, first: torch.Tensor, second: torch.Tensor) -> torch.Tensor:
+    def pair_input(self, first: torch.Tensor, second: torch.Tensor) -> torch.Tensor:
         """Encoder input for the concatenation [first ; second] on the channel / feature axis."""
-        return self._obs(torch.cat([first, second], dim=-1))
+        return self.obs_input(torch.cat([first, second], dim=-1))
 
     def batch_to_torch(self, batch: Any) -> TorchBatch:
         """Move a sampler batch (attribute access; numpy or torch fields) to the device."""
@@ -252,24 +257,24 @@ class MSCPAgent(GuardedOptimizers, nn.Module):
                 f"sample with ks={self.target_offsets}"
             )
         vec = lambda x: torch.as_tensor(np.asarray(x, dtype=np.float32)).to(self.device)  # noqa: E731
-        next_obs = self._as_tensor(batch.next_observations, "batch.next_observations")
+        next_obs = self.as_tensor(batch.next_observations, "batch.next_observations")
         value_next = getattr(batch, "value_next_observations", None)
         discounts = getattr(batch, "value_discounts", None)
         if discounts is None:  # a one-step batch built by hand (tests, benchmarks)
             discounts = np.full(len(batch.rewards), self.cfg.discount, np.float32)
         bounds = getattr(batch, "value_bounds", None)
         return TorchBatch(
-            observations=self._as_tensor(batch.observations, "batch.observations"),
+            observations=self.as_tensor(batch.observations, "batch.observations"),
             next_observations=next_obs,
             value_next_observations=(next_obs if value_next is None or value_next is batch.next_observations
-                                     else self._as_tensor(value_next, "batch.value_next_observations")),
+                                     else self.as_tensor(value_next, "batch.value_next_observations")),
             value_discounts=vec(discounts),
             value_bounds=vec(bounds) if bounds is not None else None,
-            value_goals=self._as_tensor(batch.value_goals, "batch.value_goals"),
+            value_goals=self.as_tensor(batch.value_goals, "batch.value_goals"),
             rewards=vec(batch.rewards),
             masks=vec(batch.masks),
-            planner_goals=self._as_tensor(batch.planner_goals, "batch.planner_goals"),
-            targets={k: self._as_tensor(batch.targets[k], f"batch.targets[{k}]") for k in self.target_offsets},
+            planner_goals=self.as_tensor(batch.planner_goals, "batch.planner_goals"),
+            targets={k: self.as_tensor(batch.targets[k], f"batch.targets[{k}]") for k in self.target_offsets},
         )
 
     # ------------------------------------------------------------------ inference
@@ -279,9 +284,9 @@ class MSCPAgent(GuardedOptimizers, nn.Module):
 
         ``s`` and ``g`` are raw observations (uint8 NHWC frames or float vectors), numpy or torch.
         """
-        s, g = self._as_tensor(s, "s"), self._as_tensor(g, "g")
-        with self._autocast():
-            v = self.value_net(self._obs(s), self._pair(g, s))
+        s, g = self.as_tensor(s, "s"), self.as_tensor(g, "g")
+        with self.autocast():
+            v = self.value_net(self.obs_input(s), self.pair_input(g, s))
         return v.float()
 
     @torch.no_grad()
@@ -292,9 +297,9 @@ class MSCPAgent(GuardedOptimizers, nn.Module):
     @torch.no_grad()
     def goal_rep(self, g: Any, s: Any) -> torch.Tensor:
         """phi([g ; s]): (B, d), each row of length sqrt(d). No gradient."""
-        g, s = self._as_tensor(g, "g"), self._as_tensor(s, "s")
-        with self._autocast():
-            z = self.value_net.goal_rep(self._pair(g, s))
+        g, s = self.as_tensor(g, "g"), self.as_tensor(s, "s")
+        with self.autocast():
+            z = self.value_net.goal_rep(self.pair_input(g, s))
         return z.float()
 
     @torch.no_grad()
@@ -306,13 +311,46 @@ class MSCPAgent(GuardedOptimizers, nn.Module):
         planners = {"slow": self.slow_scp, "fast": self.fast_scp}
         if which not in planners:
             raise ValueError(f"which must be 'slow' or 'fast', got {which!r}")
-        s, g = self._as_tensor(s, "s"), self._as_tensor(g, "g")
-        with self._autocast():
-            mean, log_std = planners[which](self._pair(g, s))
+        s, g = self.as_tensor(s, "s"), self.as_tensor(g, "g")
+        with self.autocast():
+            mean, log_std = planners[which](self.pair_input(g, s))
         mean, log_std = mean.float(), log_std.float()
         if temperature > 0.0:
             mean = mean + torch.randn_like(mean) * torch.exp(log_std) * temperature
         return length_normalize(mean)
+
+    # ------------------------------------------------------------------ the targets of Eqs. 5 and 6
+
+    @torch.no_grad()
+    def value_targets(self, tb: TorchBatch) -> tuple[torch.Tensor, torch.Tensor]:
+        """Eq. 5's Polyak-target values (V_target(s', g), V_target(s, g)), each (heads, B) float32, in one pass.
+
+        s' is the value target's bootstrap state (s_{t+1}, or s_{t+m} with ``agent.value_n_step``); V_target(s, g)
+        only signs the expectile weight. No gradient.
+        """
+        s, s1, g = tb.observations, tb.value_next_observations, tb.value_goals
+        b = len(tb)
+        with self.autocast():
+            both = torch.cat([s1, s])
+            vt = self.target_value_net(self.obs_input(both), self.pair_input(torch.cat([g, g]), both)).float()
+        return vt[:, :b], vt[:, b:]
+
+    @torch.no_grad()
+    def scp_targets(self, tb: TorchBatch) -> dict[str, torch.Tensor]:
+        """Eq. 6's advantages and latent targets for the fast (k = 1) and slow (k = h) SCP, in shared passes.
+
+        ``adv_fast``/``adv_slow``: V(s_{t+k}, g) - V(s_t, g) (mean of the online heads); ``z_fast``/``z_slow``:
+        phi([s_{t+k} ; s_t]); with g the planner goal and s_{t+k} = s_{min(t+k, g)}. All (B,) or (B, d), no gradient.
+        """
+        s, gp = tb.observations, tb.planner_goals
+        x_fast, x_slow = tb.targets[1], tb.targets[self.cfg.slow_horizon]
+        b = len(tb)
+        with self.autocast():
+            xs = torch.cat([x_fast, x_slow, s])
+            vp = self.value_net(self.obs_input(xs), self.pair_input(torch.cat([gp, gp, gp]), xs)).float().mean(dim=0)
+            z = self.value_net.goal_rep(self.pair_input(torch.cat([x_fast, x_slow]), torch.cat([s, s]))).float()
+        return {"adv_fast": vp[:b] - vp[2 * b :], "adv_slow": vp[b : 2 * b] - vp[2 * b :], "z_fast": z[:b],
+                "z_slow": z[b:]}
 
     # ------------------------------------------------------------------ pretraining
 
@@ -334,20 +372,13 @@ class MSCPAgent(GuardedOptimizers, nn.Module):
         come from value_net under no_grad. ``with_scps=False`` computes the value's loss alone.
         """
         cfg = self.cfg
-        # s1: the value target's bootstrap state, s_{t+1} (Eq. 5) or s_{t+m} (agent.value_n_step > 1)
-        s, s1, g, gp = tb.observations, tb.value_next_observations, tb.value_goals, tb.planner_goals
-        x_fast, x_slow = tb.targets[1], tb.targets[cfg.slow_horizon]
-        b = len(tb)
-        with self._autocast():
-            # Eq. 5 targets from the Polyak copy, s' and s in one pass: (heads, 2B)
-            with torch.no_grad():
-                vt = self.target_value_net(self._obs(torch.cat([s1, s])), self._pair(torch.cat([g, g]), torch.cat([s1, s])))
-            vt = vt.float()
-            v, phi_g = self.value_net(self._obs(s), self._pair(g, s), return_goal_rep=True)
+        s, g, gp = tb.observations, tb.value_goals, tb.planner_goals
+        with self.autocast():
+            next_vt, vt = self.value_targets(tb)  # Eq. 5's targets from the Polyak copy
+            v, phi_g = self.value_net(self.obs_input(s), self.pair_input(g, s), return_goal_rep=True)
             v = v.float()
             v_loss, v_info = value_loss(
-                v, vt[:, :b], vt[:, b:], tb.rewards, tb.masks, tb.value_discounts, cfg.expectile,
-                self.value_lower_bounds(tb),
+                v, next_vt, vt, tb.rewards, tb.masks, tb.value_discounts, cfg.expectile, self.value_lower_bounds(tb),
             )
             losses = {"value_loss": v_loss}
             metrics = dict(v_info)
@@ -357,19 +388,11 @@ class MSCPAgent(GuardedOptimizers, nn.Module):
             if not with_scps:
                 return losses, metrics
 
-            # Eq. 6: advantages V(s_{t+k}, g) - V(s_t, g) (mean of the online heads) and latent
-            # targets phi([s_{t+k} ; s_t]), all stop-gradient; k = 1 and k = h in shared passes
-            with torch.no_grad():
-                xs = torch.cat([x_fast, x_slow, s])
-                vp = self.value_net(self._obs(xs), self._pair(torch.cat([gp, gp, gp]), xs)).float().mean(dim=0)
-                adv_fast, adv_slow = vp[:b] - vp[2 * b :], vp[b : 2 * b] - vp[2 * b :]
-                z = self.value_net.goal_rep(self._pair(torch.cat([x_fast, x_slow]), torch.cat([s, s]))).float()
-                z_fast, z_slow = z[:b], z[b:]
-
-            gp_s = self._pair(gp, s)
+            t = self.scp_targets(tb)  # Eq. 6's advantages and latent targets, stop-gradient
+            gp_s = self.pair_input(gp, s)
             for name, planner, z_k, adv in (
-                ("slow", self.slow_scp, z_slow, adv_slow),
-                ("fast", self.fast_scp, z_fast, adv_fast),
+                ("slow", self.slow_scp, t["z_slow"], t["adv_slow"]),
+                ("fast", self.fast_scp, t["z_fast"], t["adv_fast"]),
             ):
                 mean, log_std = planner(gp_s)
                 mean, log_std = mean.float(), log_std.float()
@@ -385,7 +408,7 @@ class MSCPAgent(GuardedOptimizers, nn.Module):
 
     def trainable_parameters(self) -> list[nn.Parameter]:
         """Every parameter an optimizer steps (the target network excluded)."""
-        return [p for params in self._param_groups.values() for p in params]
+        return [p for params in self.param_groups.values() for p in params]
 
     def pretrain_update(self, batch: Any) -> dict[str, float]:
         """One gradient step of the value and both SCPs (Algorithm 3, lines 4-8), then Polyak.
@@ -406,10 +429,10 @@ class MSCPAgent(GuardedOptimizers, nn.Module):
         # backward even on a non-finite loss: the gradients then carry the NaN, so a
         # data-parallel grad_sync makes every rank skip the same step
         torch.stack(list(losses.values())).sum().backward()
-        groups = {k: p for k, p in self._param_groups.items() if with_scps or k == "value"}
+        groups = {k: p for k, p in self.param_groups.items() if with_scps or k == "value"}
         if self.grad_sync is not None:
             self.grad_sync([p for params in groups.values() for p in params])
-        grad_norms = {f"grad_norm_{k}": _grad_norm(p).to(self.device) for k, p in groups.items()}
+        grad_norms = {f"grad_norm_{k}": gradient_norm(p).to(self.device) for k, p in groups.items()}
         out = self._figures({**losses, **metrics, **grad_norms})  # one device sync for all the figures
         if self._skip_nonfinite(out, [*losses, *grad_norms], "pretraining",
                                 "lower agent.lr, check the dataset for NaN/Inf values, or try --set train.amp=false"):

@@ -49,7 +49,7 @@ from vision_mscp.agents.losses import (
     scp_awr_loss,
     value_loss,
 )
-from vision_mscp.agents.mscp import MSCPAgent, TorchBatch, _grad_norm
+from vision_mscp.agents.mscp import MSCPAgent, TorchBatch, gradient_norm
 from vision_mscp.agents.presets import MethodSpec, update_mode
 from vision_mscp.config import OnlineConfig
 from vision_mscp.errors import UserError
@@ -151,7 +151,7 @@ class OnlineMSCP(GuardedOptimizers, nn.Module):
                 torch.manual_seed(seed)
             # online.policy_encoder: a fresh encoder of pi_l's own, or none (the value's, stop-gradient)
             self.policy_encoder: nn.Module | None = (
-                base._encoder(1, net.encoder_proj_dim, net.mlp_encoder_dims)
+                base.role_encoder(1, net.encoder_proj_dim, net.mlp_encoder_dims)
                 if self.online_cfg.policy_encoder == "own" else None
             )
             in_dim = (self.policy_encoder.out_dim if self.policy_encoder is not None else state_dim) + net.latent_dim
@@ -188,7 +188,7 @@ class OnlineMSCP(GuardedOptimizers, nn.Module):
         return self.base.device
 
     def _groups(self) -> dict[str, list[nn.Parameter]]:
-        return {**self.base._param_groups, **self._own_groups}
+        return {**self.base.param_groups, **self._own_groups}
 
     # ------------------------------------------------------------------ acting
 
@@ -196,20 +196,20 @@ class OnlineMSCP(GuardedOptimizers, nn.Module):
         """[enc_pi(s) ; w], the input of pi_l (float32); enc_pi is the value's encoder, stop-gradient, when
         ``online.policy_encoder`` is "value" (``enc_v``: those features when already computed)."""
         if self.policy_encoder is not None:
-            enc = self.policy_encoder(self.base._obs(s)).float()
+            enc = self.policy_encoder(self.base.obs_input(s)).float()
         elif enc_v is not None:
             enc = enc_v.detach().float()
         else:
             with torch.no_grad():
-                enc = self.base.value_net.state_encoder(self.base._obs(s)).float()
+                enc = self.base.value_net.state_encoder(self.base.obs_input(s)).float()
         return torch.cat([enc, w.float()], dim=-1)
 
     @torch.no_grad()
     def acting_goal(self, s: torch.Tensor, g: torch.Tensor, temperature: float = 0.0) -> torch.Tensor:
         """The latent goal pi_l acts on: the slow SCP's subgoal for (s, g), or phi([g ; s]) (no_slow)."""
         if self.spec.policy_goal == "goal":
-            with self.base._autocast():
-                return self.base.value_net.goal_rep(self.base._pair(g, s)).float()
+            with self.base.autocast():
+                return self.base.value_net.goal_rep(self.base.pair_input(g, s)).float()
         return self.base.plan(s, g, "slow", temperature)
 
     @torch.no_grad()
@@ -220,9 +220,9 @@ class OnlineMSCP(GuardedOptimizers, nn.Module):
         policy's mode (greedy evaluation), otherwise both are sampled with scaled std / logits.
         """
         self.eval()
-        s, g = self.base._as_tensor(obs, "obs"), self.base._as_tensor(goal, "goal")
+        s, g = self.base.as_tensor(obs, "obs"), self.base.as_tensor(goal, "goal")
         w = self.acting_goal(s, g, temperature)
-        with self.base._autocast():
+        with self.base.autocast():
             a = self.policy_head.act(self._policy_features(s, w), temperature)
         a = a.cpu().numpy()
         return a.astype(np.int64) if self.action_spec.kind == "discrete" else a.astype(np.float32)
@@ -243,19 +243,15 @@ class OnlineMSCP(GuardedOptimizers, nn.Module):
         """
         base = self.base
         tb = _cat(*(p[1] for p in parts)) if len(parts) == 2 else parts[0][1]
-        s, s1, g = tb.observations, tb.value_next_observations, tb.value_goals  # s1: s_{t+1}, or s_{t+m} for n-step
-        n = len(tb)
-        with torch.no_grad():
-            vt = base.target_value_net(base._obs(torch.cat([s1, s])), base._pair(torch.cat([g, g]), torch.cat([s1, s])))
-        vt = vt.float()
-        v = base.value_heads(s, g)  # under the caller's autocast, as every online loss
+        next_vt, vt = base.value_targets(tb)  # Eq. 5's targets, as in pretraining
+        v = base.value_heads(tb.observations, tb.value_goals)  # under the caller's autocast, as every online loss
         bounds = base.value_lower_bounds(tb)
         losses, info, start = [], {}, 0
         for name, part, expectile in parts:
             rows = slice(start, start + len(part))
             start += len(part)
             loss, part_info = value_loss(
-                v[:, rows], vt[:, :n][:, rows], vt[:, n:][:, rows], tb.rewards[rows], tb.masks[rows],
+                v[:, rows], next_vt[:, rows], vt[:, rows], tb.rewards[rows], tb.masks[rows],
                 tb.value_discounts[rows], expectile, None if bounds is None else bounds[rows],
             )
             losses.append(loss)
@@ -274,16 +270,10 @@ class OnlineMSCP(GuardedOptimizers, nn.Module):
         fast SCP's mean ("fast_mean") for reuse by the policy's guidance.
         """
         base, cfg = self.base, self.cfg
-        s, gp = tb.observations, tb.planner_goals
-        x_fast, x_slow = tb.targets[1], tb.targets[cfg.slow_horizon]
-        b = len(tb)
-        with torch.no_grad():
-            xs = torch.cat([x_fast, x_slow, s])
-            vp = base.value_net(base._obs(xs), base._pair(torch.cat([gp, gp, gp]), xs)).float().mean(dim=0)
-            adv = {"fast": vp[:b] - vp[2 * b :], "slow": vp[b : 2 * b] - vp[2 * b :]}
-            z = base.value_net.goal_rep(base._pair(torch.cat([x_fast, x_slow]), torch.cat([s, s]))).float()
-            targets = {"fast": z[:b], "slow": z[b:]}
-        gp_s = base._pair(gp, s)
+        t = base.scp_targets(tb)  # Eq. 6's advantages and latent targets, as in pretraining
+        adv = {"fast": t["adv_fast"], "slow": t["adv_slow"]}
+        targets = {"fast": t["z_fast"], "slow": t["z_slow"]}
+        gp_s = base.pair_input(tb.planner_goals, tb.observations)
         losses, info = {}, {}
         shared = {"z_fast": targets["fast"], "z_slow": targets["slow"]}
         for name, planner in (("slow", base.slow_scp), ("fast", base.fast_scp)):
@@ -310,13 +300,13 @@ class OnlineMSCP(GuardedOptimizers, nn.Module):
         s, s1 = tb.observations, tb.next_observations
         with torch.no_grad():
             if self.spec.policy_goal == "subgoal" and self.online_cfg.policy_subgoal == "planner":
-                mean, _ = base.slow_scp(base._pair(tb.planner_goals, s))
+                mean, _ = base.slow_scp(base.pair_input(tb.planner_goals, s))
                 w = length_normalize(mean.float())
                 return w, w
             x = self._policy_goal_frames(tb)
             if x is tb.targets[self.cfg.slow_horizon] and shared is not None and "z_slow" in shared:
-                return shared["z_slow"], base.value_net.goal_rep(base._pair(x, s1)).float()
-            z = base.value_net.goal_rep(base._pair(torch.cat([x, x]), torch.cat([s, s1]))).float()
+                return shared["z_slow"], base.value_net.goal_rep(base.pair_input(x, s1)).float()
+            z = base.value_net.goal_rep(base.pair_input(torch.cat([x, x]), torch.cat([s, s1]))).float()
             return z[: len(tb)], z[len(tb) :]
 
     def _policy_goal_frames(self, tb: TorchBatch) -> torch.Tensor:
@@ -330,7 +320,7 @@ class OnlineMSCP(GuardedOptimizers, nn.Module):
         if not self.online_cfg.policy_goal_rep_grad or planner:
             return w.detach()
         base = self.base
-        return base.value_net.goal_rep(base._pair(self._policy_goal_frames(tb), tb.observations)).float()
+        return base.value_net.goal_rep(base.pair_input(self._policy_goal_frames(tb), tb.observations)).float()
 
     def slow_advantage(self, enc_s: torch.Tensor, enc_s1: torch.Tensor, w: torch.Tensor,
                        z_next: torch.Tensor) -> torch.Tensor:
@@ -353,8 +343,8 @@ class OnlineMSCP(GuardedOptimizers, nn.Module):
             if shared is not None and "fast_mean" in shared:
                 fast_mean, z1 = shared["fast_mean"], shared["z_fast"]
             else:
-                fast_mean = base.fast_scp(base._pair(gp, s))[0].float()
-                z1 = base.value_net.goal_rep(base._pair(s1, s)).float()
+                fast_mean = base.fast_scp(base.pair_input(gp, s))[0].float()
+                z1 = base.value_net.goal_rep(base.pair_input(s1, s)).float()
             r_f = fast_scp_reward(z1, fast_mean)
         loss, adv_fast = self.fast_value_loss_and_advantage(enc_s, w, r_f, policy_rows)
         return loss, adv_fast, r_f
@@ -429,7 +419,7 @@ class OnlineMSCP(GuardedOptimizers, nn.Module):
         losses: dict[str, torch.Tensor] = {}
         metrics: dict[str, torch.Tensor] = {}
         shared = shared_all = None
-        with self.base._autocast():
+        with self.base.autocast():
             if self.tune_value:  # Alg. 2 line 10 (Eq. 5, expectile 0.5 online / 0.7 offline)
                 losses["value_loss"], info = self.value_finetune_loss(parts)
                 metrics.update(info)
@@ -446,8 +436,8 @@ class OnlineMSCP(GuardedOptimizers, nn.Module):
             n_pol = len(policy_tb)
             w_all, z_next_all = self.policy_goal_latents(vf_tb, vf_shared)
             with torch.no_grad():
-                enc_all = self.base.value_net.state_encoder(self.base._obs(vf_tb.observations)).float()
-                enc_s1 = self.base.value_net.state_encoder(self.base._obs(policy_tb.next_observations)).float()
+                enc_all = self.base.value_net.state_encoder(self.base.obs_input(vf_tb.observations)).float()
+                enc_s1 = self.base.value_net.state_encoder(self.base.obs_input(policy_tb.next_observations)).float()
             w, z_next, enc_s = w_all[:n_pol], z_next_all[:n_pol], enc_all[:n_pol]
             # Alg. 2 line 11 (Eq. 11) on V_f's rows, and A_f of the policy's
             losses["fast_value_loss"], adv_fast_all, r_f_all = self.fast_guidance(vf_tb, enc_all, w_all, vf_shared,
@@ -481,7 +471,7 @@ class OnlineMSCP(GuardedOptimizers, nn.Module):
         These are the full update's quantities for a batch whose planner goal is the episode's last frame.
         """
         base = self.base
-        obs = base._as_tensor(frames, "frames")
+        obs = base.as_tensor(frames, "frames")
         n = len(obs) - 1
         if n < 1:
             raise ValueError("an episode needs two or more frames to hold a transition")
@@ -491,16 +481,16 @@ class OnlineMSCP(GuardedOptimizers, nn.Module):
         goal = obs[n].expand(n, *obs.shape[1:])
         out: dict[str, list[torch.Tensor]] = {"features": [], "goal_latent": [], "slow_advantage": [],
                                               "fast_reward": []}
-        with base._autocast():
-            enc_all = torch.cat([base.value_net.state_encoder(base._obs(obs[a : a + chunk])).float()
+        with base.autocast():
+            enc_all = torch.cat([base.value_net.state_encoder(base.obs_input(obs[a : a + chunk])).float()
                                  for a in range(0, n + 1, chunk)])
             for a in range(0, n, chunk):
                 b = min(a + chunk, n)
                 s, s1, x, g = obs[a:b], obs[a + 1 : b + 1], sub[a:b], goal[a:b]
                 m = len(s)
-                z = base.value_net.goal_rep(base._pair(torch.cat([x, x, s1]), torch.cat([s, s1, s]))).float()
+                z = base.value_net.goal_rep(base.pair_input(torch.cat([x, x, s1]), torch.cat([s, s1, s]))).float()
                 w, z_next, z1 = z[:m], z[m : 2 * m], z[2 * m :]
-                fast_mean = base.fast_scp(base._pair(g, s))[0].float()
+                fast_mean = base.fast_scp(base.pair_input(g, s))[0].float()
                 out["features"].append(enc_all[a:b])
                 out["goal_latent"].append(w)
                 out["slow_advantage"].append(self.slow_advantage(enc_all[a:b], enc_all[a + 1 : b + 1], w, z_next))
@@ -539,7 +529,7 @@ class OnlineMSCP(GuardedOptimizers, nn.Module):
         losses, metrics = self.latent_losses(tb)
         torch.stack(list(losses.values())).sum().backward()
         groups = {k: self._own_groups[k] for k in names}
-        grad_norms = {f"grad_norm_{k}": _grad_norm(p).to(dev) for k, p in groups.items()}
+        grad_norms = {f"grad_norm_{k}": gradient_norm(p).to(dev) for k, p in groups.items()}
         out = self._figures({**losses, **metrics, **grad_norms})
         if self._skip_nonfinite(out, [*losses, *grad_norms], "online (latent)", "lower agent.lr"):
             return out
@@ -585,7 +575,7 @@ class OnlineMSCP(GuardedOptimizers, nn.Module):
         active_params = [p for k in self.active for p in groups[k]]
         if base.grad_sync is not None:
             base.grad_sync(active_params)
-        grad_norms = {f"grad_norm_{k}": _grad_norm(groups[k]).to(self.device) for k in self.active}
+        grad_norms = {f"grad_norm_{k}": gradient_norm(groups[k]).to(self.device) for k in self.active}
         out = self._figures({**losses, **metrics, **grad_norms})  # one device sync for all the figures
         if self._skip_nonfinite(out, [*losses, *grad_norms], "online",
                                 "lower agent.lr or check the data for NaN/Inf values"):
