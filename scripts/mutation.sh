@@ -14,12 +14,15 @@
 #
 #   group     mutates                           tests it may run (edit GROUP_TESTS below when tests move)
 #   atomic    vision_mscp/atomic.py             test_atomic, test_wiring, test_dataset
-#   sampler   vision_mscp/data/sampler.py       test_sampler, test_wiring, test_value_targets, test_replay
-#   replay    vision_mscp/data/replay.py        test_replay, test_wiring
-#   evaluate  vision_mscp/training/evaluate.py  test_wiring, test_ceilings, test_online (its evaluation tests)
+#   sampler   vision_mscp/data/sampler.py       test_sampler, test_mutants_sampler, test_wiring, test_value_targets,
+#                                               test_replay
+#   replay    vision_mscp/data/replay.py        test_replay, test_mutants_replay, test_wiring
+#   evaluate  vision_mscp/training/evaluate.py  test_wiring, test_mutants_evaluate, test_ceilings, test_online (its
+#                                               evaluation tests)
 #   agents    vision_mscp/agents/*.py           test_losses, test_agent, test_wiring, test_value_targets,
 #                                               test_online without its end-to-end runs (they retrain a maze
 #                                               agent per mutant; the unit tests reach the same functions)
+#   The test_mutants_*.py files hold the tests written for a group's survivors.
 #
 # RUN (from the repository root)
 #   .venv/bin/pip install -e '.[mutation]'     # mutmut, once (pyproject's optional extra)
@@ -86,9 +89,10 @@ ONLINE_E2E=(  # test_online's end-to-end runs: each collects and pretrains a maz
 )
 declare -A GROUP_TESTS=(
     [atomic]="tests/test_atomic.py tests/test_wiring.py tests/test_dataset.py"
-    [sampler]="tests/test_sampler.py tests/test_wiring.py tests/test_value_targets.py tests/test_replay.py"
-    [replay]="tests/test_replay.py tests/test_wiring.py"
-    [evaluate]="tests/test_wiring.py tests/test_ceilings.py
+    [sampler]="tests/test_sampler.py tests/test_mutants_sampler.py tests/test_wiring.py tests/test_value_targets.py
+               tests/test_replay.py"
+    [replay]="tests/test_replay.py tests/test_mutants_replay.py tests/test_wiring.py"
+    [evaluate]="tests/test_wiring.py tests/test_mutants_evaluate.py tests/test_ceilings.py
                 tests/test_online.py::test_evaluation_protocol_with_oracle_and_random_policies
                 tests/test_online.py::test_random_moves_replace_five_percent_of_the_actions"
     [agents]="tests/test_losses.py tests/test_agent.py tests/test_wiring.py tests/test_value_targets.py
