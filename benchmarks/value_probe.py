@@ -105,7 +105,8 @@ def main() -> None:
     cfg = load_config(args.config, [*args.set, "agent.scp_update_every=1000000000"])
     ds = open_dataset(args.data)
     distribution = ds.info.get("extra", {}).get("collect", {}).get("distribution", "easy")
-    sampler = GoalSampler.from_dataset(ds, **cfg.goal_sampler_kwargs(), seed=cfg.train.seed)
+    sampler = GoalSampler.from_dataset(ds, **cfg.goal_sampler_kwargs(), seed=cfg.train.seed,
+                                       with_previous=cfg.agent.next_frame_coef > 0)
     agent = MSCPAgent.from_config(cfg, obs_shape=ds.frame_shape)
     train_seeds = np.unique(np.asarray(ds.sidecar("level_id")))[:10]
     splits = {

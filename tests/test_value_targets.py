@@ -11,6 +11,7 @@ from vision_mscp.agents.mscp import MSCPAgent
 from vision_mscp.config import AgentConfig, NetworkConfig
 from vision_mscp.data.dataset import EpisodeIndex
 from vision_mscp.data.sampler import GoalSampler, truncated_geometric
+from vision_mscp.errors import UserError
 
 GAMMA = 0.9
 
@@ -100,3 +101,55 @@ def test_the_agent_passes_the_bounds_to_eq5_only_when_asked(on, monkeypatch):
         np.testing.assert_allclose(seen[0].cpu().numpy(), batch.value_bounds)
     else:
         assert seen[0] is None
+
+
+# ----------------------------------------------------------------------------- agent.next_frame_coef
+
+
+def test_the_contrast_scores_the_next_frame_over_the_batch_and_the_frames_around_it():
+    from vision_mscp.agents.losses import next_frame_contrast_loss
+
+    keys = torch.eye(4)
+    no = torch.zeros(4, dtype=torch.bool)
+    # queries equal to their own next frame's key: every row right, a loss near 0 (logits 10 against 0)
+    loss, acc = next_frame_contrast_loss(keys.clone(), keys, keys.roll(1, 0), keys.roll(2, 0), no, no, 0.1)
+    assert acc.item() == 1.0
+    assert loss.item() == pytest.approx(float(np.log(1 + 5 * np.exp(-10.0))), rel=2e-3)
+    # a query that points at s_t's key: wrong, unless s_t shows the same frame as s_{t+1} (then left out)
+    q = keys.roll(1, 0)
+    _, acc = next_frame_contrast_loss(q, keys, keys.roll(1, 0), keys.roll(2, 0), no, no, 0.1)
+    assert acc.item() == 0.0
+    loss_masked, _ = next_frame_contrast_loss(keys.clone(), keys, keys, keys.roll(2, 0),
+                                              torch.ones(4, dtype=torch.bool), no, 0.1)
+    assert loss_masked.item() == pytest.approx(float(np.log(1 + 4 * np.exp(-10.0))), rel=2e-3)
+
+
+def test_samplers_with_previous_gather_the_frame_before_within_the_episode():
+    frames = np.arange(38, dtype=np.float32)[:, None]
+    s = GoalSampler(frames, EpisodeIndex(np.array([0, 11, 17]), np.array([11, 17, 38])), seed=0, with_previous=True)
+    b = s.sample(4000)
+    starts = np.isin(b.idx, [0, 11, 17])
+    assert (b.previous_idx[starts] == b.idx[starts]).all() and starts.any()
+    assert (b.previous_idx[~starts] == b.idx[~starts] - 1).all()
+    np.testing.assert_array_equal(b.previous_observations[:, 0], frames[b.previous_idx, 0])
+    assert GoalSampler(frames, EpisodeIndex(np.array([0]), np.array([38])), seed=0).sample(4).previous_observations is None
+
+
+def test_the_contrast_trains_the_state_encoder_and_phi_only_when_its_coefficient_is_positive():
+    net = NetworkConfig(value_hidden_dims=(16,), scp_hidden_dims=(16,), goal_rep_mlp_dims=(16,), mlp_encoder_dims=(8,))
+    off = MSCPAgent((1,), net, AgentConfig(discount=GAMMA), seed=0)
+    on = MSCPAgent((1,), net, AgentConfig(discount=GAMMA, next_frame_coef=1.0), seed=0)
+    assert off.next_frame_head is None and on.next_frame_head is not None
+    assert set(off.state_dict()) < set(on.state_dict())  # runs without the option load as before
+    frames = np.cumsum(np.random.default_rng(0).normal(size=(38, 1)), axis=0).astype(np.float32)
+    s = GoalSampler(frames, EpisodeIndex(np.array([0, 11, 17]), np.array([11, 17, 38])), seed=0, with_previous=True)
+    tb = on.batch_to_torch(s.sample(16, ks=on.target_offsets))
+    loss, _ = on.next_frame_loss(tb)
+    loss.backward()
+    for module in (on.value_net.state_encoder, on.value_net.goal_rep, on.next_frame_head):
+        assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in module.parameters()), module
+    out = on.pretrain_update(s.sample(16, ks=on.target_offsets))
+    assert out["next_frame_loss"] > 0 and out["skipped"] == 0.0
+    with pytest.raises(UserError, match="previous_observations"):
+        plain = GoalSampler(frames, EpisodeIndex(np.array([0, 11, 17]), np.array([11, 17, 38])), seed=0)
+        on.pretrain_update(plain.sample(16, ks=on.target_offsets))

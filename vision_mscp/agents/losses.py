@@ -138,6 +138,34 @@ def policy_awr_loss(
     return -(weights * log_prob).mean(), weights
 
 
+def next_frame_contrast_loss(
+    query: torch.Tensor,
+    next_keys: torch.Tensor,
+    current_keys: torch.Tensor,
+    previous_keys: torch.Tensor,
+    current_is_next: torch.Tensor,
+    previous_is_next: torch.Tensor,
+    temperature: float = 0.1,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """InfoNCE that picks s_{t+1} out of the batch's next frames and the two frames around it (not in the paper).
+
+    Row i's query (from [enc(s_t) ; phi([x ; s_t])], x a frame ahead on the path) must score its own next
+    frame's key above every other row's next frame (easy negatives: other places and levels) and above
+    s_t's and s_{t-1}'s keys (hard negatives: where the agent was, one move away). A hard negative that
+    shows the same frame as s_{t+1} (a blocked move, a step back) is left out. Cosine scores over
+    ``temperature``; the keys carry gradient, so the state encoder cannot collapse to a constant.
+    All tensors (B, D) but the masks (B,). Returns (loss, accuracy of the argmax).
+    """
+    q = torch.nn.functional.normalize(query, dim=-1)
+    k1, k0, km = (torch.nn.functional.normalize(k, dim=-1) for k in (next_keys, current_keys, previous_keys))
+    hard = torch.stack([(q * k0).sum(-1).masked_fill(current_is_next, float("-inf")),
+                        (q * km).sum(-1).masked_fill(previous_is_next, float("-inf"))], dim=1)
+    logits = torch.cat([q @ k1.T, hard], dim=1) / temperature
+    target = torch.arange(len(q), device=q.device)
+    loss = torch.nn.functional.cross_entropy(logits, target)
+    return loss, (logits.argmax(dim=1) == target).float().mean().detach()
+
+
 @torch.no_grad()
 def polyak_update(target: nn.Module, source: nn.Module, rate: float = 0.005) -> None:
     """target <- rate * source + (1 - rate) * target, for every parameter (Algorithm 3, line 8).

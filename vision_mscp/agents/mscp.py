@@ -32,11 +32,12 @@ import torch
 from torch import nn
 
 from vision_mscp.agents.guard import GuardedOptimizers, NonFiniteLossError  # noqa: F401 (re-exported)
-from vision_mscp.agents.losses import polyak_update, scp_awr_loss, value_loss
+from vision_mscp.agents.losses import next_frame_contrast_loss, polyak_update, scp_awr_loss, value_loss
 from vision_mscp.config import AgentConfig, NetworkConfig, PretrainConfig, resolve_device
 from vision_mscp.errors import UserError
 from vision_mscp.nets.encoders import frames_to_input, make_encoder
 from vision_mscp.nets.heads import (
+    MLP,
     GaussianSCP,
     GoalConditionedValue,
     GoalRepresentation,
@@ -86,6 +87,8 @@ class TorchBatch:
     """The value target's bootstrap state (None: ``next_observations``, the one-step target's)."""
     value_bounds: torch.Tensor | None = None
     """(B,) the recorded path's lower bounds of V(s_t, g) (the sampler's ``value_bounds``), or None."""
+    previous_observations: torch.Tensor | None = None
+    """s_{t-1} (s_t at an episode's start), for ``agent.next_frame_coef``; None when not sampled."""
 
     def __post_init__(self) -> None:
         if self.value_next_observations is None:
@@ -160,6 +163,11 @@ class MSCPAgent(GuardedOptimizers, nn.Module):
             self.value_net = self._build_value()
             self.slow_scp = self._build_planner()
             self.fast_scp = self._build_planner()
+            # agent.next_frame_coef: the contrast's query head over [enc_v(s_t) ; phi([s_{t+h} ; s_t])]
+            self.next_frame_head: nn.Module | None = None
+            if self.cfg.next_frame_coef > 0:
+                enc_dim = self.value_net.state_encoder.out_dim
+                self.next_frame_head = MLP(enc_dim + self.net_cfg.latent_dim, (enc_dim,), enc_dim)
         self.target_value_net = copy.deepcopy(self.value_net).requires_grad_(False)
         self.to(self.device)
         if self.channels_last:
@@ -169,7 +177,8 @@ class MSCPAgent(GuardedOptimizers, nn.Module):
                 m.compile()
 
         self.param_groups: dict[str, list[nn.Parameter]] = {
-            "value": list(self.value_net.parameters()),
+            "value": [*self.value_net.parameters(),
+                      *(self.next_frame_head.parameters() if self.next_frame_head is not None else ())],
             "slow_scp": list(self.slow_scp.parameters()),
             "fast_scp": list(self.fast_scp.parameters()),
         }
@@ -263,6 +272,7 @@ class MSCPAgent(GuardedOptimizers, nn.Module):
         if discounts is None:  # a one-step batch built by hand (tests, benchmarks)
             discounts = np.full(len(batch.rewards), self.cfg.discount, np.float32)
         bounds = getattr(batch, "value_bounds", None)
+        previous = getattr(batch, "previous_observations", None)
         return TorchBatch(
             observations=self.as_tensor(batch.observations, "batch.observations"),
             next_observations=next_obs,
@@ -270,6 +280,8 @@ class MSCPAgent(GuardedOptimizers, nn.Module):
                                      else self.as_tensor(value_next, "batch.value_next_observations")),
             value_discounts=vec(discounts),
             value_bounds=vec(bounds) if bounds is not None else None,
+            previous_observations=(self.as_tensor(previous, "batch.previous_observations")
+                                   if previous is not None else None),
             value_goals=self.as_tensor(batch.value_goals, "batch.value_goals"),
             rewards=vec(batch.rewards),
             masks=vec(batch.masks),
@@ -352,6 +364,21 @@ class MSCPAgent(GuardedOptimizers, nn.Module):
         return {"adv_fast": vp[:b] - vp[2 * b :], "adv_slow": vp[b : 2 * b] - vp[2 * b :], "z_fast": z[:b],
                 "z_slow": z[b:]}
 
+    def next_frame_loss(self, tb: TorchBatch) -> tuple[torch.Tensor, torch.Tensor]:
+        """The contrast of ``agent.next_frame_coef`` (not in the paper): (loss, accuracy), with gradient into the
+        value's state encoder, phi and the query head. The subgoal frame is s_{min(t+h, g)}."""
+        if self.next_frame_head is None or tb.previous_observations is None:
+            raise UserError("agent.next_frame_coef > 0 needs batches with previous_observations "
+                            "(GoalSampler(..., with_previous=True))")
+        s, s1, sp, x = tb.observations, tb.next_observations, tb.previous_observations, tb.targets[self.cfg.slow_horizon]
+        b = len(tb)
+        e = self.value_net.state_encoder(self.obs_input(torch.cat([s, s1, sp]))).float()
+        phi = self.value_net.goal_rep(self.pair_input(x, s)).float()
+        query = self.next_frame_head(torch.cat([e[:b], phi], dim=-1)).float()
+        current_is_next = (s1 == s).flatten(1).all(dim=1)
+        previous_is_next = (sp == s1).flatten(1).all(dim=1)
+        return next_frame_contrast_loss(query, e[b : 2 * b], e[:b], e[2 * b :], current_is_next, previous_is_next)
+
     # ------------------------------------------------------------------ pretraining
 
     def value_lower_bounds(self, tb: TorchBatch) -> torch.Tensor | None:
@@ -382,6 +409,9 @@ class MSCPAgent(GuardedOptimizers, nn.Module):
             )
             losses = {"value_loss": v_loss}
             metrics = dict(v_info)
+            if cfg.next_frame_coef > 0:  # not in the paper: phi and enc_v must tell which frame comes next
+                nf_loss, metrics["next_frame_acc"] = self.next_frame_loss(tb)
+                losses["next_frame_loss"] = cfg.next_frame_coef * nf_loss
             # per-dimension spread of phi([g ; s]) over the value goals; a fall signals a collapsing
             # representation (it can fall for a while and recover; docs/algorithm.md, "Networks")
             metrics["goal_rep_std"] = phi_g.detach().float().std(dim=0).mean()

@@ -522,7 +522,8 @@ class OnlineMSCP(GuardedOptimizers, nn.Module):
         dev = self.device
         tb = {k: torch.as_tensor(np.asarray(v)).to(dev) for k, v in batch.items()}
         tb["actions"] = tb["actions"].to(torch.int64 if self.action_spec.kind == "discrete" else torch.float32)
-        self.train()
+        self.policy_head.train()  # only the two heads step (walking the frozen CNNs' modules costs more than the MLPs)
+        self.fast_value.train()
         names = ["policy", "fast_value"]
         for k in names:
             self.optimizers[k].zero_grad(set_to_none=True)

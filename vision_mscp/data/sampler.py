@@ -48,6 +48,8 @@ class GoalBatch:
     """Where the value target bootstraps: ``next_idx`` unless ``value_n_step`` > 1."""
     value_discounts: np.ndarray | None = None
     """gamma^m for the value target's bootstrap (gamma when ``value_n_step`` is 1)."""
+    previous_idx: np.ndarray | None = None
+    """max(t - 1, the episode's first frame): filled by samplers made ``with_previous``."""
     value_bounds: np.ndarray | None = None
     """Lower bound of V(s_t, g) from the recorded path: -(1 - gamma^k) / (1 - gamma) for a goal k frames
     ahead in the same episode, else -1 / (1 - gamma)."""
@@ -57,6 +59,7 @@ class GoalBatch:
     value_goals: np.ndarray | None = None
     planner_goals: np.ndarray | None = None
     targets: dict[int, np.ndarray] = field(default_factory=dict)
+    previous_observations: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.idx)
@@ -91,6 +94,8 @@ class GoalSampler:
         future_offset: "clipped_geometric" (the references': Geometric(1 - gamma), clipped to the
             episode's last frame) or "truncated_geometric" (the same law conditioned on landing
             inside the episode).
+        with_previous: also gather s_{t-1} (s_t at an episode's first frame), for
+            ``agent.next_frame_coef``'s contrast.
     """
 
     def __init__(
@@ -104,6 +109,7 @@ class GoalSampler:
         seed: int | None = 0,
         value_n_step: int = 1,
         future_offset: str = "clipped_geometric",
+        with_previous: bool = False,
     ):
         if future_offset not in FUTURE_OFFSETS:
             raise ValueError(f"future_offset must be one of {FUTURE_OFFSETS}, got {future_offset!r}")
@@ -116,6 +122,7 @@ class GoalSampler:
         self.frames = frames
         self.value_n_step = int(value_n_step)
         self.future_offset = future_offset
+        self.with_previous = bool(with_previous)
         self.gamma = float(gamma)
         self.p_current, self.p_future, self.p_random = float(p_current), float(p_future), float(p_random)
         self.rng = np.random.default_rng(seed)
@@ -130,7 +137,8 @@ class GoalSampler:
         """(Re)index the episodes, e.g. after a replay buffer has grown."""
         self.num_frames = int(num_frames)
         self.episodes = episodes
-        _, self.last_of = episodes.per_frame(self.num_frames)
+        episode_of, self.last_of = episodes.per_frame(self.num_frames)
+        self.first_of = np.asarray(episodes.starts)[episode_of] if len(episode_of) else episode_of
         # frames with a successor in their episode: t < last frame of the episode
         self.valid_idx = np.flatnonzero(np.arange(self.num_frames) < self.last_of)
         if len(self.valid_idx) == 0:
@@ -218,4 +226,7 @@ class GoalSampler:
         b.value_next_observations = (
             b.next_observations if self.value_n_step == 1 else self.gather(b.value_next_idx)
         )
+        if self.with_previous:
+            b.previous_idx = np.maximum(b.idx - 1, self.first_of[b.idx])
+            b.previous_observations = self.gather(b.previous_idx)
         return b

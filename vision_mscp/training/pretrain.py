@@ -163,7 +163,8 @@ def pretrain(
     seed_everything(cfg.train.seed + dinfo.rank)
     try:
         sampler = GoalSampler(
-            observations, dataset.episodes, **cfg.goal_sampler_kwargs(), seed=cfg.train.seed * 1000 + dinfo.rank
+            observations, dataset.episodes, **cfg.goal_sampler_kwargs(), seed=cfg.train.seed * 1000 + dinfo.rank,
+            with_previous=cfg.agent.next_frame_coef > 0,
         )
     except ValueError as exc:
         raise UserError(f"{dataset.root}: {exc}; pretraining needs episodes of two frames or more") from None
