@@ -19,9 +19,10 @@
 #   replay    vision_mscp/data/replay.py        test_replay, test_mutants_replay, test_wiring
 #   evaluate  vision_mscp/training/evaluate.py  test_wiring, test_mutants_evaluate, test_ceilings, test_online (its
 #                                               evaluation tests)
-#   agents    vision_mscp/agents/*.py           test_losses, test_agent, test_wiring, test_value_targets,
-#                                               test_online without its end-to-end runs (they retrain a maze
-#                                               agent per mutant; the unit tests reach the same functions)
+#   agents    vision_mscp/agents/*.py           test_losses, test_agent, test_mutants_agents, test_wiring,
+#                                               test_value_targets, test_online and test_latent_online without
+#                                               their end-to-end runs (they collect and pretrain a maze agent
+#                                               per mutant; the unit tests reach the same functions)
 #   The test_mutants_*.py files hold the tests written for a group's survivors.
 #
 # RUN (from the repository root)
@@ -87,6 +88,11 @@ ONLINE_E2E=(  # test_online's end-to-end runs: each collects and pretrains a maz
     test_cli_online_then_evaluate_json test_state_pointmaze_runs_with_a_tanh_gaussian_policy
     test_evaluation_protocol_with_oracle_and_random_policies
 )
+LATENT_E2E=(  # test_latent_online's end-to-end runs, for the same reason
+    test_the_latent_loop_trains_the_policy_and_keeps_the_pretrained_networks
+    test_an_interrupted_latent_run_resumes_to_the_uninterrupted_one
+    test_methods_without_a_pretrained_trunk_run_the_full_update test_the_latent_mode_needs_a_pretrained_run
+)
 declare -A GROUP_TESTS=(
     [atomic]="tests/test_atomic.py tests/test_wiring.py tests/test_dataset.py"
     [sampler]="tests/test_sampler.py tests/test_mutants_sampler.py tests/test_wiring.py tests/test_value_targets.py
@@ -95,8 +101,10 @@ declare -A GROUP_TESTS=(
     [evaluate]="tests/test_wiring.py tests/test_mutants_evaluate.py tests/test_ceilings.py
                 tests/test_online.py::test_evaluation_protocol_with_oracle_and_random_policies
                 tests/test_online.py::test_random_moves_replace_five_percent_of_the_actions"
-    [agents]="tests/test_losses.py tests/test_agent.py tests/test_wiring.py tests/test_value_targets.py
-              tests/test_online.py $(printf -- '--deselect tests/test_online.py::%s ' "${ONLINE_E2E[@]}")"
+    [agents]="tests/test_losses.py tests/test_agent.py tests/test_mutants_agents.py tests/test_wiring.py
+              tests/test_value_targets.py
+              tests/test_online.py $(printf -- '--deselect tests/test_online.py::%s ' "${ONLINE_E2E[@]}")
+              tests/test_latent_online.py $(printf -- '--deselect tests/test_latent_online.py::%s ' "${LATENT_E2E[@]}")"
 )
 
 usage() { sed -n '2,/^set -euo/p' "$0" | sed '$d' | sed 's/^# \{0,1\}//'; }
