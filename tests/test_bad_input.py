@@ -196,6 +196,13 @@ def _cases(w: Path) -> list[tuple[str, str, list[str], str]]:
         ("online --pretrained a payload", ["online", "--config", str(ROOT / "configs/online_procgen_maze_cpu.yaml"),
                                            "--pretrained", w / "pre_payload", "--out", w / "run", "-q"],
          w / "pre_payload" / "model.pt"),
+        ("online with a NaN learning rate", ["online", "--config", str(ROOT / "configs/online_procgen_maze_cpu.yaml"),
+                                            "--pretrained", w / "pre", "--out", w / "run", "-q", "--set",
+                                            "agent.lr=nan"], "agent.lr=nan"),
+        ("online with an infinite fast coefficient", ["online", "--config",
+                                                      str(ROOT / "configs/online_procgen_maze_cpu.yaml"), "--pretrained",
+                                                      w / "pre", "--out", w / "run", "-q", "--set",
+                                                      "agent.fast_coef=inf"], "agent.fast_coef"),
         ("experiment --out a folder of someone's", ["experiment", w / "exp.yaml", "--seeds", "1", "--out", w / "mine",
                                                     "-q"], w / "mine"),
     ]

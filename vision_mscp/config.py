@@ -12,6 +12,7 @@ Procgen maze, Table 6). An unknown key, a value of the wrong type or an invalid 
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import random
 import typing
@@ -440,13 +441,17 @@ def _coerce(value: Any, tp: Any, key: str, source: str) -> Any:
         if isinstance(value, bool):
             raise bad()
         if isinstance(value, (int, float)):
-            return float(value)
-        if isinstance(value, str):  # PyYAML reads "3e-4" (no dot) as a string
+            number = float(value)
+        elif isinstance(value, str):  # PyYAML reads "3e-4" (no dot) as a string
             try:
-                return float(value)
+                number = float(value)
             except ValueError:
                 raise bad() from None
-        raise bad()
+        else:
+            raise bad()
+        if not math.isfinite(number):  # no key takes NaN or an infinity; torch would fail later, mid-run
+            raise UserError(f"{source}: {key} must be a finite number, got {value!r}; fix the value")
+        return number
     if tp is str:
         if isinstance(value, str):
             return value
