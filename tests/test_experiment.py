@@ -29,6 +29,7 @@ from vision_mscp.training.experiment import (
     parse_seeds,
     plan_jobs,
     prepare_experiment_dir,
+    prepare_manifest,
     results_csv,
     run_experiment,
     write_report,
@@ -409,6 +410,10 @@ def test_cli_dry_run_and_report_only(tmp_path, capsys):
     assert not (tmp_path / "out").exists()  # a dry run writes nothing
     fake_online_run(tmp_path / "out/online/mscp/seed_0", 0.5, 0.25)
     args = parser.parse_args(["experiment", str(path), "--out", str(tmp_path / "out"), "--report-only"])
+    with pytest.raises(UserError, match="not a vision-mscp experiment folder"):  # a folder the runner never ran in
+        args.func(args)
+    assert not (tmp_path / "out/results.md").exists()
+    prepare_manifest(tmp_path / "out", [])
     assert args.func(args) == 0
     assert "| tiny-TRAIN | 50.0 |" in (tmp_path / "out/results.md").read_text()
     args = parser.parse_args(["experiment", str(path), "--out", str(tmp_path / "out")])

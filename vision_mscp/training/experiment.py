@@ -1228,6 +1228,9 @@ def cmd_experiment(args) -> int:
     exp = load_experiment(args.experiment)
     out = Path(args.out).resolve()
     if args.report_only:
+        if not out.is_dir() or (read_manifest(out) is None and not _legacy_experiment(out)):
+            raise UserError(f"{out}: not a vision-mscp experiment folder (no {MANIFEST_FILE}); --report-only rewrites "
+                            "the report of a folder an experiment ran in (nothing was written)")
         seeds = parse_seeds(args.seeds) if args.seeds else _load_records(out).get("seeds", [])
         expected = plan_jobs(exp, out, seeds) if seeds else []
         for p in write_report(exp, out, expected):
