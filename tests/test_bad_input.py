@@ -277,3 +277,38 @@ def test_pretraining_onto_a_full_disk_is_one_line_and_resumes_from_the_last_chec
     monkeypatch.setattr(checkpoint_mod.torch, "save", real_save)
     assert vision_mscp_main([*argv, "--resume"]) == 0
     assert json.loads((run / "summary.json").read_text())["finished"]
+
+
+def test_online_onto_a_full_disk_is_one_line_and_resumes_from_the_last_checkpoint(corpus, tmp_path, capsys,
+                                                                                   monkeypatch):
+    from collections import namedtuple
+
+    from vision_mscp.training import checkpoint as checkpoint_mod
+    from vision_mscp.training.checkpoint import list_checkpoints
+
+    real_save, calls = torch.save, []
+
+    def save_until_full(obj, f, *a, **k):
+        calls.append(f)
+        if len(calls) >= 2:  # the first checkpoint is written, the next write finds the disk full
+            raise RuntimeError("PytorchStreamWriter failed writing file data/0: file write failed")
+        return real_save(obj, f, *a, **k)
+
+    usage = namedtuple("usage", "total used free")
+    monkeypatch.setattr(checkpoint_mod.torch, "save", save_until_full)
+    monkeypatch.setattr(checkpoint_mod.shutil, "disk_usage", lambda p: usage(1 << 30, (1 << 30) - 4096, 4096))
+    run = tmp_path / "online"
+    sets = ["online.num_levels=2", "online.num_envs=2", "online.env_steps=32", "online.warmup_steps=4",
+            "online.batch_size=8", "online.update_ratio=1", "online.eval_every=0", "online.eval_episodes=2",
+            "online.eval_num_envs=2", "online.log_every=16", "online.checkpoint_every=16", "online.max_episode_steps=8"]
+    argv = ["online", "--config", str(ROOT / "configs/online_procgen_maze_cpu.yaml"), "--pretrained",
+            str(corpus / "pre"), "--out", str(run), "-q", *[x for kv in sets for x in ("--set", kv)]]
+    assert vision_mscp_main(argv) == 1
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and "no space left on the device" in lines[0], lines
+    assert f"vision-mscp online --out {run} --resume" in lines[0]
+    assert len(list_checkpoints(run)) == 1
+    assert not [p for p in (run / "checkpoints").iterdir() if p.name.startswith(".tmp-")]
+    monkeypatch.setattr(checkpoint_mod.torch, "save", real_save)
+    assert vision_mscp_main(["online", "--out", str(run), "--resume", "-q"]) == 0
+    assert json.loads((run / "summary.json").read_text())["finished"]

@@ -26,6 +26,7 @@ saved, so their running episodes restart (the replay is kept).
 
 from __future__ import annotations
 
+import errno
 import json
 import math
 import os
@@ -479,7 +480,13 @@ def cmd_online(args) -> int:
         cfg = load_config(saved, overrides)
     else:
         cfg = build_online_config(args.config, args.pretrained, overrides)
-    summary = online(cfg, args.out, pretrained=args.pretrained, resume=args.resume, progress=not args.quiet)
+    try:
+        summary = online(cfg, args.out, pretrained=args.pretrained, resume=args.resume, progress=not args.quiet)
+    except OSError as exc:
+        if exc.errno != errno.ENOSPC:
+            raise
+        raise UserError(f"{exc.filename or args.out}: no space left on the device; free some space and continue with "
+                        f"vision-mscp online --out {args.out} --resume (the last checkpoint is intact)") from None
     if summary.get("already_finished"):
         print(f"{args.out}: online run already finished at {summary['env_steps']} env steps; nothing to do (to go "
               f"further, resume with --set online.env_steps=N, N > {summary['env_steps']})")
