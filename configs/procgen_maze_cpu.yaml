@@ -1,4 +1,4 @@
-# MSCP pretraining that finishes in about 20 minutes on 2 CPU cores (no GPU), and still learns
+# MSCP pretraining that finishes in about 40 minutes on 2 CPU cores (no GPU), and still learns
 # the maze: small mazes (5..9 cells, --distribution small), 50 training levels, 64x64 frames.
 # Data: data-tools collect --env vision_mscp/ProcgenMaze-v0 --distribution small --levels 50
 #       --episodes 500 --max-steps 100 --policy noisy-oracle --format dataset --out DATA
@@ -8,6 +8,8 @@ data:
   p_current: 0.2          # value goal = the current state (docs/algorithm.md)
   p_future: 0.5           # value goal = a future state of the same episode, geometric offset
   p_random: 0.3           # value goal = a random dataset state
+  future_offset: truncated_geometric  # not the references': a future goal's geometric offset is drawn inside the
+                                  # episode instead of clipped to its last frame (63% of future goals, gamma 0.99, 100 steps)
 
 network:
   pixel_encoder: impala_small     # IMPALA (16, 32, 32) with 1 residual block a stack: ~2x cheaper
@@ -29,15 +31,20 @@ agent:
   target_update_rate: 0.005       # Polyak rate (as the references)
   lr: 1.0e-3                      # above the paper's 3e-4: the run is 100x shorter. Value-only probes
                                   # (benchmarks/value_probe.py): 1e-3 learned the walls fastest of 5e-4, 1e-3, 2e-3
-  scp_update_every: 8             # the SCPs (Eq. 6) on every 8th step, the value (Eq. 5) on every step:
-                                  # the value is what learns slowly, and an SCP update costs more than a value one
+  scp_update_every: 2             # the SCPs (Eq. 6) on every 2nd step, the value (Eq. 5) on every step: an SCP update
+                                  # costs more than a value one. Every 8th step left the SCPs undertrained: 1,500 more SCP
+                                  # steps took the slow-SCP ceiling from 20%/10% to 44%/38% (docs/benchmarks.md)
+  trajectory_value_bound: true    # not in the paper: V(s, g) >= the recorded path's discounted length (docs/algorithm.md);
+                                  # test Spearman 0.45 -> 0.82 at step 3,000 of the previous recipe
+  next_frame_coef: 1.0            # not in the paper: a next-frame contrast on the value's state encoder and phi; without
+                                  # it the encoder gave every frame the same features and the policy could not tell where it was
   max_grad_norm: 20.0             # clip each network's gradient norm (usual: 8-15): without it this recipe's value
                                   # blew up at step ~9,400 (loss 1.5 -> 112, phi's spread 0.96 -> 0.29), and with it the
                                   # value learned faster (test Spearman 0.898 against 0.851 at step 9,000). Not in the paper or the references
   fast_coef: 3.0                  # C_f (Table 6; online phase)
 
 train:
-  steps: 8000                     # 16-19 minutes at 7-9 steps/s (batch 64, bf16, 40x40 crop) on 2 Zen 4 cores
+  steps: 7000                     # 42 minutes at 2.8 steps/s (batch 64, fp32, 40x40 crop) on 2 AMD EPYC cores without bf16
   batch_size: 64                  # the batch of the value-only prototype that issue 4 cites
   seed: 0
   device: auto                    # cpu here; a GPU if present
