@@ -200,6 +200,17 @@ def test_methods_without_a_pretrained_trunk_run_the_full_update(pretrained, tmp_
                for k, v in agent.base.value_net.state_dict().items())
 
 
+def test_a_preset_that_forces_the_full_update_may_train_phi_through_the_policy():
+    """online_only runs the full update whatever online.update says, so phi's policy gradient is allowed there;
+    a latent-update method with it is refused, naming the key."""
+    cfg = config_from_dict({}, ["online.update=latent", "online.policy_goal_rep_grad=true", "online.method=online_only",
+                                "online.policy_encoder=value"])
+    assert cfg.online.policy_goal_rep_grad
+    with pytest.raises(UserError, match="online.policy_goal_rep_grad=false"):
+        config_from_dict({}, ["online.update=latent", "online.policy_goal_rep_grad=true", "online.method=mscp",
+                              "online.policy_encoder=value"])
+
+
 def test_the_latent_mode_needs_a_pretrained_run(pretrained, tmp_path):
     cfg = build_online_config(ROOT / "configs/online_procgen_maze_cpu.yaml", None,
                               [*MAZE_ONLINE, f"data.path={pretrained.parent / 'ds'}"])

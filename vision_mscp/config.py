@@ -343,9 +343,12 @@ class OnlineConfig:
             raise ValueError(f"online.update_ratio must be >= 0, got {self.update_ratio}")
         if self.max_seconds < 0.0:
             raise ValueError(f"online.max_seconds must be >= 0, got {self.max_seconds}")
-        if self.update == "latent" and self.policy_encoder != "value":
+        from vision_mscp.agents.presets import method_spec, update_mode  # presets import this module
+
+        latent = update_mode(method_spec(self.method), self.update) == "latent"  # a preset may force the full update
+        if latent and self.policy_encoder != "value":
             raise ValueError("online.update=latent trains pi_l on the value's frozen features: set online.policy_encoder=value")
-        if self.update == "latent" and self.policy_goal_rep_grad:
+        if latent and self.policy_goal_rep_grad:
             raise ValueError("online.update=latent keeps phi frozen: set online.policy_goal_rep_grad=false")
         if not 0.0 <= self.eval_random_action_prob <= 1.0:
             raise ValueError(f"online.eval_random_action_prob must be in [0, 1], got {self.eval_random_action_prob}")
