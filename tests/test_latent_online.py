@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -173,6 +174,19 @@ def test_the_latent_loop_trains_the_policy_and_keeps_the_pretrained_networks(pre
 
     base, _ = load_pretrained(pretrained)
     assert all(torch.equal(v, agent.base.state_dict()[k]) for k, v in base.state_dict().items())
+
+
+def test_a_wall_clock_budget_ends_the_run_finished_evaluated_and_with_exit_status_0(pretrained, tmp_path, capsys):
+    from vision_mscp.cli import main
+
+    sets = [*MAZE_ONLINE, "online.env_steps=4000", "online.max_seconds=1e-6"]
+    argv = ["online", "--config", str(ROOT / "configs/online_procgen_maze_cpu.yaml"), "--pretrained", str(pretrained),
+            "--out", str(tmp_path / "run"), "-q", *[x for kv in sets for x in ("--set", kv)]]
+    assert main(argv) == 0
+    summary = json.loads((tmp_path / "run/summary.json").read_text())
+    assert summary["finished"] and summary["ended_by"] == "online.max_seconds=1e-06" and "stopped_by" not in summary
+    assert 0 < summary["env_steps"] < 4000 and {"train", "test"} == set(summary["final_eval"])
+    assert "Traceback" not in capsys.readouterr().err
 
 
 def test_an_interrupted_latent_run_resumes_to_the_uninterrupted_one(pretrained, tmp_path):

@@ -443,7 +443,7 @@ def online(
         summary["final_eval"] = results  # greedy, the protocol's; and the policy as it explores:
         summary["final_eval_sampled"] = evaluate_agent(agent, cfg, temperature=cfg.agent.exploration_temperature)
         if st.get("out_of_time"):
-            summary["stopped_by"] = f"online.max_seconds={o.max_seconds:g}"
+            summary["ended_by"] = f"online.max_seconds={o.max_seconds:g}"  # a budget, not a signal: exit 0
         checkpoint(elapsed)
         save_online_model(agent, cfg, run_dir / MODEL_FILE)
     if stop.signal is not None and not finished:
