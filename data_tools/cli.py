@@ -8,7 +8,7 @@ import math
 
 from data_tools import collect
 from vision_mscp import __version__
-from vision_mscp.cli import run
+from vision_mscp.cli import OneLineErrorParser, run
 from vision_mscp.errors import UserError
 
 EPILOG = """\
@@ -101,7 +101,7 @@ def cmd_preview(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = OneLineErrorParser(
         prog="data-tools",
         description="Turn frame-only recordings into passive datasets for vision-mscp, and look at them.",
         epilog=EPILOG,

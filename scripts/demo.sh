@@ -3,24 +3,25 @@
 #   record frame-only maze videos -> ingest them into a passive dataset -> look at it ->
 #   pretrain MSCP (value + fast and slow SCPs) -> score it with ground truth -> online
 #   fine-tuning (Eq. 12) -> evaluate on training and held-out levels -> pictures -> theory.
-# Everything lands in demo_out/. Pass --quick for a smoke run of about a minute (default: ~10 minutes
-# after the set-up). Five minutes of pretraining with the CPU recipe (configs/procgen_maze_cpu.yaml)
-# and a minute online check the pipeline; they do not make a good agent (docs/benchmarks.md has the
-# results of longer runs).
+# Everything lands in demo_out/. Pass --quick for a smoke run of about a minute (default: about 15 minutes
+# after the set-up on 2 CPU cores). The demo is small: 10 maze levels, 1,500 pretraining steps of the CPU
+# recipe (configs/procgen_maze_cpu.yaml) and 8,000 online env steps of the latent update
+# (configs/online_procgen_maze_cpu.yaml); docs/benchmarks.md has what it reached and the results of the
+# 50-level experiment.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
 export MUJOCO_GL="${MUJOCO_GL:-egl}"
 PY=.venv/bin
 OUT=demo_out
-STEPS=3000; LEVELS=20; EPISODES=60; ONLINE_STEPS=3200
-if [ "${1:-}" = "--quick" ]; then STEPS=150; LEVELS=5; EPISODES=10; ONLINE_STEPS=1600; fi
+STEPS=1500; LEVELS=10; EPISODES=100; ONLINE_STEPS=8000; EVAL=50
+if [ "${1:-}" = "--quick" ]; then STEPS=150; LEVELS=5; EPISODES=10; ONLINE_STEPS=1600; EVAL=10; fi
 rm -rf "$OUT"; mkdir -p "$OUT"
 t0=$(date +%s)
 
 echo; echo "== 1. record: $EPISODES noisy-oracle episodes on $LEVELS small maze levels, frames only (mp4)"
 $PY/data-tools collect --env vision_mscp/ProcgenMaze-v0 --distribution small --levels "$LEVELS" \
-  --episodes "$EPISODES" --max-steps 200 --policy noisy-oracle --format mp4 --out "$OUT/recordings"
+  --episodes "$EPISODES" --max-steps 100 --policy noisy-oracle --format mp4 --out "$OUT/recordings"
 
 echo; echo "== 2. ingest the videos into a passive dataset (ground truth goes to a sidecar)"
 $PY/data-tools ingest "$OUT/recordings" --out "$OUT/dataset" --workers 2
@@ -33,16 +34,16 @@ $PY/vision-mscp pretrain --config configs/procgen_maze_cpu.yaml --dataset "$OUT/
   --set train.steps="$STEPS" --set train.log_every=250 --set train.checkpoint_every=1000
 
 echo; echo "== 4. score pretraining with maze ground truth the training never saw"
-$PY/vision-mscp eval-pretrain --run "$OUT/pretrain" --test-levels 10 --pairs 1000 --scp-pairs 100
+$PY/vision-mscp eval-pretrain --run "$OUT/pretrain" --test-levels 10 --pairs 1000 --scp-pairs 100 --episodes 20
 
-echo; echo "== 5. online fine-tuning (Algorithm 2, Eq. 12): $ONLINE_STEPS env steps of full MSCP in 8 workers"
+echo; echo "== 5. online phase (Eq. 11-12): $ONLINE_STEPS env steps in 8 workers, the policy on the frozen pretrained trunk"
 $PY/vision-mscp online --config configs/online_procgen_maze_cpu.yaml --pretrained "$OUT/pretrain" \
   --out "$OUT/online" --set online.num_levels="$LEVELS" --set online.env_steps="$ONLINE_STEPS" \
-  --set online.warmup_steps=20 --set online.eval_every=0 --set online.eval_episodes=20 \
-  --set online.log_every=400 --set online.checkpoint_every=1600 -q
+  --set online.warmup_steps=100 --set online.eval_every=0 --set online.eval_episodes="$EVAL" \
+  --set online.log_every=2000 --set online.checkpoint_every=4000 -q
 
-echo; echo "== 6. evaluate the policy: 20 dead-end goals on training levels and 20 on held-out ones"
-$PY/vision-mscp evaluate --run "$OUT/online" --episodes 20 --output "$OUT/online/evaluation.json"
+echo; echo "== 6. evaluate the policy: $EVAL dead-end goals on training levels and $EVAL on held-out ones"
+$PY/vision-mscp evaluate --run "$OUT/online" --episodes "$EVAL" --output "$OUT/online/evaluation.json"
 
 echo; echo "== 7. look at what was learned: the slow/fast SCP chain on a held-out level, and V over the maze"
 $PY/vision-mscp viz --run "$OUT/pretrain" --env vision_mscp/ProcgenMaze-v0 --level 1000000 \

@@ -243,7 +243,8 @@ def test_flags_that_are_not_finite_or_too_large_are_refused_by_the_parser(tmp_pa
     with pytest.raises(SystemExit) as stop:
         data_tools_main(argv)
     assert stop.value.code == 2
-    assert flag in capsys.readouterr().err.strip().splitlines()[-1]
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: data-tools ingest: ") and flag in lines[0], lines
 
 
 def test_pretraining_onto_a_full_disk_is_one_line_and_resumes_from_the_last_checkpoint(corpus, tmp_path, capsys,

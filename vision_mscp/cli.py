@@ -26,8 +26,18 @@ COMMAND_MODULES: list[str] = [
 ]
 
 
+class OneLineErrorParser(argparse.ArgumentParser):
+    """An ArgumentParser whose usage errors are one line naming the command (exit 2), not usage + error.
+
+    Sub-command parsers inherit the class (``add_subparsers`` uses the parent's type)."""
+
+    def error(self, message: str):  # type: ignore[override]
+        print(f"error: {self.prog}: {message}; see {self.prog} --help", file=sys.stderr)
+        raise SystemExit(2)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = OneLineErrorParser(
         prog="vision-mscp",
         description=(
             "MSCP (Multiscale State-Centric Planners): pretrain a goal-conditioned value and "
