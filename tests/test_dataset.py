@@ -116,7 +116,7 @@ def test_check_reports_a_flipped_byte(tmp_path, capsys):
 def test_writer_failure_leaves_nothing_and_existing_dataset_identical(tmp_path):
     ds = make(tmp_path)
     before = tree_bytes(ds.root)
-    with pytest.raises(RuntimeError), DatasetWriter(ds.root, 8, 8, overwrite=True) as w:
+    with pytest.raises(RuntimeError, match="boom mid-write"), DatasetWriter(ds.root, 8, 8, overwrite=True) as w:
         w.add_episode(index_frames(4))
         raise RuntimeError("boom mid-write")
     assert tree_bytes(ds.root) == before

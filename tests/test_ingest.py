@@ -382,7 +382,7 @@ def test_decode_source_stops_when_cancelled_and_removes_its_part(tmp_path):
     part = tmp_path / "part.npy"
     assert decode_source(Source("array", tmp_path / "a.npy"), DecodeOptions(size=8), part, cancel=cancel).num_frames == 5
     cancel.set()
-    with pytest.raises(DecodeCancelled):
+    with pytest.raises(DecodeCancelled, match="a.npy: cancelled"):
         decode_source(Source("array", tmp_path / "a.npy"), DecodeOptions(size=8), part, cancel=cancel)
     assert not part.exists()
 
@@ -536,7 +536,7 @@ def test_failure_mid_ingest_leaves_no_output_and_existing_dataset_identical(tmp_
 
     (rec / "z.npy").unlink()
     monkeypatch.setattr(ingest_mod.DatasetWriter, "add_episode", explode)
-    with pytest.raises(RuntimeError):
+    with pytest.raises(RuntimeError, match="killed while writing"):
         ingest([rec], tmp_path / "ds", DecodeOptions(size=8), progress=False, append=True)
     assert tree_bytes(tmp_path / "ds") == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["ds", "rec"]

@@ -289,8 +289,9 @@ def test_the_evaluate_command_line():
                      "--output", "o.json")
     assert (args.episodes, args.device, args.temperature, args.json, args.output) == (3, "cuda", 0.5, True, "o.json")
     parser, _ = _parse("--run", "R")
-    with pytest.raises(SystemExit):
+    with pytest.raises(SystemExit) as stop:
         parser.parse_args(["evaluate"])  # --run is required
+    assert stop.value.code == 2
 
 
 def _help(*argv) -> None:
