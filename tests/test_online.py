@@ -421,13 +421,14 @@ def test_evaluation_protocol_with_oracle_and_random_policies():
 
     def oracle(obs, goal, env):
         if id(env) not in seen:  # first step of a batch of episodes: record the tasks
-            seen[id(env)] = [(lv, tuple(a), tuple(g)) for lv, a, g in zip(env.levels, env.agent_cells,
-                                                                         env.goal_cells, strict=True)]
+            # (the env is kept alive with them, so a later batch's env cannot reuse its id)
+            seen[id(env)] = (env, [(lv, tuple(a), tuple(g)) for lv, a, g in zip(env.levels, env.agent_cells,
+                                                                               env.goal_cells, strict=True)])
         return env.oracle_actions()
 
     res = evaluate_policy(oracle, cfg, (16, 16, 3))
     assert res["train"]["success_rate"] == 1.0 and res["test"]["success_rate"] == 1.0
-    tasks = [t for batch in seen.values() for t in batch]
+    tasks = [t for _, batch in seen.values() for t in batch]
     assert len(tasks) == 40
     train_pool = set(level_seeds("train", 20).tolist())
     for i, (level, start, goal) in enumerate(tasks):
