@@ -181,6 +181,24 @@ def test_load_gives_back_the_frames_actions_dtypes_settings_and_each_workers_sta
     np.testing.assert_array_equal(loaded.actions_at(np.arange(m)), rb.actions_at(np.arange(m)))
 
 
+def test_a_worker_staged_at_its_first_frame_does_not_shift_the_next_workers_actions(tmp_path):
+    """Worker 0 has just restarted (one staged frame, no action) when the buffer is saved; worker 1's
+    staged actions must still load as its own."""
+    rb = ReplayBuffer(30, (2,), 2, obs_dtype=np.float32)
+    rb.begin(_obs(0, 100))
+    rb.add(np.array([1, 11]), _obs(1, 101), np.array([False, False]))
+    rb.add(np.array([2, 12]), _obs(50, 102), np.array([True, False]), _obs(2, 0))  # worker 0 restarts at 50
+    rb.save(tmp_path / "r")
+    loaded = ReplayBuffer.load(tmp_path / "r")
+    for buf in (rb, loaded):
+        buf.add(np.array([3, 13]), _obs(0, 0), np.array([True, True]), _obs(51, 103))
+    m = rb.num_frames
+    assert m == 3 + 2 + 4
+    np.testing.assert_array_equal(loaded.actions_at(np.arange(m)), rb.actions_at(np.arange(m)))
+    np.testing.assert_array_equal(loaded.actions_at(np.arange(m)), [1, 2, -1, 3, -1, 11, 12, 13, -1])
+    np.testing.assert_array_equal(loaded.frames_at(np.arange(m)), rb.frames_at(np.arange(m)))
+
+
 def _saved(tmp_path, capacity=10, lengths=(3, 4)):
     rb = _state_buffer(capacity=capacity)
     _episodes(rb, lengths)

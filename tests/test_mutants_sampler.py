@@ -42,9 +42,13 @@ def test_truncated_geometric_at_p_one_is_the_next_frame_without_drawing():
 def test_truncated_geometric_clips_its_float_rounding_to_one_and_the_limit():
     # u = 0 (rng.random can return it) gives ceil(0) = 0 before the clip
     np.testing.assert_array_equal(truncated_geometric(_ConstantRng(0.0), 0.3, np.array([1, 4, 9])), [1, 1, 1])
-    # the largest u below 1 lands, by rounding, one past these limits at p = 0.083 before the clip
+    # the largest u below 1 is the limit itself; by rounding, the inverse CDF lands one past some limits
+    # before the clip (which ones depends on the libm: p = 0.083 at 3, 6, 13 on one machine, p = 0.01 at 53
+    # on another), so a sweep of limits at three rates checks the clip wherever it is needed
     u = np.nextafter(1.0, 0.0)
-    np.testing.assert_array_equal(truncated_geometric(_ConstantRng(u), 0.083, np.array([3, 6, 13])), [3, 6, 13])
+    limits = np.arange(1, 201)
+    for p in (0.001, 0.01, 0.083):
+        np.testing.assert_array_equal(truncated_geometric(_ConstantRng(u), p, limits), limits)
 
 
 def test_the_default_seed_is_zero():

@@ -114,7 +114,6 @@ class ReplayBuffer:
         self.transitions_added = 0  # env steps recorded (staged or committed)
         self._sampler_kwargs = dict(gamma=gamma, p_current=p_current, p_future=p_future, p_random=p_random,
                                     value_n_step=value_n_step, future_offset=future_offset)
-        self._seed = seed
         self._rng = np.random.default_rng(seed)  # the sampler's generator, made before the sampler
         self._sampler: GoalSampler | None = None
         self._dirty = True
