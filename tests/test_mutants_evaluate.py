@@ -56,6 +56,15 @@ def test_maze_levels_come_from_the_runs_pool_each_once_while_it_lasts():
         ev.maze_eval_levels(maze_cfg(), "tasks", 3)
 
 
+def test_maze_training_levels_are_fixed_by_the_eval_seed():
+    """Every method and seed is scored on the same training levels: a function of online.eval_seed alone."""
+    for num_levels in (0, 50):
+        a = ev.maze_eval_levels(maze_cfg(num_levels=num_levels), "train", 30)
+        np.testing.assert_array_equal(a, ev.maze_eval_levels(maze_cfg(num_levels=num_levels), "train", 30))
+        other = ev.maze_eval_levels(maze_cfg(num_levels=num_levels, eval_seed=1), "train", 30)
+        assert not np.array_equal(a, other)
+
+
 def test_summary_of_successes_and_of_no_episode():
     assert ev._summary(np.array([True, False, True, False]), np.array([3, 9, 5, 9])) == {
         "success_rate": 0.5, "num_successes": 2, "num_episodes": 4, "mean_success_length": 4.0}
@@ -215,6 +224,12 @@ def test_mujoco_tasks_round_robin_succeed_with_their_lengths(scripted):
     np.testing.assert_array_equal(obs[:, :2], [[1, 1], [2, 1]])
 
 
+def test_mujoco_tasks_cycle_through_the_five_tasks(scripted):
+    ev.evaluate_policy(lambda o, g, e: np.zeros((len(o), 2), np.float32), mujoco_cfg(), (4,), splits=("tasks",),
+                       episodes=7)
+    assert [e.task for e in scripted] == [1, 2, 3, 4, 5, 1, 2]
+
+
 def test_mujoco_random_goals_and_pixel_observations(scripted):
     seen = []
 
@@ -335,8 +350,8 @@ def test_format_results():
         "train: 62.0% (31/50), mean success length 23.4; test: 0.0% (0/50), mean success length n/a")
 
 
-@pytest.mark.parametrize("as_json", [True, False])
-def test_cmd_evaluate_prints_and_writes_the_results(tmp_path, monkeypatch, capsys, as_json):
+@pytest.mark.parametrize("as_json, episodes", [(True, None), (False, None), (True, 4)])
+def test_cmd_evaluate_prints_and_writes_the_results(tmp_path, monkeypatch, capsys, as_json, episodes):
     cfg = maze_cfg(method="mscp")
     agent = object()
     results = {"train": {"success_rate": 0.5, "num_successes": 1, "num_episodes": 2, "mean_success_length": 3.0}}
@@ -346,14 +361,14 @@ def test_cmd_evaluate_prints_and_writes_the_results(tmp_path, monkeypatch, capsy
         (a, c, episodes, temperature)) or results)
     out_file = tmp_path / "out.json"
     argv = ["--run", str(tmp_path / "run"), "--device", "cpu", "--temperature", "0.25", "--output", str(out_file)]
-    _, args = _parse(*argv, *(["--json"] if as_json else []))
+    _, args = _parse(*argv, *(["--json"] if as_json else []), *(["--episodes", str(episodes)] if episodes else []))
     assert args.func(args) == 0
-    assert loaded == [(str(tmp_path / "run"), "cpu")] and evaluated == [(agent, cfg, None, 0.25)]
+    assert loaded == [(str(tmp_path / "run"), "cpu")] and evaluated == [(agent, cfg, episodes, 0.25)]
     written = json.loads(out_file.read_text())
     assert set(written) == {"run", "method", "env_id", "temperature", "episodes_per_split", "splits", "seconds"}
     assert written["run"] == str(tmp_path / "run") and written["method"] == "mscp"
     assert written["env_id"] == "vision_mscp/ProcgenMaze-v0" and written["temperature"] == 0.25
-    assert written["episodes_per_split"] == 3 and written["splits"] == results  # online.eval_episodes
+    assert written["episodes_per_split"] == (episodes or 3) and written["splits"] == results  # else online.eval_episodes
     assert isinstance(written["seconds"], float) and 0 <= written["seconds"] < 5
     printed = capsys.readouterr().out.strip()
     if as_json:
