@@ -9,7 +9,9 @@ import contextlib
 import inspect
 import math
 import re
+import sys
 import warnings
+from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
@@ -61,7 +63,11 @@ def test_the_skip_warning_names_the_update_the_figures_and_the_callers_line():
     w = caught[0]
     assert str(w.message) == ("pretraining update 5: non-finite value_loss=nan, grad_norm_value=inf; step skipped "
                               "(1 of at most 2 in a row)")
-    assert w.category is RuntimeWarning and (w.filename, w.lineno) == (__file__, line)
+    assert w.category is RuntimeWarning
+    if "mutmut.mutation.trampoline" in sys.modules:  # under scripts/mutation.sh: mutmut's trampoline is the caller
+        assert Path(w.filename).name == "trampoline.py", w.filename
+    else:
+        assert (w.filename, w.lineno) == (__file__, line)
     with pytest.raises(NonFiniteLossError, match=r"^pretraining: 3 gradient steps in a row had a non-finite loss "
                                                  r"or gradient \(last: value_loss=nan\); lower agent.lr$"):
         with warnings.catch_warnings():
