@@ -34,8 +34,8 @@ online:
   env_steps: 24000                # online env steps over all workers (paper: 3M)
   warmup_steps: 500               # random actions per worker before the policy acts, as the references
   replay_capacity: 100000         # cached transitions (paper: 300K frames); a row is ~1.2 KB
-  update_ratio: 8                 # gradient steps per round of 8 env steps (paper: 2, on 256 frames each); 8 against 4:
-                                  # greedy success 30%/19% against 25%/11% at 24,000 env steps (docs/benchmarks.md)
+  update_ratio: 8                 # gradient steps per round of 8 env steps (paper: 2, on 256 frames each). 4 reached the
+                                  # same within noise in half the time (greedy 43%/28% against 45%/24%, docs/benchmarks.md)
   batch_size: 256                 # cached rows per step (the references' Procgen batch)
   fast_value_warm_start: true     # V_f starts at the first batch's mean r_f, not at 0
   policy_subgoal: hindsight       # pi_l's training subgoal: phi([s_{t+h} ; s_t]) (Eq. 12)

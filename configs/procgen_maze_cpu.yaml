@@ -1,4 +1,4 @@
-# MSCP pretraining that finishes in about 40 minutes on 2 CPU cores (no GPU), and still learns
+# MSCP pretraining that finishes in 30 to 45 minutes on 2 CPU cores (no GPU), and still learns
 # the maze: small mazes (5..9 cells, --distribution small), 50 training levels, 64x64 frames.
 # Data: data-tools collect --env vision_mscp/ProcgenMaze-v0 --distribution small --levels 50
 #       --episodes 500 --max-steps 100 --policy noisy-oracle --format dataset --out DATA
@@ -32,10 +32,10 @@ agent:
   lr: 1.0e-3                      # above the paper's 3e-4: the run is 100x shorter. Value-only probes
                                   # (benchmarks/value_probe.py): 1e-3 learned the walls fastest of 5e-4, 1e-3, 2e-3
   scp_update_every: 2             # the SCPs (Eq. 6) on every 2nd step, the value (Eq. 5) on every step: an SCP update
-                                  # costs more than a value one. Every 8th step left the SCPs undertrained: 1,500 more SCP
-                                  # steps took the slow-SCP ceiling from 20%/10% to 44%/38% (docs/benchmarks.md)
+                                  # costs more than a value one. Every 8th step (8,000 steps, no contrast) left the slow SCP's
+                                  # ceiling at 20%/8% train/test; this recipe's is 54%/34% (docs/benchmarks.md, Ceilings)
   trajectory_value_bound: true    # not in the paper: V(s, g) >= the recorded path's discounted length (docs/algorithm.md);
-                                  # test Spearman 0.45 -> 0.82 at step 3,000 of the previous recipe
+                                  # with truncated offsets, test Spearman 0.14 -> 0.45 at step 1,000 (docs/benchmarks.md, Ceilings)
   next_frame_coef: 1.0            # not in the paper: a next-frame contrast on the value's state encoder and phi; without
                                   # it the encoder gave every frame the same features and the policy could not tell where it was
   max_grad_norm: 20.0             # clip each network's gradient norm (usual: 8-15): without it this recipe's value
@@ -44,7 +44,8 @@ agent:
   fast_coef: 3.0                  # C_f (Table 6; online phase)
 
 train:
-  steps: 7000                     # 42 minutes at 2.8 steps/s (batch 64, fp32, 40x40 crop) on 2 AMD EPYC cores without bf16
+  steps: 7000                     # 42 minutes at 2.8 steps/s (batch 64, 40x40 crop) on 2 AMD EPYC cores in fp32; 30 minutes
+                                  # on one core of an EPYC with bf16 (docs/benchmarks.md)
   batch_size: 64                  # the batch of the value-only prototype that issue 4 cites
   seed: 0
   device: auto                    # cpu here; a GPU if present

@@ -130,6 +130,20 @@ def test_markdown_tables_are_shaped_like_the_paper():
     assert "| pm-TASKS | 25.0 |" in md and "TRAIN" not in md
 
 
+def test_sampled_success_is_a_column_of_the_summary_not_a_split_of_the_tables():
+    rows = [row("mscp", s, 0.4 + 0.1 * s, 0.2, train_sampled_success_rate=0.6, test_sampled_success_rate=0.5)
+            for s in (0, 1)] + [row("hiql", 0, 0.3, 0.1, train_sampled_success_rate=0.55)]
+    md = markdown_tables(aggregate_results(rows), "maze")
+    lines = md.splitlines()
+    t2 = md.split("## Table 2")[1].split("## All methods")[0]
+    assert [ln.split(" |")[0] for ln in t2.splitlines() if ln.startswith("| maze-")] == ["| maze-TRAIN", "| maze-TEST"]
+    head = next(ln for ln in lines if ln.startswith("| Method"))
+    assert head.count("sampled") == 2 and "train sampled (%)" in head and "test sampled (%)" in head
+    assert "train_sampled" not in md
+    mscp = next(ln for ln in lines if ln.startswith("| MSCP (ours) (`mscp`)"))
+    assert mscp.startswith("| MSCP (ours) (`mscp`) | 2 | 45.0 ± 7.1 | 20.0 ± 0.0 | 60.0 ± 0.0 | 50.0 ± 0.0 |"), mscp
+
+
 def test_results_csv_one_row_per_method_and_seed():
     out = list(csv.DictReader(io.StringIO(results_csv(ROWS))))
     assert [(r["method"], r["seed"]) for r in out] == [

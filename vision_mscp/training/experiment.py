@@ -796,9 +796,15 @@ def _sort_splits(splits: Iterable[str]) -> list[str]:
     return sorted(set(splits), key=lambda s: (SPLIT_ORDER.index(s) if s in SPLIT_ORDER else len(SPLIT_ORDER), s))
 
 
+def _greedy_splits(keys: Iterable[str]) -> Iterable[str]:
+    """``train`` of ``train_success_rate``; a sampled evaluation's ``train_sampled_success_rate`` is no split."""
+    return (k[: -len("_success_rate")] for k in keys
+            if k.endswith("_success_rate") and not k.endswith("_sampled_success_rate"))
+
+
 def result_splits(rows: Iterable[dict[str, Any]]) -> list[str]:
     """The evaluation splits in the rows (``train``, ``test``, ``tasks``, ...), in the paper's order."""
-    return _sort_splits(k[: -len("_success_rate")] for r in rows for k in r if k.endswith("_success_rate"))
+    return _sort_splits(_greedy_splits(k for r in rows for k in r))
 
 
 def _is_number(v: Any) -> bool:
@@ -862,8 +868,7 @@ def markdown_tables(agg: dict[str, MethodResult], name: str, splits: Sequence[st
     (only with mscp_no_scp_tuning present): mscp vs mscp_no_scp_tuning.
     """
     if splits is None:
-        splits = _sort_splits(k[: -len("_success_rate")] for r in agg.values() for k in r.stats
-                              if k.endswith("_success_rate"))
+        splits = _sort_splits(_greedy_splits(k for r in agg.values() for k in r.stats))
     caption = ("Success rate (%) of the final evaluation, mean ± sample standard deviation (ddof=1) over seeds; "
                "n = number of finished seeds")
     if any(r.n == 1 for r in agg.values()):
