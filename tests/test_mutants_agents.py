@@ -737,3 +737,70 @@ def test_latent_update_needs_the_value_encoder_and_names_its_phase():
     with pytest.raises(NonFiniteLossError, match=r"^online \(latent\): 2 gradient steps in a row .*; lower "
                                                  r"agent\.lr$"):
         agent.latent_update(bad)
+
+
+# ----------------------------------------------------------------------------- the next-frame contrast
+
+
+def test_next_frame_contrast_loss_by_hand():
+    """Cosine scores over the default temperature 0.1; each row's own next frame against the batch's next
+    frames and its own s_t and s_{t-1}, a hard negative showing s_{t+1} left out."""
+    from vision_mscp.agents.losses import next_frame_contrast_loss
+
+    q = torch.tensor([[3.0, 4.0], [0.0, 2.0], [1.0, -1.0]])
+    k1 = torch.tensor([[6.0, 8.0], [1.0, 1.0], [-2.0, 0.0]])
+    k0 = torch.tensor([[1.0, 0.0], [0.0, 5.0], [2.0, -2.0]])
+    km = torch.tensor([[0.0, 3.0], [4.0, 0.0], [0.0, 1.0]])
+    cur_is_next, prev_is_next = torch.tensor([False, True, False]), torch.tensor([True, False, False])
+    loss, acc = next_frame_contrast_loss(q, k1, k0, km, cur_is_next, prev_is_next)
+
+    def unit(a):
+        return a / np.linalg.norm(a, axis=1, keepdims=True)
+
+    qn, k1n, k0n, kmn = (unit(t.numpy().astype(np.float64)) for t in (q, k1, k0, km))
+    expected_loss, right = 0.0, 0
+    for i in range(3):
+        scores = [qn[i] @ k1n[j] for j in range(3)]
+        scores += [] if cur_is_next[i] else [qn[i] @ k0n[i]]
+        scores += [] if prev_is_next[i] else [qn[i] @ kmn[i]]
+        logits = np.array(scores) / 0.1
+        expected_loss += (np.log(np.exp(logits).sum()) - logits[i]) / 3
+        right += int(np.argmax(logits) == i)
+    assert loss.item() == pytest.approx(expected_loss, rel=1e-5)
+    assert acc.item() == pytest.approx(right / 3)
+
+
+def test_next_frame_loss_feeds_the_contrast_its_keys_and_which_hard_negatives_show_the_next_frame(monkeypatch):
+    agent = tiny_agent(next_frame_coef=1.0)
+    s = torch.arange(4 * D, dtype=torch.float32).reshape(4, D)
+    s1, sp = s + 1.0, s - 1.0
+    s1[0] = s[0]    # row 0: a blocked move, s_{t+1} = s_t
+    sp[1] = s1[1]   # row 1: a step back, s_{t-1} = s_{t+1}
+    tb = TorchBatch(observations=s, next_observations=s1, value_goals=s, rewards=torch.zeros(4),
+                    masks=torch.ones(4), planner_goals=s, targets={1: s1, H: s + 3.0},
+                    value_discounts=torch.ones(4), previous_observations=sp)
+    seen = {}
+
+    def spy(query, next_keys, current_keys, previous_keys, current_is_next, previous_is_next):
+        seen.update(query=query, keys=(next_keys, current_keys, previous_keys),
+                    masks=(current_is_next.tolist(), previous_is_next.tolist()))
+        return query.sum(), torch.tensor(0.0)
+
+    monkeypatch.setattr(mscp_module, "next_frame_contrast_loss", spy)
+    agent.next_frame_loss(tb)
+    assert seen["masks"] == ([True, False, False, False], [False, True, False, False])
+    with torch.no_grad():
+        enc = agent.value_net.state_encoder
+        for got, frames in zip(seen["keys"], (s1, s, sp), strict=True):
+            torch.testing.assert_close(got, enc(agent.obs_input(frames)).float())
+    assert seen["query"].shape[0] == 4
+
+
+def test_next_frame_loss_without_previous_frames_names_the_sampler_option():
+    agent = tiny_agent(next_frame_coef=1.0)
+    s = torch.zeros(2, D)
+    tb = TorchBatch(observations=s, next_observations=s, value_goals=s, rewards=torch.zeros(2), masks=torch.ones(2),
+                    planner_goals=s, targets={1: s, H: s}, value_discounts=torch.ones(2))
+    with pytest.raises(UserError, match=r"^agent\.next_frame_coef > 0 needs batches with previous_observations "
+                                        r"\(GoalSampler\(\.\.\., with_previous=True\)\)$"):
+        agent.next_frame_loss(tb)
