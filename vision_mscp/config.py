@@ -153,7 +153,7 @@ class AgentConfig:
     the frames s_t and s_{t-1} around it (``losses.next_frame_contrast_loss``). Trained by Eq. 5 alone, the
     CPU recipe's state encoder collapsed to one vector for every frame, and the first move toward a subgoal
     1-3 steps away could be read off [enc_v(s) ; phi] for 46% of pairs (chance 27%; benchmarks/direction_probe.py):
-    a policy on those features cannot know where it is or which way to go. On pixels HIQL lets the policy's gradient train phi for the
+    a policy on those features cannot know where it is or which way to go. With the contrast at 1.0: 96%. On pixels HIQL lets the policy's gradient train phi for the
     same reason; passive data has no actions, but its next frames show the move. 0: off (the paper)."""
     value_n_step: int = 1
     """Value targets (Eq. 5) bootstrap from V(s_{t+n}, g) after n dataset steps of reward -1, stopping
