@@ -99,6 +99,27 @@ def test_latent_updates_move_only_the_policy_and_v_f():
     assert all(not torch.equal(a, b) for a, b in zip(own, after, strict=True))
 
 
+@pytest.mark.parametrize("kind, given, expected", [("discrete", np.int32, torch.int64),
+                                                     ("continuous", np.float64, torch.float32)])
+def test_a_latent_update_hands_the_losses_actions_in_the_policys_dtype(monkeypatch, kind, given, expected):
+    agent = _agent(update="latent")
+    agent.action_spec = online_module.ActionSpec(kind, 2)
+    frames, actions = _episode()
+    rows = agent.episode_latents(frames)
+    rows["actions"] = (np.arange(len(actions)) % 2).astype(given) if kind == "discrete" else actions.astype(given)
+    seen = {}
+
+    def spy(tb):
+        seen["actions"] = tb["actions"]
+        return {"policy_loss": sum(p.sum() for p in agent.policy_head.parameters()) * 0.0}, {}
+
+    monkeypatch.setattr(agent, "latent_losses", spy)
+    agent.latent_update(rows)
+    assert seen["actions"].dtype == expected
+    np.testing.assert_array_equal(seen["actions"].numpy(), rows["actions"].astype(np.float32 if kind == "continuous"
+                                                                                   else np.int64))
+
+
 def test_v_f_starts_at_the_first_batch_mean_reward_only_when_asked():
     frames, actions = _episode()
     for warm in (True, False):
