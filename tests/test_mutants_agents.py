@@ -804,3 +804,15 @@ def test_next_frame_loss_without_previous_frames_names_the_sampler_option():
     with pytest.raises(UserError, match=r"^agent\.next_frame_coef > 0 needs batches with previous_observations "
                                         r"\(GoalSampler\(\.\.\., with_previous=True\)\)$"):
         agent.next_frame_loss(tb)
+
+
+def test_pretraining_adds_the_next_frame_contrast_times_its_coefficient():
+    agent = tiny_agent(next_frame_coef=0.25)
+    b = hand_batch(np.random.default_rng(0), 6)
+    b.previous_observations = b.observations - 1.0
+    tb = agent.batch_to_torch(b)
+    losses, metrics = agent.pretrain_losses(tb)
+    nf_loss, nf_acc = agent.next_frame_loss(tb)
+    torch.testing.assert_close(losses["next_frame_loss"], 0.25 * nf_loss)
+    torch.testing.assert_close(metrics["next_frame_acc"], nf_acc)
+    assert "next_frame_loss" not in tiny_agent().pretrain_losses(tb)[0]  # coefficient 0: no contrast
