@@ -355,7 +355,9 @@ def test_ctrl_c_stops_every_worker_and_leaves_nothing(tmp_path):
 
     for name in ("a", "b"):
         np.save(tmp_path / f"{name}.npy", index_frames(400, size=8))
-    slow = ("import sys, time, data_tools.readers as r; f = r.process_frame; "  # 400 frames x 50 ms: 20 s each
+    slow = ("import signal, sys, time, data_tools.readers as r; f = r.process_frame; "  # 400 frames x 50 ms: 20 s each
+            # Ctrl-C as in a terminal, even where this test runs in a background job that ignores SIGINT
+            "signal.signal(signal.SIGINT, signal.default_int_handler); "
             "r.process_frame = lambda *a, **k: (time.sleep(0.05), f(*a, **k))[1]; "
             "from data_tools.cli import main; sys.exit(main(sys.argv[1:]))")
     proc = subprocess.Popen([sys.executable, "-c", slow, "ingest", str(tmp_path / "a.npy"), str(tmp_path / "b.npy"),

@@ -9,6 +9,17 @@ import pytest
 from vision_mscp.training.stop import StopRequest, exit_code, stopped_exit_status
 
 
+@pytest.fixture(autouse=True)
+def python_sigint_handler():
+    """Python's own SIGINT handler, as in a terminal. A process started in the background by a shell
+    without job control inherits SIGINT ignored, and Python then installs no handler of its own."""
+    before = signal.getsignal(signal.SIGINT)
+    if before is signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, before)
+
+
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
 def test_first_signal_is_recorded_and_the_handlers_come_back(sig, capsys):
     before = signal.getsignal(sig)
