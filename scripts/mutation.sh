@@ -37,7 +37,8 @@
 #   failing test). If an hour is the budget, run agents on its own occasion. The measured and estimated
 #   times are in docs/benchmarks.md, "Mutation testing"; record a full run's times there.
 #
-# LAST RESULT (atomic, commit 9262b86): 214 mutants, 200 killed, 14 survived, all equivalent:
+# LAST RESULTS: every group's row and its survivors, reviewed, are in docs/benchmarks.md ("Mutation testing").
+# atomic, commit 9262b86: 214 mutants, 200 killed, 14 survived, all equivalent:
 #   _default_mode umask(1) for umask(0) (os.umask returns the old mask either way); "UTF-8" for "utf-8";
 #   json.dumps sort_keys None or left out (False either way); is_dir(follow_symlinks=None) (falsy, as
 #   False); and in _renameat2_exchange, on glibc, the libc name and use_errno mutants (9 of them:

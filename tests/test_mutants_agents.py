@@ -816,3 +816,27 @@ def test_pretraining_adds_the_next_frame_contrast_times_its_coefficient():
     torch.testing.assert_close(losses["next_frame_loss"], 0.25 * nf_loss)
     torch.testing.assert_close(metrics["next_frame_acc"], nf_acc)
     assert "next_frame_loss" not in tiny_agent().pretrain_losses(tb)[0]  # coefficient 0: no contrast
+
+
+def test_the_next_frame_head_trains_with_the_value():
+    agent = tiny_agent(next_frame_coef=1.0)
+    value_params = {id(p) for p in agent.param_groups["value"]}
+    optimised = {id(p) for g in agent.optimizers["value"].param_groups for p in g["params"]}
+    head = [id(p) for p in agent.next_frame_head.parameters()]
+    assert head and all(i in value_params and i in optimised for i in head)
+
+
+def test_a_policy_encoder_of_its_own_trains_with_the_policy():
+    agent = online_agent(policy_encoder="own", net={"mlp_encoder_dims": (8,)})  # an MLP encoder with weights
+    optimised = {id(p) for g in agent.optimizers["policy"].param_groups for p in g["params"]}
+    own = [id(p) for p in agent.policy_encoder.parameters()]
+    assert own and all(i in optimised for i in own)
+    assert all(id(p) in optimised for p in agent.policy_head.parameters())
+
+
+def test_a_batch_with_previous_frames_of_another_shape_is_refused_naming_them():
+    agent = tiny_agent(next_frame_coef=1.0)
+    b = hand_batch(np.random.default_rng(1), 4)
+    b.previous_observations = np.zeros((4, D + 1), np.float32)
+    with pytest.raises(UserError, match=rf"^batch\.previous_observations: expected shape \(B, {D}\), got \(4, {D + 1}\)"):
+        agent.batch_to_torch(b)

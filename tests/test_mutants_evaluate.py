@@ -375,3 +375,14 @@ def test_cmd_evaluate_prints_and_writes_the_results(tmp_path, monkeypatch, capsy
         assert json.loads(printed) == written
     else:
         assert printed == "train: 50.0% (1/2), mean success length 3.0"
+
+
+def test_cmd_evaluate_reports_its_seconds_to_the_hundredth(tmp_path, monkeypatch, capsys):
+    cfg = maze_cfg(method="mscp")
+    clock = iter([10.0, 11.23456])
+    monkeypatch.setattr(online_loop, "load_online", lambda run, device: (object(), cfg))
+    monkeypatch.setattr(ev, "evaluate_agent", lambda a, c, episodes, temperature: {})
+    monkeypatch.setattr(ev.time, "perf_counter", lambda: next(clock, 11.23456))
+    _, args = _parse("--run", str(tmp_path / "run"), "--json")
+    assert args.func(args) == 0
+    assert json.loads(capsys.readouterr().out)["seconds"] == 1.23
