@@ -12,8 +12,6 @@ from vision_mscp.atomic import atomic_output_file
 from vision_mscp.data.dataset import open_dataset
 from vision_mscp.errors import UserError
 
-EXPORT_FORMATS = ("npz",)
-
 
 def export_npz(path: str | os.PathLike, out: str | os.PathLike, compress: bool = False,
                with_sidecar: bool = False) -> Path:

@@ -108,21 +108,9 @@ def process_frame(frame: np.ndarray, size: int, fit: str = "crop", bgr: bool = F
     return cv2.cvtColor(small, cv2.COLOR_BGR2RGB) if bgr else np.ascontiguousarray(small)
 
 
-def select_times(num_frames: int, stride: int = 1, fps: float | None = None, source_fps: float | None = None) -> np.ndarray:
-    """Indices kept when subsampling ``num_frames`` by ``stride``, or to ``fps`` from ``source_fps``."""
-    if fps is not None:
-        if not source_fps or source_fps <= 0:
-            raise ValueError("--fps needs the source frame rate, which is unknown here; give --source-fps or use --stride")
-        if fps >= source_fps:
-            return np.arange(num_frames)
-        n_out = int(np.floor((num_frames - 1) * fps / source_fps)) + 1
-        idx = np.round(np.arange(n_out) * source_fps / fps).astype(np.int64)
-        return np.unique(idx[idx < num_frames])
-    return np.arange(0, num_frames, max(1, int(stride)))
-
-
 class TimeSelector:
-    """Streaming version of :func:`select_times` for decoders that do not know the frame count."""
+    """Which frames to keep when subsampling by ``stride``, or to ``fps`` from ``source_fps``,
+    frame by frame (decoders do not know the frame count)."""
 
     def __init__(self, stride: int = 1, fps: float | None = None, source_fps: float | None = None):
         if fps is not None and (not source_fps or source_fps <= 0):
@@ -181,7 +169,9 @@ class VideoFrameFitter:
         if turn in (90, 270):
             width, height = height, width
         side = self._square_side(width, height)
-        if self.size is None or side <= self.size:  # see needs_numpy_fit
+        if self.size is None or side <= self.size:
+            # Frames no larger than ``size`` (after the square fit) are only converted here, with
+            # the bicubic chroma OpenCV converts with, and fitted by fit_square as before.
             chain.append(("format", "rgb24"))
             return chain
         # Area averaging over full-resolution chroma: closer to the recorded frames than OpenCV's
@@ -197,11 +187,6 @@ class VideoFrameFitter:
             if (w, h) != (self.size, self.size):
                 chain.append(("pad", f"w={self.size}:h={self.size}:x=(ow-iw)/2:y=(oh-ih)/2:color=black"))
         return chain
-
-    def needs_numpy_fit(self, width: int, height: int) -> bool:
-        """Frames no larger than ``size`` (after the square fit) are only converted in FFmpeg, with
-        the bicubic chroma OpenCV converts with, and fitted by :func:`fit_square` as before."""
-        return self.size is not None and self._square_side(width, height) <= self.size
 
     def _square_side(self, width: int, height: int) -> int:
         """The side of the square a frame is cropped (or padded) to."""

@@ -20,7 +20,7 @@ import cv2
 import numpy as np
 
 from data_tools.collect import COLLECTION_MARKER, read_collection_truth
-from data_tools.frames import FrameFormatError, TimeSelector, VideoFrameFitter, process_frame, to_rgb
+from data_tools.frames import FrameFormatError, TimeSelector, VideoFrameFitter, process_frame
 from vision_mscp.data.dataset import NpyAppender, sha256_file
 from vision_mscp.errors import UserError
 
@@ -514,12 +514,3 @@ def decode_source(source: Source, options: DecodeOptions, part_path: Path, decod
         decoded_frames=decoded,
         sidecar_path=sidecar_path,
     )
-
-
-def read_frames_rgb(path: str | os.PathLike) -> np.ndarray:
-    """Every frame of one video file, RGB uint8 at native size and upright (for tests and tools)."""
-    meta, upright = _Meta(), VideoFrameFitter(None)
-    frames = [to_rgb(f) if isinstance(f, np.ndarray) else upright(f) for f in _iter_video(Path(path), meta)]
-    if not frames:
-        raise BadSourceError(f"{path}: the recording has zero frames")
-    return np.stack(frames)

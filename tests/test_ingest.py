@@ -5,6 +5,7 @@ from __future__ import annotations
 import errno
 import json
 import time
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -21,8 +22,9 @@ from synthetic import (
 
 from data_tools import ingest as ingest_mod
 from data_tools.cli import main
+from data_tools.frames import VideoFrameFitter, to_rgb
 from data_tools.ingest import ingest
-from data_tools.readers import DecodeOptions, natural_key
+from data_tools.readers import BadSourceError, DecodeOptions, _iter_video, _Meta, natural_key
 from vision_mscp.data import open_dataset
 from vision_mscp.data.dataset import NpyAppender
 from vision_mscp.errors import UserError
@@ -30,6 +32,15 @@ from vision_mscp.errors import UserError
 
 def run_cli(*args: str) -> int:
     return main([str(a) for a in args])
+
+
+def read_frames_rgb(path) -> np.ndarray:
+    """Every frame of one video file, RGB uint8 at native size and upright."""
+    meta, upright = _Meta(), VideoFrameFitter(None)
+    frames = [to_rgb(f) if isinstance(f, np.ndarray) else upright(f) for f in _iter_video(Path(path), meta)]
+    if not frames:
+        raise BadSourceError(f"{path}: the recording has zero frames")
+    return np.stack(frames)
 
 
 # ---------------------------------------------------------------- round trips, per source type
@@ -144,8 +155,6 @@ def test_rotated_video_is_turned_upright_like_opencv_does(tmp_path):
     assert psnr(ds.frames[:], ref) >= 35.0
     rows = ds.frames[0][:, 8:24].mean(axis=(1, 2))  # the upright frame, between the black bars
     assert rows[-6:].mean() > 200 and rows[:6].mean() < 150  # bright along the bottom
-    from data_tools.readers import read_frames_rgb
-
     assert read_frames_rgb(path).shape == (6, 64, 32, 3)
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 from collections import deque
+from math import log
 
 import numpy as np
 import pytest
@@ -16,9 +17,7 @@ from vision_mscp.theory.passive import (
     PessimisticValueIteration,
     coverage_coefficient,
     gram_matrix,
-    pair_features,
     paper_beta,
-    proof_constant,
 )
 from vision_mscp.theory.problems import (
     GRID_MOVES,
@@ -37,6 +36,27 @@ from vision_mscp.theory.problems import (
 
 CORRIDOR = ("#####", "#S.G#", "#####")  # three cells in a row
 TINY_RIVER = ("#####", "#S~G#", "#####")  # the middle cell ignores the action
+
+
+def pair_features(states: np.ndarray, next_states: np.ndarray, n_states: int) -> np.ndarray:
+    """Explicit ``phi(s, s') = (e_s ; e_s') / sqrt(2)`` rows, shape ``(n, 2S)`` (Eq. 48)."""
+    out = np.zeros((len(states), 2 * n_states))
+    rows = np.arange(len(states))
+    out[rows, states] = 1.0 / np.sqrt(2.0)
+    out[rows, n_states + next_states] += 1.0 / np.sqrt(2.0)
+    return out
+
+
+def proof_constant() -> float:
+    """The smallest ``c >= 1`` with ``36 + 8 log(64 c^2) <= c^2 / 4`` (the condition after Eq. 44)."""
+    lo, hi = 1.0, 100.0
+    for _ in range(100):
+        mid = (lo + hi) / 2.0
+        if 36.0 + 8.0 * log(64.0 * mid * mid) <= mid * mid / 4.0:
+            hi = mid
+        else:
+            lo = mid
+    return hi
 
 
 def _counts_for_sizes(mdp, sizes, seed, episode_length=20):

@@ -331,15 +331,6 @@ class MazeLevel:
         """The frame with the agent standing on ``cell``: ``(frame_size, frame_size, 3)`` uint8."""
         return get_renderer(frame_size, self.world_dim).render(self, self._check_free(cell))
 
-    def to_text(self, agent: Sequence[int] | None = None, goal: Sequence[int] | None = None) -> str:
-        """ASCII picture: ``#`` wall, ``.`` floor, ``A`` agent, ``G`` goal."""
-        rows = [["#" if w else "." for w in row] for row in self.walls.tolist()]
-        if goal is not None:
-            rows[int(goal[0])][int(goal[1])] = "G"
-        if agent is not None:
-            rows[int(agent[0])][int(agent[1])] = "A"
-        return "\n".join("".join(r) for r in rows)
-
 
 def carve_kruskal_maze(rng: np.random.Generator, maze_dim: int) -> np.ndarray:
     """Randomised Kruskal on a ``maze_dim x maze_dim`` tile grid (odd side): True where a tile is wall.
@@ -442,7 +433,7 @@ class MazeRenderer:
         self.tile_edges = -((-t * s) // w)  # ceil(t * S / W): tile t covers [edges[t], edges[t+1])
         self.tile_of_pixel = np.searchsorted(self.tile_edges, np.arange(s), side="right") - 1
         heights = np.diff(self.tile_edges)
-        self.patch_size = p = int(heights.max())
+        p = int(heights.max())  # the side of every tile's patch
         j = np.arange(p)
         # Pixel index of slot j in tile t's patch; slots past the tile's size repeat its last pixel
         # (and carry the same colour), so a fixed-size patch can be pasted with fancy indexing.

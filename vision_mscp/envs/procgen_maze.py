@@ -279,11 +279,6 @@ class ProcgenMazeEnv(gym.Env):
             raise RuntimeError("call reset() first")
         return self._goal_frame
 
-    @property
-    def elapsed_steps(self) -> int:
-        """Steps taken in this episode."""
-        return self._elapsed
-
     def oracle_action(self) -> int:
         """The shortest-path action from the agent to the goal (ground truth, for the oracle only)."""
         return self.level.shortest_path_action(self._agent, self._goal, self.action_space_kind)

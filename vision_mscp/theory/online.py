@@ -127,7 +127,6 @@ class OptimisticLSVI:
         self.q_values = np.full((batch, n_states, n_actions), self.v_max)
         self.tiebreak = rng.random((batch, n_states, n_actions)) * 1e-9
         self._rows = np.arange(batch)
-        self.sweeps_run = 0
 
     def _regression_step(self, values: np.ndarray) -> np.ndarray:
         batch, n_states, n_actions = self.visits.shape
@@ -150,7 +149,6 @@ class OptimisticLSVI:
             new = self._regression_step(q.max(axis=-1))
             change = float(np.abs(new - q).max())
             q = new
-            self.sweeps_run += 1
             if change <= self.tol * self.v_max:
                 break
         self.q_values = q

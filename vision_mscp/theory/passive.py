@@ -31,15 +31,6 @@ SQRT2 = sqrt(2.0)
 # ---------------------------------------------------------------------------------------------
 
 
-def pair_features(states: np.ndarray, next_states: np.ndarray, n_states: int) -> np.ndarray:
-    """Explicit ``phi(s, s') = (e_s ; e_s') / sqrt(2)`` rows, shape ``(n, 2S)`` (Eq. 48)."""
-    out = np.zeros((len(states), 2 * n_states))
-    rows = np.arange(len(states))
-    out[rows, states] = 1.0 / SQRT2
-    out[rows, n_states + next_states] += 1.0 / SQRT2
-    return out
-
-
 def gram_matrix(counts: np.ndarray, lam: float) -> np.ndarray:
     """``Lambda_D = lambda I + sum_tau phi(s_tau, s_tau+1) phi(s_tau, s_tau+1)^T`` from pair counts.
 
@@ -88,23 +79,11 @@ def paper_beta(
     """Lemma F.2's scale ``beta = c d V_max sqrt(zeta)`` (Eq. 31), ``V_max = r_max / (1 - gamma)``.
 
     The paper leaves ``c`` as an absolute constant; its proof needs ``c`` with
-    ``36 + 8 log(64 c^2) <= c^2 / 4`` (see :func:`proof_constant`, about 23). ``c = 1`` is the
+    ``36 + 8 log(64 c^2) <= c^2 / 4`` (about 21.8 or more). ``c = 1`` is the
     smallest value the lemma's statement ("c >= 1") allows.
     """
     v_max = r_max / (1.0 - gamma)
     return c * n_features * v_max * sqrt(critical_zeta(n_features, n_transitions, gamma, xi))
-
-
-def proof_constant() -> float:
-    """The smallest ``c >= 1`` with ``36 + 8 log(64 c^2) <= c^2 / 4`` (the condition after Eq. 44)."""
-    lo, hi = 1.0, 100.0
-    for _ in range(100):
-        mid = (lo + hi) / 2.0
-        if 36.0 + 8.0 * log(64.0 * mid * mid) <= mid * mid / 4.0:
-            hi = mid
-        else:
-            lo = mid
-    return hi
 
 
 # ---------------------------------------------------------------------------------------------
@@ -255,20 +234,6 @@ class PessimisticValueIteration:
         support = self.outcome_sets.max(axis=1) > 0  # (S, S) pairs any outcome can produce
         ok = error <= self.uncertainty[..., None] + atol
         return ok[:, support, :].all(axis=(1, 2))
-
-
-def estimate_passive_values(
-    counts: np.ndarray,
-    outcome_sets: np.ndarray,
-    rewards: np.ndarray,
-    gamma: float,
-    beta: np.ndarray | float,
-    lam: float = 1.0,
-    tol: float = 1e-8,
-    max_iter: int = 5000,
-) -> PassiveValueResult:
-    """Algorithm 4's offline phase in one call: the pessimistic ``V_hat(s, g)`` for every goal."""
-    return PessimisticValueIteration(counts, outcome_sets, rewards, gamma, beta, lam).solve(tol, max_iter)
 
 
 # ---------------------------------------------------------------------------------------------

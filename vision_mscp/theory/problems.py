@@ -23,14 +23,13 @@ Problems:
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from math import erf, sqrt
 
 import numpy as np
 
 # Real actions of the grid problems: stay, up, down, left, right.
 GRID_MOVES: tuple[tuple[int, int], ...] = ((0, 0), (-1, 0), (1, 0), (0, -1), (0, 1))
-GRID_ACTION_NAMES: tuple[str, ...] = ("stay", "up", "down", "left", "right")
 
 MAZE_LAYOUT: tuple[str, ...] = (
     "#########",
@@ -68,7 +67,6 @@ class GoalMDP:
         target_goal: the goal of the online phase (the regret of Eq. 3 is for one goal).
         horizon: online episode length; the state is reset to ``start_state`` after it.
         description: one line for people.
-        state_labels: a readable name per state (grid cell or LQG position).
     """
 
     name: str
@@ -80,7 +78,6 @@ class GoalMDP:
     target_goal: int
     horizon: int
     description: str
-    state_labels: tuple[str, ...] = field(default=())
 
     @property
     def n_states(self) -> int:
@@ -174,10 +171,6 @@ def _goal_indicator_rewards(n_states: int) -> np.ndarray:
     return np.eye(n_states)  # r(s, g) = 1[s = g]
 
 
-def _grid_labels(cells: dict[tuple[int, int], int]) -> tuple[str, ...]:
-    return tuple(f"({i},{j})" for (i, j), _ in sorted(cells.items(), key=lambda kv: kv[1]))
-
-
 def grid_maze(
     layout: tuple[str, ...] = MAZE_LAYOUT,
     gamma: float = 0.9,
@@ -204,7 +197,6 @@ def grid_maze(
         target_goal=marks["G"][0],
         horizon=horizon,
         description=f"{len(cells)}-cell grid maze, {kind} moves, known outcome sets",
-        state_labels=_grid_labels(cells),
     )
 
 
@@ -245,7 +237,6 @@ def river_maze(
             f"{len(cells)}-cell maze with a {len(marks['~'])}-cell river whose current ignores "
             "actions; the learner assumes deterministic moves (not identifiable from passive data)"
         ),
-        state_labels=_grid_labels(cells),
     )
 
 
@@ -300,7 +291,6 @@ def lqg_problem(
             f"LQG x'={a:g}x+{b:g}u+N(0,{noise_std:g}^2) on {n_points} points (step {step:g}), "
             f"{len(controls)} controls, clipped quadratic reward"
         ),
-        state_labels=tuple(f"x={x:+.1f}" for x in grid),
     )
 
 

@@ -112,10 +112,6 @@ class Rollout:
         """True positions of each step's nearest neighbour of the ``which`` SCP's latent ``(T, 2)``."""
         return np.stack([getattr(r, which).position for r in self.records])
 
-    @property
-    def reached_goal(self) -> bool:
-        return self.stop_reason == "goal"
-
 
 @dataclass
 class TransitionResult:

@@ -68,7 +68,6 @@ class VizWorld(ABC):
     """One level of one of our environments, with a start and a goal, fully rendered."""
 
     env_id: str
-    position_kind: str  # "cell" or "xy"
     start_position: np.ndarray
     goal_position: np.ndarray
     start_frame: np.ndarray
@@ -155,8 +154,6 @@ class VizWorld(ABC):
 
 class MazeWorld(VizWorld):
     """A Procgen-style maze level: positions are ``(row, col)`` tiles of the world grid."""
-
-    position_kind = "cell"
 
     def __init__(
         self,
@@ -318,8 +315,6 @@ def _mujoco_layout_of(env_id: str) -> str | None:
 
 class MujocoWorld(VizWorld):
     """A MuJoCo point/ant maze: positions are ``(x, y)``; candidates are a ``grid x grid`` lattice per free cell."""
-
-    position_kind = "xy"
 
     def __init__(
         self,
@@ -537,10 +532,6 @@ class DatasetTruth:
             self.positions_all = np.asarray(dataset.sidecar("agent_xy"), dtype=np.float64).reshape(-1, 2)
             layout = _mujoco_layout_of(str(collect.get("env", "")))
             self.same_layout = layout is not None and layout == _mujoco_layout_of(world.env_id)
-
-    @property
-    def available(self) -> bool:
-        return self.kind is not None
 
     def positions(self, idx: np.ndarray) -> np.ndarray:
         """True positions of dataset frames ``idx``: ``(N, 2)``, NaN when unknown."""
