@@ -20,7 +20,6 @@ MuJoCo mazes the waypoint-following controller to a random goal with Gaussian ac
 
 from __future__ import annotations
 
-import argparse
 import concurrent.futures as cf
 import json
 import multiprocessing as mp
@@ -301,56 +300,6 @@ def read_collection_truth(recording: Path) -> Path | None:
         return None
     truth = root / "ground_truth" / f"{recording.stem if recording.is_file() else recording.name}.npz"
     return truth if truth.exists() else None
-
-
-def _cmd_collect(args: argparse.Namespace) -> int:
-    cfg = CollectConfig(env=args.env, levels=args.levels, episodes=args.episodes, max_steps=args.max_steps,
-                        policy=args.policy, epsilon=args.epsilon, action_noise=args.action_noise, split=args.split,
-                        start_level=args.start_level, seed=args.seed, frame_size=args.size, fps=args.fps,
-                        video_scale=args.video_scale, distribution=args.distribution)
-    summary = collect(cfg, args.out, fmt=args.format, workers=args.workers, overwrite=args.overwrite,
-                      progress=not args.quiet)
-    fps = summary["frames"] / max(summary["seconds"], 1e-9)
-    print(f"collected {summary['episodes']} episode(s), {summary['frames']} frames of {cfg.env} "
-          f"({cfg.policy}) in {summary['seconds']:.1f} s ({fps:,.0f} frames/s) -> {args.out} [{args.format}]")
-    if args.format != "dataset":
-        print(f"next: data-tools ingest {args.out} --out DATASET   (keeps episodes and ground truth)")
-    return 0
-
-
-def register(subparsers) -> None:
-    """Add ``data-tools collect``."""
-    p = subparsers.add_parser(
-        "collect", help="record frame-only episodes from our environments (ground truth kept apart)",
-        description=(
-            "Roll out a policy in one of our environments and write what a camera would have "
-            "recorded: frames only. Ground truth (agent cells or positions, actions, level ids) goes "
-            "to a separate sidecar. Maze levels are visited round-robin: episode i uses level i mod N."
-        ),
-    )
-    p.add_argument("--env", required=True, help="environment id, e.g. vision_mscp/ProcgenMaze-v0")
-    p.add_argument("--levels", type=int, default=10, metavar="N", help="number of maze levels (default 10)")
-    p.add_argument("--episodes", type=int, default=20, metavar="E", help="episodes in total (default 20)")
-    p.add_argument("--max-steps", type=int, default=200, metavar="T", help="steps per episode at most (default 200)")
-    p.add_argument("--policy", choices=POLICIES, default="noisy-oracle",
-                   help="random actions, or a noisy shortest-path / waypoint oracle (default)")
-    p.add_argument("--epsilon", type=float, default=0.25, help="maze: probability of a random action (default 0.25)")
-    p.add_argument("--action-noise", type=float, default=0.3, help="MuJoCo: Gaussian action noise std (default 0.3)")
-    p.add_argument("--distribution", choices=["easy", "hard", "small"], default="easy",
-                   help="maze sizes: Procgen's easy (3..15 cells) or hard (3..25), or small (5..9, for CPU runs)")
-    p.add_argument("--split", choices=["train", "test"], default="train", help="maze levels: training or held-out")
-    p.add_argument("--start-level", type=int, default=0, help="first training level seed (default 0)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the policy's randomness (default 0)")
-    p.add_argument("--size", type=int, default=64, help="frame size in pixels (default 64)")
-    p.add_argument("--fps", type=float, default=15.0, help="frame rate written into videos (default 15)")
-    p.add_argument("--video-scale", type=int, default=4,
-                   help="mp4: upscale frames K times (nearest) so the codec keeps detail (default 4)")
-    p.add_argument("--format", choices=FORMATS, default="mp4", help="mp4 or png recordings, or a dataset")
-    p.add_argument("--out", required=True, metavar="DIR")
-    p.add_argument("--workers", type=int, default=1, metavar="N", help="collect N episodes in parallel")
-    p.add_argument("--overwrite", action="store_true", help="replace an existing DIR")
-    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
-    p.set_defaults(func=_cmd_collect)
 
 
 def load_collection_info(root: Path) -> dict:

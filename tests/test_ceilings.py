@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from vision_mscp.config import PretrainConfig
+from vision_mscp.config import RunConfig
 from vision_mscp.envs.maze_core import generate_level, get_renderer, level_seeds, move_action, moving_actions
 from vision_mscp.training.ceilings import (
     ceiling_success,
@@ -74,8 +74,8 @@ class MazeTruthAgent:
         return z
 
 
-def _protocol(random_prob: float = 0.0) -> PretrainConfig:
-    return protocol_config(PretrainConfig(), TRAIN, "small", max_steps=60, random_action_prob=random_prob)
+def _protocol(random_prob: float = 0.0) -> RunConfig:
+    return protocol_config(RunConfig(), TRAIN, "small", max_steps=60, random_action_prob=random_prob)
 
 
 @pytest.fixture(scope="module")
@@ -131,10 +131,10 @@ def test_random_moves_in_the_protocol_cost_the_exact_value_some_steps(truth):
 
 
 def test_protocol_config_needs_a_contiguous_range_of_training_levels():
-    cfg = protocol_config(PretrainConfig(), np.array([3, 4, 5, 3]), "small", 100, 0.05)
+    cfg = protocol_config(RunConfig(), np.array([3, 4, 5, 3]), "small", 100, 0.05)
     assert (cfg.online.num_levels, cfg.online.start_level, cfg.online.max_episode_steps) == (3, 3, 100)
     with pytest.raises(ValueError, match="contiguous"):
-        protocol_config(PretrainConfig(), np.array([0, 2]), "small", 100, 0.05)
+        protocol_config(RunConfig(), np.array([0, 2]), "small", 100, 0.05)
 
 
 def test_move_actions_are_the_pure_directions():

@@ -10,7 +10,7 @@ import torch
 import yaml
 
 from vision_mscp.config import (
-    PretrainConfig,
+    RunConfig,
     config_to_dict,
     load_config,
     parse_override,
@@ -44,7 +44,7 @@ def test_every_field_is_documented():
 
     tree = ast.parse(inspect.getsource(config_module))
     classes = {n.name: n for n in tree.body if isinstance(n, ast.ClassDef)}
-    sections = [PretrainConfig] + [type(getattr(PretrainConfig(), f.name)) for f in dataclasses.fields(PretrainConfig)]
+    sections = [RunConfig] + [type(getattr(RunConfig(), f.name)) for f in dataclasses.fields(RunConfig)]
     for cls in sections:
         body = classes[cls.__name__].body
         for f in dataclasses.fields(cls):
@@ -164,7 +164,7 @@ def test_missing_and_malformed_files_are_user_errors(tmp_path):
         load_config(tmp_path / "nope.yaml")
     with pytest.raises(UserError, match="invalid YAML"):
         load_config(write(tmp_path, "agent: [\n"))
-    assert load_config(write(tmp_path, "")) == PretrainConfig()
+    assert load_config(write(tmp_path, "")) == RunConfig()
 
 
 def test_resolve_device(monkeypatch):

@@ -17,7 +17,7 @@ import yaml
 
 from vision_mscp.cli import build_parser
 from vision_mscp.errors import UserError
-from vision_mscp.training.experiment import (
+from vision_mscp.experiments import (
     Job,
     Stat,
     aggregate_curves,

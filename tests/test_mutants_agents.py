@@ -33,6 +33,11 @@ from vision_mscp.nets.heads import CategoricalPolicy, TanhGaussianPolicy, ValueE
 pytestmark = pytest.mark.usefixtures("one_torch_thread")  # shared cores: see conftest.py
 
 
+def trainable_parameters(agent: MSCPAgent) -> list[torch.nn.Parameter]:
+    """Every parameter an optimizer steps (the target network excluded)."""
+    return [p for params in agent.param_groups.values() for p in params]
+
+
 # ----------------------------------------------------------------------------- guard.py
 
 
@@ -368,7 +373,7 @@ def test_pretrain_update_syncs_the_gradients_it_steps_and_names_its_phase(monkey
     agent.grad_sync = lambda params: synced.append(params)
     b = hand_batch(np.random.default_rng(4), 9)
     agent.pretrain_update(b)
-    assert len(synced) == 1 and [id(p) for p in synced[0]] == [id(p) for p in agent.trainable_parameters()]
+    assert len(synced) == 1 and [id(p) for p in synced[0]] == [id(p) for p in trainable_parameters(agent)]
     bad = SimpleNamespace(**vars(b))
     bad.rewards = b.rewards.copy()
     bad.rewards[0] = np.nan

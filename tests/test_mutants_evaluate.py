@@ -16,7 +16,7 @@ import torch
 from gymnasium import spaces
 
 import vision_mscp.envs.procgen_maze as procgen_maze
-import vision_mscp.training.online as online_loop
+from vision_mscp.commands import evaluate as evaluate_command
 from vision_mscp.config import OnlineConfig, config_from_dict
 from vision_mscp.envs.maze_core import TEST_LEVEL_START, level_seeds, moving_actions
 from vision_mscp.errors import UserError
@@ -291,7 +291,7 @@ def test_evaluate_agent_samples_reproducibly_at_a_temperature_and_leaves_the_tor
 
 def _parse(*argv):
     parser = argparse.ArgumentParser()
-    ev.register(parser.add_subparsers())
+    evaluate_command.register(parser.add_subparsers())
     return parser, parser.parse_args(["evaluate", *argv])
 
 
@@ -299,7 +299,7 @@ def test_the_evaluate_command_line():
     _, args = _parse("--run", "R")
     assert (args.run, args.episodes, args.device, args.temperature, args.json, args.output) == (
         "R", None, "cpu", 0.0, False, None)
-    assert args.func is ev.cmd_evaluate
+    assert args.func is evaluate_command.cmd_evaluate
     _, args = _parse("--run", "R", "--episodes", "3", "--device", "cuda", "--temperature", "0.5", "--json",
                      "--output", "o.json")
     assert (args.episodes, args.device, args.temperature, args.json, args.output) == (3, "cuda", 0.5, True, "o.json")
@@ -312,7 +312,7 @@ def test_the_evaluate_command_line():
 def _help(*argv) -> None:
     """Print the help of ``vision-mscp [argv] --help`` (read it with capsys)."""
     parser = argparse.ArgumentParser(prog="vision-mscp")
-    ev.register(parser.add_subparsers())
+    evaluate_command.register(parser.add_subparsers())
     with pytest.raises(SystemExit):
         parser.parse_args([*argv, "--help"])
 
@@ -356,8 +356,8 @@ def test_cmd_evaluate_prints_and_writes_the_results(tmp_path, monkeypatch, capsy
     agent = object()
     results = {"train": {"success_rate": 0.5, "num_successes": 1, "num_episodes": 2, "mean_success_length": 3.0}}
     loaded, evaluated = [], []
-    monkeypatch.setattr(online_loop, "load_online", lambda run, device: loaded.append((run, device)) or (agent, cfg))
-    monkeypatch.setattr(ev, "evaluate_agent", lambda a, c, episodes, temperature: evaluated.append(
+    monkeypatch.setattr(evaluate_command, "load_online", lambda run, device: loaded.append((run, device)) or (agent, cfg))
+    monkeypatch.setattr(evaluate_command, "evaluate_agent", lambda a, c, episodes, temperature: evaluated.append(
         (a, c, episodes, temperature)) or results)
     out_file = tmp_path / "out.json"
     argv = ["--run", str(tmp_path / "run"), "--device", "cpu", "--temperature", "0.25", "--output", str(out_file)]
@@ -380,9 +380,9 @@ def test_cmd_evaluate_prints_and_writes_the_results(tmp_path, monkeypatch, capsy
 def test_cmd_evaluate_reports_its_seconds_to_the_hundredth(tmp_path, monkeypatch, capsys):
     cfg = maze_cfg(method="mscp")
     clock = iter([10.0, 11.23456])
-    monkeypatch.setattr(online_loop, "load_online", lambda run, device: (object(), cfg))
-    monkeypatch.setattr(ev, "evaluate_agent", lambda a, c, episodes, temperature: {})
-    monkeypatch.setattr(ev.time, "perf_counter", lambda: next(clock, 11.23456))
+    monkeypatch.setattr(evaluate_command, "load_online", lambda run, device: (object(), cfg))
+    monkeypatch.setattr(evaluate_command, "evaluate_agent", lambda a, c, episodes, temperature: {})
+    monkeypatch.setattr(evaluate_command.time, "perf_counter", lambda: next(clock, 11.23456))
     _, args = _parse("--run", str(tmp_path / "run"), "--json")
     assert args.func(args) == 0
     assert json.loads(capsys.readouterr().out)["seconds"] == 1.23

@@ -15,12 +15,13 @@ import torch
 import vision_mscp.agents.online as online_module
 from data_tools.collect import CollectConfig, collect
 from vision_mscp.agents.presets import PRESETS, method_spec
+from vision_mscp.commands import evaluate as evaluate_command
+from vision_mscp.commands import online as online_command
 from vision_mscp.config import load_config
 from vision_mscp.data import GoalSampler, open_dataset
 from vision_mscp.data.replay import ReplayBuffer
 from vision_mscp.envs.maze_core import TEST_LEVEL_START, level_seeds
 from vision_mscp.errors import UserError
-from vision_mscp.training import evaluate as evaluate_module
 from vision_mscp.training import online as online_loop
 from vision_mscp.training.checkpoint import CHECKPOINT_DIR, load_checkpoint
 from vision_mscp.training.evaluate import _mix_random, evaluate_policy
@@ -471,8 +472,8 @@ def test_random_moves_replace_five_percent_of_the_actions():
 def _parser():
     parser = argparse.ArgumentParser()
     sub = parser.add_subparsers()
-    online_loop.register(sub)
-    evaluate_module.register(sub)
+    online_command.register(sub)
+    evaluate_command.register(sub)
     return parser
 
 

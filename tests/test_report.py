@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from vision_mscp.training.experiment import _pretrain_table, difference_intervals, run_row
+from vision_mscp.experiments.report import _pretrain_table, difference_intervals, run_row
 
 
 def _rows(rates: dict[str, list[float]], episodes: int = 100) -> list[dict]:
@@ -60,3 +60,11 @@ def test_the_pretraining_table_shows_the_ceilings_when_eval_pretrain_measured_th
     table = _pretrain_table(tmp_path)
     assert "V-greedy train (%)" in table
     assert "| 84 | 61 | 50 | 25 | 10 | 0 | 97 | 90 |" in table
+
+
+def test_every_method_preset_has_a_label_and_a_place_in_the_tables():
+    from vision_mscp.agents.presets import PRESETS
+    from vision_mscp.experiments.spec import METHOD_LABELS, METHOD_ORDER
+
+    assert set(METHOD_LABELS) == set(PRESETS)  # a new preset without a label would sort last, unnamed
+    assert METHOD_ORDER == tuple(METHOD_LABELS) and METHOD_ORDER[:4] == ("oracle_hiql", "online_only", "hiql", "mscp")

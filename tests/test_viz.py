@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 import torch
 
+from vision_mscp.commands.viz import register
 from vision_mscp.errors import UserError
 from vision_mscp.viz import figures, rerun_log
-from vision_mscp.viz.cli import register
 from vision_mscp.viz.retrieval import PCA, latents_of_targets, nearest_neighbours, to_numpy
 from vision_mscp.viz.rollout import EnvTransition, SCPChainTransition, reference_cloud, rollout
 from vision_mscp.viz.worlds import MazeWorld, MujocoWorld, dataset_candidates, make_world, parse_cell

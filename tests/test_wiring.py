@@ -26,6 +26,7 @@ from vision_mscp import atomic
 from vision_mscp.agents.losses import value_loss
 from vision_mscp.agents.mscp import MSCPAgent
 from vision_mscp.agents.presets import method_spec
+from vision_mscp.commands import evaluate as evaluate_command
 from vision_mscp.config import AgentConfig, NetworkConfig, OnlineConfig, config_from_dict, load_config
 from vision_mscp.data import EpisodeIndex, GoalSampler
 from vision_mscp.data.replay import ReplayBuffer
@@ -457,7 +458,7 @@ def test_evaluation_acts_greedily():
     evaluate_module.evaluate_agent(agent, _maze_cfg("online.max_episode_steps=5"), episodes=2)
     assert len(agent.temperatures) == 2 * 5 and set(agent.temperatures) == {0.0}
     parser = argparse.ArgumentParser()
-    evaluate_module.register(parser.add_subparsers())
+    evaluate_command.register(parser.add_subparsers())
     assert getattr(parser.parse_args(["evaluate", "--run", "r"]), "temperature", 0.0) == 0.0
     # and temperature 0 is deterministic for a real agent (the SCP's mean, the policy's mode)
     real = online_agent("mscp")

@@ -16,13 +16,13 @@ from vision_mscp.errors import UserError
 
 # Modules that add sub-commands, in the order they appear in --help.
 COMMAND_MODULES: list[str] = [
-    "vision_mscp.training.pretrain",
-    "vision_mscp.training.eval_pretrain",
-    "vision_mscp.training.online",
-    "vision_mscp.training.evaluate",
-    "vision_mscp.training.experiment",
-    "vision_mscp.viz.cli",
-    "vision_mscp.theory.cli",
+    "vision_mscp.commands.pretrain",
+    "vision_mscp.commands.eval_pretrain",
+    "vision_mscp.commands.online",
+    "vision_mscp.commands.evaluate",
+    "vision_mscp.commands.experiment",
+    "vision_mscp.commands.viz",
+    "vision_mscp.commands.theory",
 ]
 
 

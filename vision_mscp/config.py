@@ -1,6 +1,6 @@
 """Typed experiment configuration: dataclasses, strict YAML loading, ``--set key=value`` overrides.
 
-A config is a :class:`PretrainConfig` with five sections (``data``, ``network``, ``agent``,
+A config is a :class:`RunConfig` with five sections (``data``, ``network``, ``agent``,
 ``train``, and ``online`` for the online phase). YAML files give any subset of the keys; the rest keep their defaults (paper scale,
 Procgen maze, Table 6). An unknown key, a value of the wrong type or an invalid setting is a
 :class:`~vision_mscp.errors.UserError` that names the file and the dotted key.
@@ -18,14 +18,16 @@ import random
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
-import torch
 import yaml
 
 from vision_mscp.atomic import atomic_write_text
 from vision_mscp.errors import UserError
+
+if TYPE_CHECKING:  # torch is imported where it is used: the data layer reads this module without it
+    import torch
 
 
 @dataclass
@@ -228,10 +230,6 @@ class TrainConfig:
             raise ValueError(f"train.device must be auto, cpu, cuda or cuda:N, got {self.device!r}")
 
 
-#: The method presets of the online phase (their switches live in ``vision_mscp.agents.presets``).
-METHOD_NAMES = ("mscp", "hiql", "mscp_no_Al", "mscp_no_slow", "mscp_no_scp_tuning", "oracle_hiql", "online_only")
-
-
 @dataclass
 class OnlineConfig:
     """The online phase (paper Algorithm 2; Table 6): environment, replay, update schedule, evaluation.
@@ -240,12 +238,10 @@ class OnlineConfig:
     (``num_envs`` env steps). Schedules (``eval_every``, ``checkpoint_every``, ``log_every``) are in env steps.
     """
 
-    method: Literal[
-        "mscp", "hiql", "mscp_no_Al", "mscp_no_slow", "mscp_no_scp_tuning", "oracle_hiql", "online_only"
-    ] = "mscp"
-    """Method preset (vision_mscp/agents/presets.py): mscp (full), hiql (C_f = 0), mscp_no_Al (no A_l),
-    mscp_no_slow (final-goal policy, fast guidance only), mscp_no_scp_tuning, oracle_hiql (offline, true
-    actions), online_only (no pretraining, no offline data)."""
+    method: str = "mscp"
+    """Method preset, a key of ``vision_mscp.agents.presets.PRESETS`` (validate checks it): mscp (full), hiql
+    (C_f = 0), mscp_no_Al (no A_l), mscp_no_slow (final-goal policy, fast guidance only), mscp_no_scp_tuning,
+    oracle_hiql (offline, true actions), online_only (no pretraining, no offline data)."""
     env_id: str = "vision_mscp/ProcgenMaze-v0"
     """Gymnasium id of the environment (the Procgen maze or a vision_mscp MuJoCo maze)."""
     num_levels: int = 500
@@ -343,7 +339,7 @@ class OnlineConfig:
             raise ValueError(f"online.update_ratio must be >= 0, got {self.update_ratio}")
         if self.max_seconds < 0.0:
             raise ValueError(f"online.max_seconds must be >= 0, got {self.max_seconds}")
-        from vision_mscp.agents.presets import method_spec, update_mode  # presets import this module
+        from vision_mscp.agents.presets import method_spec, update_mode  # agents import this module
 
         latent = update_mode(method_spec(self.method), self.update) == "latent"  # a preset may force the full update
         if latent and self.policy_encoder != "value":
@@ -360,8 +356,8 @@ class OnlineConfig:
 
 
 @dataclass
-class PretrainConfig:
-    """The whole configuration of an MSCP run."""
+class RunConfig:
+    """The whole configuration of an MSCP run: pretraining (data, network, agent, train) and the online phase (online)."""
 
     data: DataConfig = field(default_factory=DataConfig)
     """The passive dataset and its goal sampling."""
@@ -489,7 +485,7 @@ def _build(cls: type, data: Any, prefix: str, source: str) -> Any:
 
 def _lookup_type(dotted: str, source: str) -> Any:
     """The field type at ``dotted`` (e.g. "agent.lr"), or UserError naming the unknown part."""
-    cls: Any = PretrainConfig
+    cls: Any = RunConfig
     parts = dotted.split(".")
     for i, part in enumerate(parts):
         types = _field_types(cls) if dataclasses.is_dataclass(cls) else {}
@@ -525,9 +521,9 @@ def parse_override(item: str) -> tuple[str, Any]:
     return key, _coerce(value, tp, key, source)
 
 
-def config_from_dict(data: Any, overrides: list[str] | tuple[str, ...] = (), source: str = "config") -> PretrainConfig:
-    """Build and validate a :class:`PretrainConfig` from a nested mapping plus ``key=value`` overrides."""
-    cfg = _build(PretrainConfig, data, "", source)
+def config_from_dict(data: Any, overrides: list[str] | tuple[str, ...] = (), source: str = "config") -> RunConfig:
+    """Build and validate a :class:`RunConfig` from a nested mapping plus ``key=value`` overrides."""
+    cfg = _build(RunConfig, data, "", source)
     for item in overrides:
         key, value = parse_override(item)
         section, _, name = key.rpartition(".")
@@ -550,7 +546,7 @@ def deep_merge(base: dict[str, Any], top: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def load_config(path: str | os.PathLike | None, overrides: list[str] | tuple[str, ...] = ()) -> PretrainConfig:
+def load_config(path: str | os.PathLike | None, overrides: list[str] | tuple[str, ...] = ()) -> RunConfig:
     """Load a YAML config (None = all defaults), apply ``--set key=value`` overrides, validate.
 
     Raises UserError for a missing or malformed file, an unknown key (named with its dotted
@@ -578,7 +574,7 @@ def read_yaml(path: str | os.PathLike, what: str = "config") -> Any:
         raise UserError(f"{path}: invalid YAML{where}; fix the syntax") from None
 
 
-def config_to_dict(cfg: PretrainConfig) -> dict[str, Any]:
+def config_to_dict(cfg: RunConfig) -> dict[str, Any]:
     """A plain nested dict (tuples as lists), ready for YAML or JSON."""
 
     def plain(v: Any) -> Any:
@@ -591,7 +587,7 @@ def config_to_dict(cfg: PretrainConfig) -> dict[str, Any]:
     return plain(dataclasses.asdict(cfg))
 
 
-def save_config(cfg: PretrainConfig, path: str | os.PathLike) -> None:
+def save_config(cfg: RunConfig, path: str | os.PathLike) -> None:
     """Write ``cfg`` as YAML to ``path`` atomically (every key, so the run dir records all settings)."""
     text = "# vision-mscp config (every key, as used by the run)\n" + yaml.safe_dump(
         config_to_dict(cfg), sort_keys=False, default_flow_style=None
@@ -610,6 +606,8 @@ def _is_device_name(name: str) -> bool:
 
 def resolve_device(name: str = "auto") -> torch.device:
     """"auto" -> cuda when available, else cpu; "cpu"; "cuda" / "cuda:N" (UserError if unavailable)."""
+    import torch
+
     if not _is_device_name(name):
         raise UserError(f"train.device: unknown device {name!r}; use auto, cpu, cuda or cuda:N")
     if name == "auto":
@@ -628,4 +626,6 @@ def seed_everything(seed: int) -> None:
     """Seed Python's, NumPy's and torch's global generators (all devices)."""
     random.seed(seed)
     np.random.seed(seed)  # noqa: NPY002 - seeds third-party code that uses the legacy global generator
+    import torch
+
     torch.manual_seed(seed)

@@ -33,7 +33,7 @@ from torch import nn
 
 from vision_mscp.agents.guard import GuardedOptimizers, NonFiniteLossError  # noqa: F401 (re-exported)
 from vision_mscp.agents.losses import next_frame_contrast_loss, polyak_update, scp_awr_loss, value_loss
-from vision_mscp.config import AgentConfig, NetworkConfig, PretrainConfig, resolve_device
+from vision_mscp.config import AgentConfig, NetworkConfig, RunConfig, resolve_device
 from vision_mscp.errors import UserError
 from vision_mscp.nets.encoders import frames_to_input, make_encoder
 from vision_mscp.nets.heads import (
@@ -188,7 +188,7 @@ class MSCPAgent(GuardedOptimizers, nn.Module):
 
     @classmethod
     def from_config(
-        cls, cfg: PretrainConfig, obs_shape: Sequence[int], device: str | torch.device | None = None
+        cls, cfg: RunConfig, obs_shape: Sequence[int], device: str | torch.device | None = None
     ) -> MSCPAgent:
         """Build from a whole config: device (``train.device`` unless given), amp, compile, seed."""
         dev = resolve_device(cfg.train.device) if device is None else torch.device(device)
@@ -435,10 +435,6 @@ class MSCPAgent(GuardedOptimizers, nn.Module):
                     # squared distance of the re-normalised mean to the target latent
                     metrics[f"{name}_latent_mse"] = (length_normalize(mean) - z_k).pow(2).sum(-1).mean()
         return losses, metrics
-
-    def trainable_parameters(self) -> list[nn.Parameter]:
-        """Every parameter an optimizer steps (the target network excluded)."""
-        return [p for params in self.param_groups.values() for p in params]
 
     def pretrain_update(self, batch: Any) -> dict[str, float]:
         """One gradient step of the value and both SCPs (Algorithm 3, lines 4-8), then Polyak.

@@ -13,7 +13,6 @@ from __future__ import annotations
 from dataclasses import dataclass, fields, replace
 from typing import Literal
 
-from vision_mscp.config import METHOD_NAMES
 from vision_mscp.errors import UserError
 
 
@@ -67,7 +66,6 @@ PRESETS: dict[str, dict] = {
 _FIELDS = {f.name for f in fields(MethodSpec)}
 for _name, _overrides in PRESETS.items():  # a typo in the table is a bug, caught at import
     assert set(_overrides) <= _FIELDS, (_name, set(_overrides) - _FIELDS)
-assert tuple(PRESETS) == METHOD_NAMES, "config.METHOD_NAMES and PRESETS must list the same methods"
 
 
 def update_mode(spec: MethodSpec, configured: str) -> str:

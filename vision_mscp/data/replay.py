@@ -37,6 +37,7 @@ from typing import Any
 import numpy as np
 
 from vision_mscp.atomic import make_temp_dir_beside, replace_dir
+from vision_mscp.config import AgentConfig, DataConfig
 from vision_mscp.data.dataset import EpisodeIndex
 from vision_mscp.data.sampler import GoalBatch, GoalSampler
 from vision_mscp.errors import UserError
@@ -84,13 +85,13 @@ class ReplayBuffer:
         obs_dtype: Any = np.uint8,
         action_shape: Sequence[int] = (),
         action_dtype: Any = np.int64,
-        gamma: float = 0.99,
-        p_current: float = 0.2,
-        p_future: float = 0.5,
-        p_random: float = 0.3,
+        gamma: float = AgentConfig.discount,
+        p_current: float = DataConfig.p_current,
+        p_future: float = DataConfig.p_future,
+        p_random: float = DataConfig.p_random,
         seed: int | None = 0,
-        value_n_step: int = 1,
-        future_offset: str = "clipped_geometric",
+        value_n_step: int = AgentConfig.value_n_step,
+        future_offset: str = DataConfig.future_offset,
         on_commit: Callable[[np.ndarray, np.ndarray], None] | None = None,
     ):
         if capacity < 2:

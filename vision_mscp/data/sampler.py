@@ -30,6 +30,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from vision_mscp.config import AgentConfig, DataConfig
 from vision_mscp.data.dataset import EpisodeIndex, PassiveDataset
 
 
@@ -102,13 +103,13 @@ class GoalSampler:
         self,
         frames,
         episodes: EpisodeIndex,
-        gamma: float = 0.99,
-        p_current: float = 0.2,
-        p_future: float = 0.5,
-        p_random: float = 0.3,
+        gamma: float = AgentConfig.discount,
+        p_current: float = DataConfig.p_current,
+        p_future: float = DataConfig.p_future,
+        p_random: float = DataConfig.p_random,
         seed: int | None = 0,
-        value_n_step: int = 1,
-        future_offset: str = "clipped_geometric",
+        value_n_step: int = AgentConfig.value_n_step,
+        future_offset: str = DataConfig.future_offset,
         with_previous: bool = False,
     ):
         if future_offset not in FUTURE_OFFSETS:

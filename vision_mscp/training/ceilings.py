@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from vision_mscp.config import PretrainConfig
+from vision_mscp.config import RunConfig
 from vision_mscp.envs.maze_core import MOVE_DELTAS, MazeLevel, get_renderer, move_action
 from vision_mscp.training.evaluate import ActFn, evaluate_policy
 
@@ -175,7 +175,7 @@ _ACT_FNS = {"value_greedy": value_greedy_act, "slow_greedy": slow_greedy_act, "f
 
 
 def ceiling_success(
-    agent: Any, cfg: PretrainConfig, episodes: int, agents: Sequence[str] = CEILING_AGENTS,
+    agent: Any, cfg: RunConfig, episodes: int, agents: Sequence[str] = CEILING_AGENTS,
 ) -> dict[str, dict[str, dict[str, Any]]]:
     """``{agent name: {split: summary}}`` of the lookahead agents under the maze evaluation protocol.
 
@@ -246,8 +246,8 @@ def value_table_metrics(
             "step_pairs": total, "value_by_distance": bins}
 
 
-def protocol_config(cfg: PretrainConfig, train_seeds: np.ndarray, distribution: str, max_steps: int,
-                    random_action_prob: float, eval_seed: int = 0) -> PretrainConfig:
+def protocol_config(cfg: RunConfig, train_seeds: np.ndarray, distribution: str, max_steps: int,
+                    random_action_prob: float, eval_seed: int = 0) -> RunConfig:
     """A copy of ``cfg`` whose ``online`` section describes the maze evaluation protocol of a dataset.
 
     ``train_seeds`` must be a contiguous range (as ``data-tools collect --levels N`` writes).

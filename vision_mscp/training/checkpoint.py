@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 from vision_mscp.atomic import atomic_output_file, atomic_write_text
-from vision_mscp.config import PretrainConfig, config_to_dict, load_config
+from vision_mscp.config import RunConfig, config_to_dict, load_config
 from vision_mscp.errors import UserError
 
 CHECKPOINT_DIR = "checkpoints"
@@ -261,7 +261,7 @@ def finished_run_summary(run_dir: str | os.PathLike, summary_file: str, model_fi
     return summary if isinstance(count, int) and count >= target else None
 
 
-def check_run_dir(cfg: PretrainConfig, run_dir: Path, resume: bool, may_change: str,
+def check_run_dir(cfg: RunConfig, run_dir: Path, resume: bool, may_change: str,
                   config_file: str = "config.yaml") -> None:
     """Refuse a run directory that does not fit the request, with a one-line UserError.
 

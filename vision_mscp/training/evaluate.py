@@ -21,18 +21,14 @@ The tasks depend only on ``online.eval_seed``, so every evaluation, method and s
 
 from __future__ import annotations
 
-import json
-import time
 from collections.abc import Callable, Sequence
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 from gymnasium.vector import AutoresetMode
 
-from vision_mscp.atomic import atomic_write_json
-from vision_mscp.config import PretrainConfig
+from vision_mscp.config import RunConfig
 from vision_mscp.envs.maze_core import TEST_LEVEL_START, level_seeds, moving_actions
 from vision_mscp.errors import UserError
 from vision_mscp.training.rollout import (
@@ -52,14 +48,14 @@ ActFn = Callable[[np.ndarray, np.ndarray, Any], np.ndarray]
 _SPLIT_SALT = {"train": 1, "test": 2, "tasks": 3, "random": 4}
 
 
-def eval_splits(cfg: PretrainConfig) -> tuple[str, ...]:
+def eval_splits(cfg: RunConfig) -> tuple[str, ...]:
     """The splits :func:`evaluate_policy` reports for the run's env."""
     if is_procgen_maze(cfg.online.env_id):
         return ("train", "test")
     return (cfg.online.eval_goals,)
 
 
-def maze_eval_levels(cfg: PretrainConfig, split: str, episodes: int) -> np.ndarray:
+def maze_eval_levels(cfg: RunConfig, split: str, episodes: int) -> np.ndarray:
     """Level seeds of the evaluation episodes of a maze split (deterministic in ``online.eval_seed``)."""
     o = cfg.online
     if split == "test":
@@ -83,7 +79,7 @@ def _summary(success: np.ndarray, lengths: np.ndarray) -> dict[str, Any]:
     }
 
 
-def random_moves(cfg: PretrainConfig, space: Any, rng: np.random.Generator, n: int) -> np.ndarray:
+def random_moves(cfg: RunConfig, space: Any, rng: np.random.Generator, n: int) -> np.ndarray:
     """``n`` random actions: in the maze with ``online.random_actions: moving`` one of the four directions each,
     else uniform over ``space`` (the warm-up's actions and evaluation's random moves)."""
     if is_procgen_maze(cfg.online.env_id) and cfg.online.random_actions == "moving":
@@ -103,7 +99,7 @@ def _mix_random(actions: np.ndarray, space: Any, rng: np.random.Generator, prob:
     return actions
 
 
-def _run_maze_chunk(act: ActFn, cfg: PretrainConfig, obs_shape: tuple[int, ...], seeds: np.ndarray,
+def _run_maze_chunk(act: ActFn, cfg: RunConfig, obs_shape: tuple[int, ...], seeds: np.ndarray,
                     reset_seed: int, rng: np.random.Generator, prob: float) -> tuple[np.ndarray, np.ndarray]:
     from vision_mscp.envs.procgen_maze import ProcgenMazeVectorEnv
 
@@ -132,7 +128,7 @@ def _run_maze_chunk(act: ActFn, cfg: PretrainConfig, obs_shape: tuple[int, ...],
     return success, lengths
 
 
-def _run_mujoco_chunk(act: ActFn, cfg: PretrainConfig, obs_shape: tuple[int, ...], task_ids: Sequence[int | None],
+def _run_mujoco_chunk(act: ActFn, cfg: RunConfig, obs_shape: tuple[int, ...], task_ids: Sequence[int | None],
                       reset_seed: int, rng: np.random.Generator, prob: float) -> tuple[np.ndarray, np.ndarray]:
     envs = [make_mujoco_env(cfg.online.env_id, mujoco_kwargs(cfg, obs_shape, task_id=tid)) for tid in task_ids]
     key = "state" if len(obs_shape) == 1 else "image"
@@ -159,7 +155,7 @@ def _run_mujoco_chunk(act: ActFn, cfg: PretrainConfig, obs_shape: tuple[int, ...
 
 def evaluate_policy(
     act: ActFn,
-    cfg: PretrainConfig,
+    cfg: RunConfig,
     obs_shape: Sequence[int],
     episodes: int | None = None,
     splits: Sequence[str] | None = None,
@@ -201,7 +197,7 @@ def agent_act_fn(agent: Any, temperature: float = 0.0) -> ActFn:
     return lambda obs, goal, env: agent.act(obs, goal, temperature=temperature)
 
 
-def evaluate_agent(agent: Any, cfg: PretrainConfig, episodes: int | None = None,
+def evaluate_agent(agent: Any, cfg: RunConfig, episodes: int | None = None,
                    temperature: float = 0.0) -> dict[str, dict[str, Any]]:
     """:func:`evaluate_policy` of an :class:`~vision_mscp.agents.online.OnlineMSCP`, leaving every RNG as it was.
 
@@ -221,42 +217,3 @@ def format_results(results: dict[str, dict[str, Any]]) -> str:
         parts.append(f"{split}: {100 * r['success_rate']:.1f}% ({r['num_successes']}/{r['num_episodes']}), "
                      f"mean success length {length}")
     return "; ".join(parts)
-
-
-def cmd_evaluate(args) -> int:
-    from vision_mscp.training.online import load_online
-
-    agent, cfg = load_online(args.run, device=args.device)
-    t0 = time.perf_counter()
-    results = evaluate_agent(agent, cfg, args.episodes, temperature=args.temperature)
-    out = {"run": str(Path(args.run)), "method": cfg.online.method, "env_id": cfg.online.env_id,
-           "temperature": args.temperature,
-           "episodes_per_split": args.episodes or cfg.online.eval_episodes, "splits": results,
-           "seconds": round(time.perf_counter() - t0, 2)}
-    if args.output:
-        atomic_write_json(args.output, out)
-    print(json.dumps(out) if args.json else format_results(results))
-    return 0
-
-
-def register(subparsers) -> None:
-    p = subparsers.add_parser(
-        "evaluate",
-        help="goal-reaching success of an online run (50 train + 50 held-out maze levels)",
-        description=(
-            "Evaluate an online run (vision-mscp online --out RUN) with the references' protocol: dead-end "
-            "goals far from the start, greedy actions with 5% random moves, success = reaching the goal "
-            "cell within the time limit; 50 episodes on training levels and 50 on held-out test levels "
-            "(MuJoCo mazes: the fixed tasks 1..5). Reports success per split and the mean episode length "
-            "of the successes."
-        ),
-    )
-    p.add_argument("--run", required=True, metavar="RUN", help="online run directory (model.pt or a checkpoint)")
-    p.add_argument("--episodes", type=int, default=None, help="episodes per split (default: online.eval_episodes)")
-    p.add_argument("--device", default="cpu", help="torch device (default cpu)")
-    p.add_argument("--temperature", type=float, default=0.0,
-                   help="0 (default): greedy actions, the protocol's; > 0: sample the slow SCP and the policy with "
-                        "their std / logits scaled by it, as when exploring (1.0)")
-    p.add_argument("--json", action="store_true", help="print one JSON object")
-    p.add_argument("--output", metavar="FILE", help="also write the JSON to FILE (atomically)")
-    p.set_defaults(func=cmd_evaluate)

@@ -26,30 +26,29 @@ saved, so their running episodes restart (the replay is kept).
 
 from __future__ import annotations
 
-import errno
 import json
 import math
 import os
 import shutil
+import signal
 import time
 from collections import deque
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from vision_mscp.agents.mscp import MSCPAgent
 from vision_mscp.agents.online import ActionSpec, OnlineMSCP
 from vision_mscp.agents.presets import method_spec, update_mode
 from vision_mscp.atomic import atomic_output_file, atomic_write_json
 from vision_mscp.config import (
-    PretrainConfig,
+    RunConfig,
     config_from_dict,
     config_to_dict,
     deep_merge,
-    load_config,
     read_yaml,
     resolve_device,
     save_config,
@@ -70,8 +69,9 @@ from vision_mscp.training.checkpoint import (
     save_checkpoint,
     set_rng_state,
 )
-from vision_mscp.training.evaluate import evaluate_agent, format_results, random_moves
+from vision_mscp.training.evaluate import evaluate_agent, random_moves
 from vision_mscp.training.logger import RunLogger, format_metrics
+from vision_mscp.training.loop import LoopResult, LoopSchedule, run_loop
 from vision_mscp.training.pretrain import MODEL_FILE as PRETRAIN_MODEL_FILE
 from vision_mscp.training.pretrain import training_observations
 from vision_mscp.training.rollout import (
@@ -79,7 +79,7 @@ from vision_mscp.training.rollout import (
     probe_state_shape,
     single_action_space,
 )
-from vision_mscp.training.stop import StopRequest, stopped_exit_status
+from vision_mscp.training.stop import StopRequest
 
 CONFIG_FILE = "config.yaml"
 RUN_INFO_FILE = "online_run.json"
@@ -108,7 +108,7 @@ def _pretrained_blob(run_dir: str | os.PathLike, device: str | torch.device = "c
 
 def build_online_config(
     config_path: str | os.PathLike | None, pretrained: str | os.PathLike | None, overrides: list[str] | tuple = ()
-) -> PretrainConfig:
+) -> RunConfig:
     """The online run's config: the pretrained run's config, then the YAML, then ``--set``.
 
     The network is the pretrained model's: a YAML or override that changes it is a UserError.
@@ -135,7 +135,7 @@ def build_online_config(
 # ----------------------------------------------------------------------------- agent and data
 
 
-def _observation_shape(cfg: PretrainConfig, blob: dict[str, Any] | None) -> tuple[int, ...]:
+def _observation_shape(cfg: RunConfig, blob: dict[str, Any] | None) -> tuple[int, ...]:
     if blob is not None and blob.get("obs_shape"):
         shape = tuple(int(d) for d in blob["obs_shape"])
     elif cfg.data.path:
@@ -151,7 +151,7 @@ def _observation_shape(cfg: PretrainConfig, blob: dict[str, Any] | None) -> tupl
 
 
 def build_agent(
-    cfg: PretrainConfig, obs_shape: tuple[int, ...], actions: ActionSpec, device: torch.device,
+    cfg: RunConfig, obs_shape: tuple[int, ...], actions: ActionSpec, device: torch.device,
     pretrained_state: dict[str, torch.Tensor] | None,
 ) -> OnlineMSCP:
     """The online learner of the run's method, on the pretrained weights (when the method uses them)."""
@@ -163,14 +163,14 @@ def build_agent(
     return OnlineMSCP(base, actions, spec, cfg.online, seed=cfg.train.seed + 1)
 
 
-def save_online_model(agent: OnlineMSCP, cfg: PretrainConfig, path: Path) -> None:
+def save_online_model(agent: OnlineMSCP, cfg: RunConfig, path: Path) -> None:
     """Weights, config, observation shape and action space: what evaluate and viz load."""
     with atomic_output_file(path) as tmp:
         torch.save({"agent": agent.state_dict(), "config": config_to_dict(cfg),
                     "obs_shape": list(agent.base.obs_shape), "action_spec": agent.action_spec.to_dict()}, tmp)
 
 
-def load_online(run_dir: str | os.PathLike, device: str | torch.device = "cpu") -> tuple[OnlineMSCP, PretrainConfig]:
+def load_online(run_dir: str | os.PathLike, device: str | torch.device = "cpu") -> tuple[OnlineMSCP, RunConfig]:
     """The agent of an online run (``model.pt``, else its latest checkpoint) and the run's config."""
     path, blob = load_final_or_latest(run_dir, MODEL_FILE, "online", map_location=device)
     if "action_spec" not in blob:
@@ -183,16 +183,274 @@ def load_online(run_dir: str | os.PathLike, device: str | torch.device = "cpu") 
     return agent, cfg
 
 
-def _crossed(step: int, delta: int, every: int) -> bool:
-    """True when ``step - delta < k * every <= step`` for some k (a schedule point was passed)."""
-    return every > 0 and step // every > (step - delta) // every
-
-
 # ----------------------------------------------------------------------------- the loop
 
 
+@dataclass
+class OnlineLoopState:
+    """The online loop's counters: what a checkpoint saves as ``loop`` and a resume continues from."""
+
+    round: int = 0
+    """Rounds done; a round is one env step of every worker, then the updates the update ratio asks for."""
+    env_steps: int = 0
+    """Env steps over all workers (round * num_envs)."""
+    grad_steps: int = 0
+    """Gradient steps done."""
+    grad_due: float = 0.0
+    """Gradient steps owed: the update ratio accumulates here each round, a step pays 1."""
+    accum: dict[str, float] = field(default_factory=dict)
+    """Sums of the update figures since the last log row."""
+    accum_n: int = 0
+    """Updates summed in ``accum``."""
+    episodes: int = 0
+    """Training episodes finished."""
+    recent_success: deque = field(default_factory=lambda: deque(maxlen=100))
+    """Success of the last 100 training episodes."""
+    recent_length: deque = field(default_factory=lambda: deque(maxlen=100))
+    """Lengths of the last 100 training episodes."""
+    last_eval: dict[str, Any] | None = None
+    """The last learning-curve evaluation: env_steps and results."""
+    elapsed: float = 0.0
+    """Seconds of the earlier calls (a resumed run's)."""
+    eval_seconds: float = 0.0
+    """Seconds spent in evaluations, which online.max_seconds leaves out."""
+    out_of_time: bool = False
+    """True once online.max_seconds ended the run."""
+
+    def to_dict(self, elapsed: float) -> dict[str, Any]:
+        """The checkpoint's ``loop`` entry, with the run's seconds so far."""
+        d = {f.name: getattr(self, f.name) for f in fields(self)}
+        d["recent_success"], d["recent_length"] = list(self.recent_success), list(self.recent_length)
+        d["elapsed"] = elapsed
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> OnlineLoopState:
+        """The state a checkpoint's ``loop`` entry saved."""
+        st = cls(**{f.name: d[f.name] for f in fields(cls) if f.name in d})
+        st.recent_success, st.recent_length = deque(st.recent_success, maxlen=100), deque(st.recent_length, maxlen=100)
+        return st
+
+
+class OnlineRun:
+    """One online run's pieces and Algorithm 2's loop body, for :func:`~vision_mscp.training.loop.run_loop`."""
+
+    def __init__(self, cfg: RunConfig, run_dir: Path, agent: OnlineMSCP, action_space: Any,
+                 env: VectorRollout | None, replay: ReplayBuffer, latent: LatentReplay | None,
+                 offline_sampler: GoalSampler | None, offline_actions: np.ndarray | None) -> None:
+        self.cfg, self.o, self.run_dir, self.agent = cfg, cfg.online, run_dir, agent
+        self.action_space, self.env, self.replay, self.latent = action_space, env, replay, latent
+        self.offline_sampler, self.offline_actions = offline_sampler, offline_actions
+        self.spec = method_spec(cfg.online.method)
+        self.ks = agent.base.target_offsets
+        self.total_rounds = math.ceil(self.o.env_steps / self.o.num_envs)
+        self.act_rng = np.random.default_rng([cfg.train.seed, 101])  # warm-up actions
+        self.named_rngs = {"warmup_actions": self.act_rng}
+        if offline_sampler is not None:
+            self.named_rngs["offline_sampler"] = offline_sampler.rng
+        self.st = OnlineLoopState()
+        self.env_restored = False  # a checkpoint restored the workers' running episodes
+        self.metrics: dict[str, float] = {}  # the last log row's figures
+        self._last_env = self._last_grad = 0  # counters at the last log row
+        self.logger: RunLogger | None = None
+        self.eval_logger: RunLogger | None = None
+
+    def cache_latents(self, frames: np.ndarray, actions: np.ndarray) -> None:
+        """online.update=latent: a finished episode's inputs of Eqs. 11-12 enter the latent replay."""
+        rows = self.agent.episode_latents(frames)
+        rows["actions"] = actions[:-1]
+        self.latent.add_episode(rows)
+
+    def restore(self, ckpt_path: Path) -> None:
+        """Networks, optimisers, RNGs, counters, replay and the maze env's state from a checkpoint."""
+        o, run_dir = self.o, self.run_dir
+        ckpt = load_checkpoint(ckpt_path, map_location=self.agent.device)
+        self.agent.load_state_dict(ckpt["agent"])
+        self.agent.load_optimizer_state_dict(ckpt["optimizers"])
+        self.agent.num_updates = ckpt["num_updates"]
+        set_rng_state(ckpt["rng"], self.named_rngs)
+        self.st = OnlineLoopState.from_dict(ckpt["loop"])
+        replay_dir = run_dir / CHECKPOINT_DIR / ckpt["replay_dir"] if ckpt.get("replay_dir") else None
+        if replay_dir is not None and replay_dir.is_dir():
+            self.replay = ReplayBuffer.load(replay_dir)
+            if self.latent is not None:
+                self.replay.on_commit = self.cache_latents
+                self.latent = LatentReplay.load(run_dir / CHECKPOINT_DIR / ckpt["latent_dir"])
+        if self.env is not None and ckpt.get("env_state") is not None:
+            self.env.set_state(ckpt["env_state"], source=ckpt_path)
+            self.env_restored = True
+        if self.env is not None and self.replay.num_envs != o.num_envs:
+            raise UserError(f"{ckpt_path}: saved with {self.replay.num_envs} workers, the config has {o.num_envs}")
+
+    def begin(self) -> None:
+        """Start the workers' episodes (unless a checkpoint restored them) and open the logs."""
+        env, st = self.env, self.st
+        if env is not None and not self.env_restored:
+            obs0, _ = env.reset(seed=self.cfg.train.seed * 7919 + 1 + st.round)
+            self.replay.begin(obs0)  # a resumed MuJoCo run restarts its running episodes here
+        elif env is not None and not self.replay.staging_started:
+            self.replay.begin(env.current[0])  # replay not saved (save_replay=false): refill from the current frames
+        self.logger = RunLogger(self.run_dir, "metrics", tensorboard=True, resume_step=st.env_steps)
+        self.eval_logger = RunLogger(self.run_dir, "eval", tensorboard=True, resume_step=st.env_steps)
+
+    # ---- the Phase of run_loop
+
+    def step(self) -> None:
+        """One round: every worker acts once (Alg. 2 lines 5-6), then the update ratio's gradient steps."""
+        o, st, env, agent = self.o, self.st, self.env, self.agent
+        n = o.num_envs
+        # 1. act (line 5): random warm-up, then slow SCP + pi_l at the exploration temperature
+        if env is not None:
+            obs, goal = env.current
+            if st.round < o.warmup_steps:
+                actions = random_moves(self.cfg, self.action_space, self.act_rng, n)
+            else:
+                actions = agent.act(obs, goal, temperature=self.cfg.agent.exploration_temperature)
+            res = env.step(actions)
+            self.replay.add(actions, res.obs, res.done, res.final_obs)  # line 6
+            for i in np.flatnonzero(res.done).tolist():
+                st.recent_success.append(float(res.success[i]))
+                st.recent_length.append(int(res.lengths[i]))
+                st.episodes += 1
+        st.round += 1
+        st.env_steps += n
+        # 2. update at the update ratio (lines 7-16), once past the warm-up and with replay data
+        has_data = self.latent.num_transitions > 0 if self.latent is not None else self.replay.can_sample
+        if env is None or (st.round > o.warmup_steps and has_data):
+            st.grad_due += o.update_ratio
+            while st.grad_due >= 1.0:
+                self._accumulate(self._update())
+                st.grad_due -= 1.0
+                st.grad_steps += 1
+
+    def _update(self) -> dict[str, float]:
+        """One gradient step: MLP-only on cached latents (frozen trunk), or Algorithm 2's full update."""
+        o = self.o
+        if self.latent is not None:
+            return self.agent.latent_update(self.latent.sample(o.batch_size))
+        on_batch = on_actions = off_batch = off_actions = None
+        if self.env is not None:
+            on_batch, on_actions = self.replay.sample(o.batch_size, self.ks)  # line 8
+        if self.offline_sampler is not None:
+            off_batch = self.offline_sampler.sample(o.batch_size, self.ks)  # line 7
+            if self.offline_actions is not None:
+                off_actions = self.offline_actions[off_batch.idx]
+        return self.agent.online_update(on_batch, off_batch, on_actions, off_actions)
+
+    def _accumulate(self, out: dict[str, float]) -> None:
+        for k, v in out.items():
+            self.st.accum[k] = self.st.accum.get(k, 0.0) + v
+        self.st.accum_n += 1
+
+    def log(self, seconds: float) -> str:
+        """A metrics.csv row: the mean update figures since the last row, throughput, rollout success."""
+        st = self.st
+        dt = max(seconds, 1e-9)
+        metrics = {k: v / st.accum_n for k, v in st.accum.items()} if st.accum_n else {}
+        metrics.update({
+            "env_steps_per_s": (st.env_steps - self._last_env) / dt,
+            "grad_steps_per_s": (st.grad_steps - self._last_grad) / dt,
+            "grad_steps": st.grad_steps, "episodes": st.episodes,
+            "replay_frames": self.replay.num_frames,
+            "train_success_rate": float(np.mean(st.recent_success)) if st.recent_success else float("nan"),
+            "train_episode_length": float(np.mean(st.recent_length)) if st.recent_length else float("nan"),
+        })
+        self._last_env, self._last_grad = st.env_steps, st.grad_steps
+        st.accum, st.accum_n = {}, 0
+        self.metrics = metrics
+        self.logger.log(st.env_steps, metrics)
+        return _bar_text(metrics, st)
+
+    def evaluate(self) -> str:
+        """A learning-curve point (eval.csv): greedy success on every split."""
+        self.evaluate_greedy()
+        return _bar_text(self.metrics, self.st)
+
+    def evaluate_greedy(self) -> dict[str, Any]:
+        """Greedy success per split, logged to eval.csv; its seconds count apart from online.max_seconds."""
+        st = self.st
+        t = time.perf_counter()
+        results = evaluate_agent(self.agent, self.cfg)
+        row = {f"{split}_{k}": (v if v is not None else float("nan")) for split, r in results.items()
+               for k, v in r.items() if k in ("success_rate", "mean_success_length")}
+        row["grad_steps"] = st.grad_steps
+        row["eval_seconds"] = time.perf_counter() - t
+        st.eval_seconds += row["eval_seconds"]
+        self.eval_logger.log(st.env_steps, row)
+        st.last_eval = {"env_steps": st.env_steps, "results": results}
+        return results
+
+    def checkpoint(self, elapsed: float) -> None:
+        """Networks, optimisers, RNGs, counters, env state and (online.save_replay) the replays."""
+        o, st, run_dir, agent, env = self.o, self.st, self.run_dir, self.agent, self.env
+        name = latent_name = None
+        if o.save_replay and self.spec.collect_online:
+            name = f"{REPLAY_PREFIX}{st.env_steps:012d}"
+            self.replay.save(run_dir / CHECKPOINT_DIR / name)
+            if self.latent is not None:
+                latent_name = f"{LATENT_PREFIX}{st.env_steps:012d}"
+                self.latent.save(run_dir / CHECKPOINT_DIR / latent_name)
+        save_checkpoint(run_dir, st.env_steps, {
+            "agent": agent.state_dict(), "optimizers": agent.optimizer_state_dict(),
+            "num_updates": agent.num_updates, "rng": rng_state(self.named_rngs), "loop": st.to_dict(elapsed),
+            "replay_dir": name, "latent_dir": latent_name, "env_state": env.get_state() if env is not None else None,
+            "config": config_to_dict(self.cfg), "obs_shape": list(agent.base.obs_shape),
+            "action_spec": agent.action_spec.to_dict(),
+        }, keep=1)
+        for prefix, keep in ((REPLAY_PREFIX, name), (LATENT_PREFIX, latent_name)):
+            for old in (run_dir / CHECKPOINT_DIR).glob(f"{prefix}*"):
+                if old.name != keep:
+                    shutil.rmtree(old, ignore_errors=True)
+
+    def stop_signal(self, stop: StopRequest, last_unit: bool) -> int:
+        return stop.signal or 0
+
+    def out_of_time(self, elapsed: float) -> bool:
+        """online.max_seconds: the time budget (learning-curve evaluations excluded) ends the run."""
+        return bool(self.o.max_seconds) and elapsed - self.st.eval_seconds >= self.o.max_seconds
+
+    def run(self, progress: bool, stop_after: int | None) -> LoopResult:
+        """The loop itself, from the state restored (or fresh) to the end or to ``stop_after`` more rounds."""
+        st, o = self.st, self.o
+        end = self.total_rounds if stop_after is None else min(self.total_rounds, st.round + stop_after)
+        self._last_env, self._last_grad = st.env_steps, st.grad_steps
+        schedule = LoopSchedule(log_every=o.log_every, checkpoint_every=o.checkpoint_every, eval_every=o.eval_every,
+                                unit_size=o.num_envs)
+        return run_loop(self, schedule, what=f"online {o.method}", desc=f"online {o.method}", done=st.round,
+                        end=end, total=self.total_rounds, elapsed_before=st.elapsed, progress=progress)
+
+    def finish(self, result: LoopResult, pretrained: str | os.PathLike | None) -> dict[str, Any]:
+        """The final evaluations, checkpoint and model of a finished run, and the summary of any run."""
+        st, o, cfg = self.st, self.o, self.cfg
+        st.out_of_time = st.out_of_time or result.out_of_time
+        elapsed = result.elapsed
+        finished = st.round >= self.total_rounds or st.out_of_time
+        summary: dict[str, Any] = {"method": o.method, "env_id": o.env_id, "env_steps": st.env_steps,
+                                   "grad_steps": st.grad_steps, "finished": finished, "seconds": round(elapsed, 2),
+                                   "pretrained": str(Path(pretrained).resolve()) if pretrained else None}
+        if finished:
+            summary["final_eval"] = self.evaluate_greedy()  # greedy, the protocol's; and the policy as it explores:
+            summary["final_eval_sampled"] = evaluate_agent(self.agent, cfg, temperature=cfg.agent.exploration_temperature)
+            if st.out_of_time:
+                summary["ended_by"] = f"online.max_seconds={o.max_seconds:g}"  # a budget, not a signal: exit 0
+            self.checkpoint(elapsed)
+            save_online_model(self.agent, cfg, self.run_dir / MODEL_FILE)
+        if result.stop_signal and not finished:
+            summary["stopped_by"] = signal.Signals(result.stop_signal).name
+        summary["last_metrics"] = self.metrics
+        summary["env_steps_per_s"] = round(st.env_steps / max(elapsed, 1e-9), 2) if self.env is not None else 0.0
+        summary["grad_steps_per_s"] = round(st.grad_steps / max(elapsed, 1e-9), 3)
+        self.logger.close()
+        self.eval_logger.close()
+        if self.env is not None:
+            self.env.close()
+        if finished:
+            atomic_write_json(self.run_dir / SUMMARY_FILE, summary)
+        return summary
+
+
 def online(
-    cfg: PretrainConfig,
+    cfg: RunConfig,
     run_dir: str | os.PathLike,
     pretrained: str | os.PathLike | None = None,
     resume: bool = False,
@@ -208,7 +466,6 @@ def online(
     cfg.validate()
     o = cfg.online
     spec = method_spec(o.method)
-    device = resolve_device(cfg.train.device)
     if cfg.data.path:  # absolute, as pretraining stores it: the run must not depend on the start directory
         cfg.data.path = str(Path(cfg.data.path).resolve())
     check_run_dir(cfg, run_dir, resume, may_change="online.env_steps", config_file=CONFIG_FILE)
@@ -222,7 +479,25 @@ def online(
         raise UserError(f"online.method={o.method} fine-tunes a pretrained agent: give --pretrained RUN "
                         "(only online_only and oracle_hiql start without one)")
 
-    # ---- agent, data, env, replay
+    run = build_online_run(cfg, run_dir, pretrained)  # agent, data, env, replay; every input checked
+    # only now is RUN2 written
+    run_dir.mkdir(parents=True, exist_ok=True)
+    save_config(cfg, run_dir / CONFIG_FILE)
+    atomic_write_json(info_path, {"pretrained": str(Path(pretrained).resolve()) if pretrained else None,
+                                  "method": o.method})
+    ckpt_path = latest_checkpoint(run_dir) if resume else None
+    if ckpt_path is not None:
+        run.restore(ckpt_path)
+    run.begin()
+    result = run.run(progress, stop_after)
+    return run.finish(result, pretrained)
+
+
+def build_online_run(cfg: RunConfig, run_dir: Path, pretrained: str | os.PathLike | None) -> OnlineRun:
+    """The agent of the run's method, the passive data it uses, the vector env and the replays."""
+    o = cfg.online
+    spec = method_spec(o.method)
+    device = resolve_device(cfg.train.device)
     seed = cfg.train.seed
     seed_everything(seed)
     blob = _pretrained_blob(pretrained, device) if pretrained is not None else None
@@ -230,10 +505,10 @@ def online(
     action_space = single_action_space(cfg, obs_shape)
     agent = build_agent(cfg, obs_shape, ActionSpec.from_space(action_space), device,
                         blob["agent"] if blob is not None else None)
-    ks = agent.base.target_offsets
+    latent_mode = update_mode(spec, o.update) == "latent"  # frames kept only until their episode's latents are cached
 
     offline_sampler = offline_actions = None
-    if spec.use_offline_data and update_mode(spec, o.update) == "full":  # latent: nothing trains on passive data
+    if spec.use_offline_data and not latent_mode:  # latent: nothing trains on passive data
         if not cfg.data.path:
             raise UserError(f"online.method={o.method} uses the passive dataset: give --set data.path=DIR")
         dataset = open_dataset(cfg.data.path)
@@ -247,280 +522,27 @@ def online(
 
     env = VectorRollout(cfg, obs_shape, o.num_envs) if spec.collect_online else None
     action_shape = () if hasattr(action_space, "n") else tuple(action_space.shape)
-    # online.update=latent: frames are kept only until their episode's latents are cached (frozen trunk)
-    latent_mode = update_mode(spec, o.update) == "latent"
     if latent_mode and (blob is None or not spec.use_pretrained or not spec.collect_online):
         raise UserError(f"online.update=latent trains on a frozen pretrained trunk: online.method={o.method} "
                         "needs online.update=full" + ("" if blob is not None else " (or give --pretrained RUN)"))
     latent = LatentReplay(o.replay_capacity, seed=seed * 1000 + 31) if latent_mode else None
-
-    def cache_latents(frames: np.ndarray, actions: np.ndarray) -> None:  # a finished episode enters the replay
-        rows = agent.episode_latents(frames)
-        rows["actions"] = actions[:-1]
-        latent.add_episode(rows)
-
     replay = ReplayBuffer(
         (o.max_episode_steps + 1 if latent_mode and o.max_episode_steps else o.replay_capacity), obs_shape,
         o.num_envs, obs_dtype=np.uint8 if len(obs_shape) == 3 else np.float32,
         action_shape=action_shape, action_dtype=np.int64 if not action_shape else np.float32,
-        **cfg.goal_sampler_kwargs(), seed=seed * 1000 + 29, on_commit=cache_latents if latent_mode else None,
+        **cfg.goal_sampler_kwargs(), seed=seed * 1000 + 29,
     )
-    # every input checked (pretrained run, dataset, env): only now is RUN2 written
-    run_dir.mkdir(parents=True, exist_ok=True)
-    save_config(cfg, run_dir / CONFIG_FILE)
-    atomic_write_json(info_path, {"pretrained": str(Path(pretrained).resolve()) if pretrained else None,
-                                  "method": o.method})
-    act_rng = np.random.default_rng([seed, 101])  # warm-up actions
-    named_rngs = {"warmup_actions": act_rng}
-    if offline_sampler is not None:
-        named_rngs["offline_sampler"] = offline_sampler.rng
-
-    # ---- loop state, fresh or resumed
-    st: dict[str, Any] = {"round": 0, "env_steps": 0, "grad_steps": 0, "grad_due": 0.0, "accum": {}, "accum_n": 0,
-                          "episodes": 0, "recent_success": [], "recent_length": [], "last_eval": None,
-                          "elapsed": 0.0}
-    ckpt_path = latest_checkpoint(run_dir) if resume else None
-    env_restored = False
-    if ckpt_path is not None:
-        ckpt = load_checkpoint(ckpt_path, map_location=device)
-        agent.load_state_dict(ckpt["agent"])
-        agent.load_optimizer_state_dict(ckpt["optimizers"])
-        agent.num_updates = ckpt["num_updates"]
-        set_rng_state(ckpt["rng"], named_rngs)
-        st = ckpt["loop"]
-        replay_dir = run_dir / CHECKPOINT_DIR / ckpt["replay_dir"] if ckpt.get("replay_dir") else None
-        if replay_dir is not None and replay_dir.is_dir():
-            replay = ReplayBuffer.load(replay_dir)
-            if latent_mode:
-                replay.on_commit = cache_latents
-                latent = LatentReplay.load(run_dir / CHECKPOINT_DIR / ckpt["latent_dir"])
-        if env is not None and ckpt.get("env_state") is not None:
-            env.set_state(ckpt["env_state"], source=ckpt_path)
-            env_restored = True
-        if env is not None and replay.num_envs != o.num_envs:
-            raise UserError(f"{ckpt_path}: saved with {replay.num_envs} workers, the config has {o.num_envs}")
-    if env is not None and not env_restored:
-        obs0, _ = env.reset(seed=seed * 7919 + 1 + st["round"])
-        replay.begin(obs0)  # a resumed MuJoCo run restarts its running episodes here
-    elif env is not None and not replay.staging_started:
-        replay.begin(env.current[0])  # replay not saved (save_replay=false): refill from the current frames
-    recent_success = deque(st["recent_success"], maxlen=100)
-    recent_length = deque(st["recent_length"], maxlen=100)
-    logger = RunLogger(run_dir, "metrics", tensorboard=True, resume_step=st["env_steps"])
-    eval_logger = RunLogger(run_dir, "eval", tensorboard=True, resume_step=st["env_steps"])
-
-    def evaluate_now() -> dict[str, Any]:
-        t = time.perf_counter()
-        results = evaluate_agent(agent, cfg)
-        row = {f"{split}_{k}": (v if v is not None else float("nan")) for split, r in results.items()
-               for k, v in r.items() if k in ("success_rate", "mean_success_length")}
-        row["grad_steps"] = st["grad_steps"]
-        row["eval_seconds"] = time.perf_counter() - t
-        st["eval_seconds"] = st.get("eval_seconds", 0.0) + row["eval_seconds"]
-        eval_logger.log(st["env_steps"], row)
-        st["last_eval"] = {"env_steps": st["env_steps"], "results": results}
-        return results
-
-    def checkpoint(elapsed: float) -> None:
-        st["recent_success"], st["recent_length"] = list(recent_success), list(recent_length)
-        loop = {**st, "elapsed": elapsed}  # st["elapsed"] stays the time before this call's t0
-        name = latent_name = None
-        if o.save_replay and spec.collect_online:
-            name = f"{REPLAY_PREFIX}{st['env_steps']:012d}"
-            replay.save(run_dir / CHECKPOINT_DIR / name)
-            if latent is not None:
-                latent_name = f"{LATENT_PREFIX}{st['env_steps']:012d}"
-                latent.save(run_dir / CHECKPOINT_DIR / latent_name)
-        save_checkpoint(run_dir, st["env_steps"], {
-            "agent": agent.state_dict(), "optimizers": agent.optimizer_state_dict(),
-            "num_updates": agent.num_updates, "rng": rng_state(named_rngs), "loop": loop,
-            "replay_dir": name, "latent_dir": latent_name, "env_state": env.get_state() if env is not None else None,
-            "config": config_to_dict(cfg), "obs_shape": list(obs_shape), "action_spec": agent.action_spec.to_dict(),
-        }, keep=1)
-        for prefix, keep in ((REPLAY_PREFIX, name), (LATENT_PREFIX, latent_name)):
-            for old in (run_dir / CHECKPOINT_DIR).glob(f"{prefix}*"):
-                if old.name != keep:
-                    shutil.rmtree(old, ignore_errors=True)
-
-    # ---- the loop
-    n = o.num_envs
-    total_rounds = math.ceil(o.env_steps / n)
-    end = total_rounds if stop_after is None else min(total_rounds, st["round"] + stop_after)
-    bar = tqdm(total=total_rounds * n, initial=st["env_steps"], desc=f"online {o.method}", unit="step",
-               dynamic_ncols=True, disable=None if progress else True)
-    t0 = time.perf_counter()
-    last_t, last_env, last_grad = t0, st["env_steps"], st["grad_steps"]
-    metrics: dict[str, float] = {}
-    with StopRequest(f"online {o.method}") as stop:  # SIGINT/SIGTERM: checkpoint, then leave the loop
-        try:
-            while st["round"] < end:
-                # 1. act (Alg. 2 line 5): random warm-up, then slow SCP + pi_l at the exploration temperature
-                if env is not None:
-                    obs, goal = env.current
-                    if st["round"] < o.warmup_steps:
-                        actions = random_moves(cfg, action_space, act_rng, n)
-                    else:
-                        actions = agent.act(obs, goal, temperature=cfg.agent.exploration_temperature)
-                    res = env.step(actions)
-                    replay.add(actions, res.obs, res.done, res.final_obs)  # line 6
-                    for i in np.flatnonzero(res.done).tolist():
-                        recent_success.append(float(res.success[i]))
-                        recent_length.append(int(res.lengths[i]))
-                        st["episodes"] += 1
-                st["round"] += 1
-                st["env_steps"] += n
-                bar.update(n)
-
-                # 2. update at the update ratio (lines 7-16), once past the warm-up and with replay data
-                has_data = latent.num_transitions > 0 if latent is not None else replay.can_sample
-                ready = (env is None) or (st["round"] > o.warmup_steps and has_data)
-                if ready:
-                    st["grad_due"] += o.update_ratio
-                    while st["grad_due"] >= 1.0 and latent is not None:  # frozen trunk: MLP-only steps
-                        out = agent.latent_update(latent.sample(o.batch_size))
-                        st["grad_due"] -= 1.0
-                        st["grad_steps"] += 1
-                        for k, v in out.items():
-                            st["accum"][k] = st["accum"].get(k, 0.0) + v
-                        st["accum_n"] += 1
-                    while st["grad_due"] >= 1.0:
-                        on_batch = on_actions = off_batch = off_actions = None
-                        if env is not None:
-                            on_batch, on_actions = replay.sample(o.batch_size, ks)  # line 8
-                        if offline_sampler is not None:
-                            off_batch = offline_sampler.sample(o.batch_size, ks)  # line 7
-                            if offline_actions is not None:
-                                off_actions = offline_actions[off_batch.idx]
-                        out = agent.online_update(on_batch, off_batch, on_actions, off_actions)
-                        st["grad_due"] -= 1.0
-                        st["grad_steps"] += 1
-                        for k, v in out.items():
-                            st["accum"][k] = st["accum"].get(k, 0.0) + v
-                        st["accum_n"] += 1
-
-                # 3. log
-                if _crossed(st["env_steps"], n, o.log_every) or st["round"] == total_rounds:
-                    now = time.perf_counter()
-                    metrics = {k: v / st["accum_n"] for k, v in st["accum"].items()} if st["accum_n"] else {}
-                    dt = max(now - last_t, 1e-9)
-                    metrics.update({
-                        "env_steps_per_s": (st["env_steps"] - last_env) / dt,
-                        "grad_steps_per_s": (st["grad_steps"] - last_grad) / dt,
-                        "grad_steps": st["grad_steps"], "episodes": st["episodes"],
-                        "replay_frames": replay.num_frames,
-                        "train_success_rate": float(np.mean(recent_success)) if recent_success else float("nan"),
-                        "train_episode_length": float(np.mean(recent_length)) if recent_length else float("nan"),
-                    })
-                    last_t, last_env, last_grad = now, st["env_steps"], st["grad_steps"]
-                    st["accum"], st["accum_n"] = {}, 0
-                    logger.log(st["env_steps"], metrics)
-                    bar.set_postfix_str(_bar_text(metrics, st))
-
-                # 4. evaluate (learning curve) and 5. checkpoint
-                if _crossed(st["env_steps"], n, o.eval_every) and st["round"] < total_rounds:
-                    evaluate_now()
-                    bar.set_postfix_str(_bar_text(metrics, st))
-                stopping = stop.signal is not None and st["round"] < total_rounds
-                if (_crossed(st["env_steps"], n, o.checkpoint_every) or stopping) and st["round"] < total_rounds:
-                    checkpoint(st["elapsed"] + time.perf_counter() - t0)  # a stop loses nothing
-                if stopping:
-                    break
-                # online.max_seconds: the time budget (learning-curve evaluations excluded) ends the run
-                spent = st["elapsed"] + time.perf_counter() - t0 - st.get("eval_seconds", 0.0)
-                if o.max_seconds and spent >= o.max_seconds and st["round"] < total_rounds:
-                    st["out_of_time"] = True
-                    break
-        finally:
-            bar.close()
-
-    elapsed = st["elapsed"] + time.perf_counter() - t0
-    finished = st["round"] >= total_rounds or bool(st.get("out_of_time"))
-    summary: dict[str, Any] = {"method": o.method, "env_id": o.env_id, "env_steps": st["env_steps"],
-                               "grad_steps": st["grad_steps"], "finished": finished, "seconds": round(elapsed, 2),
-                               "pretrained": str(Path(pretrained).resolve()) if pretrained else None}
-    if finished:
-        results = evaluate_now()
-        summary["final_eval"] = results  # greedy, the protocol's; and the policy as it explores:
-        summary["final_eval_sampled"] = evaluate_agent(agent, cfg, temperature=cfg.agent.exploration_temperature)
-        if st.get("out_of_time"):
-            summary["ended_by"] = f"online.max_seconds={o.max_seconds:g}"  # a budget, not a signal: exit 0
-        checkpoint(elapsed)
-        save_online_model(agent, cfg, run_dir / MODEL_FILE)
-    if stop.signal is not None and not finished:
-        summary["stopped_by"] = stop.name
-    summary["last_metrics"] = metrics
-    summary["env_steps_per_s"] = round(st["env_steps"] / max(elapsed, 1e-9), 2) if env is not None else 0.0
-    summary["grad_steps_per_s"] = round(st["grad_steps"] / max(elapsed, 1e-9), 3)
-    logger.close()
-    eval_logger.close()
-    if env is not None:
-        env.close()
-    if finished:
-        atomic_write_json(run_dir / SUMMARY_FILE, summary)
-    return summary
+    run = OnlineRun(cfg, run_dir, agent, action_space, env, replay, latent, offline_sampler, offline_actions)
+    if latent_mode:
+        replay.on_commit = run.cache_latents
+    return run
 
 
-def _bar_text(metrics: dict[str, float], st: dict[str, Any]) -> str:
+def _bar_text(metrics: dict[str, float], st: OnlineLoopState) -> str:
     parts = [f"env/s={metrics.get('env_steps_per_s', 0):.0f}", f"grad/s={metrics.get('grad_steps_per_s', 0):.2f}"]
-    if st.get("last_eval"):
-        res = st["last_eval"]["results"]
+    if st.last_eval:
+        res = st.last_eval["results"]
         parts.append("success " + " ".join(f"{k}={100 * r['success_rate']:.0f}%" for k, r in res.items()))
     elif not math.isnan(metrics.get("train_success_rate", float("nan"))):
         parts.append(f"rollout_success={100 * metrics['train_success_rate']:.0f}%")
     return " ".join(parts) + " " + format_metrics(metrics, BAR_KEYS)
-
-
-# ----------------------------------------------------------------------------- CLI
-
-
-def cmd_online(args) -> int:
-    overrides = list(args.set or [])
-    saved = Path(args.out) / CONFIG_FILE
-    if args.resume and args.config is None and saved.exists():
-        cfg = load_config(saved, overrides)
-    else:
-        cfg = build_online_config(args.config, args.pretrained, overrides)
-    try:
-        summary = online(cfg, args.out, pretrained=args.pretrained, resume=args.resume, progress=not args.quiet)
-    except OSError as exc:
-        if exc.errno != errno.ENOSPC:
-            raise
-        raise UserError(f"{exc.filename or args.out}: no space left on the device; free some space and continue with "
-                        f"vision-mscp online --out {args.out} --resume (the last checkpoint is intact)") from None
-    if summary.get("already_finished"):
-        print(f"{args.out}: online run already finished at {summary['env_steps']} env steps; nothing to do (to go "
-              f"further, resume with --set online.env_steps=N, N > {summary['env_steps']})")
-        return 0
-    state = "finished" if summary["finished"] else "stopped"
-    line = f"online {summary['method']} {state} at {summary['env_steps']} env steps, {summary['grad_steps']} " \
-           f"gradient steps, after {summary['seconds']:.1f} s"
-    if "final_eval" in summary:
-        line += "; greedy " + format_results(summary["final_eval"])
-    if "final_eval_sampled" in summary:
-        line += "; sampled at temperature " + f"{cfg.agent.exploration_temperature:g} " + \
-            format_results(summary["final_eval_sampled"])
-    print(line)
-    print(json.dumps({k: v for k, v in summary.items() if k != "last_metrics"}))
-    return stopped_exit_status(summary, f"{summary['env_steps']} env steps", f"vision-mscp online --out {args.out} --resume")
-
-
-def register(subparsers) -> None:
-    p = subparsers.add_parser(
-        "online",
-        help="online RL from a pretrained MSCP agent (Algorithm 2), or any baseline preset",
-        description=(
-            "Online phase of MSCP: roll out the slow SCP's subgoals and the low-level policy in num_envs "
-            "workers, store frames in a replay buffer relabelled like the passive data, fine-tune V (half "
-            "online, half offline), learn V_f (Eq. 11) and the policy (Eq. 12, online data only), "
-            "optionally the SCPs. Methods (online.method): mscp, hiql, mscp_no_Al, mscp_no_slow, "
-            "mscp_no_scp_tuning, oracle_hiql, online_only. Evaluates periodically (eval.csv) and at the end."
-        ),
-    )
-    p.add_argument("--config", help="online YAML (see configs/online_*.yaml); applied on top of the pretrained config")
-    p.add_argument("--pretrained", metavar="RUN", help="pretraining run directory (not needed for online_only)")
-    p.add_argument("--out", required=True, metavar="RUN2", help="online run directory")
-    p.add_argument("--resume", action="store_true", help="continue the run in RUN2 from its last checkpoint")
-    p.add_argument("--set", action="append", metavar="KEY=VALUE",
-                   help="override a config key, e.g. online.method=hiql or online.env_steps=100000")
-    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
-    p.set_defaults(func=cmd_online)

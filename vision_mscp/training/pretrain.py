@@ -17,27 +17,22 @@ Rank 0 alone writes logs and checkpoints.
 
 from __future__ import annotations
 
-import errno
-import json
 import math
 import os
 import signal
-import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import torch
 import torch.distributed as dist
-from tqdm import tqdm
 
 from vision_mscp.agents.mscp import MSCPAgent
 from vision_mscp.atomic import atomic_write_json
 from vision_mscp.config import (
-    PretrainConfig,
+    RunConfig,
     config_from_dict,
     config_to_dict,
-    load_config,
     resolve_device,
     save_config,
     seed_everything,
@@ -57,7 +52,8 @@ from vision_mscp.training.checkpoint import (
     set_rng_state,
 )
 from vision_mscp.training.logger import RunLogger, format_metrics
-from vision_mscp.training.stop import StopRequest, stopped_exit_status
+from vision_mscp.training.loop import LoopSchedule, run_loop
+from vision_mscp.training.stop import StopRequest
 
 CONFIG_FILE = "config.yaml"
 MODEL_FILE = "model.pt"
@@ -125,7 +121,7 @@ def replica_divergence(model: torch.nn.Module) -> float:
 
 
 def pretrain(
-    cfg: PretrainConfig,
+    cfg: RunConfig,
     run_dir: str | os.PathLike,
     resume: bool = False,
     progress: bool = True,
@@ -174,95 +170,37 @@ def pretrain(
         raise UserError(f"the run's settings cannot build the agent ({exc}); fix the config or --set") from None
     if dinfo.world_size > 1:
         agent.grad_sync = allreduce_mean_gradients
-    ks = agent.target_offsets
     if dinfo.is_main:
         run_dir.mkdir(parents=True, exist_ok=True)
         save_config(cfg, run_dir / CONFIG_FILE)
     if dinfo.world_size > 1:
         dist.barrier()
 
-    # ---- resume
-    # per-figure sums and counts since the last log row (SCP figures come every agent.scp_update_every steps)
-    start_step, accum, accum_n, elapsed_before = 0, {}, {}, 0.0
-    metrics: dict[str, float] = {}  # the last log row's figures
+    # ---- resume, then the loop (vision_mscp.training.loop: log, checkpoint and stop schedule)
+    run = PretrainRun(cfg, run_dir, agent, sampler, dinfo, device)
     ckpt_path = latest_checkpoint(run_dir) if resume else None
     if ckpt_path is not None:
-        ckpt = load_checkpoint(ckpt_path, map_location=device)
-        agent.load_state_dict(ckpt["agent"])
-        agent.load_optimizer_state_dict(ckpt["optimizers"])
-        agent.num_updates = ckpt.get("num_updates", ckpt["step"])
-        rng = ckpt["rng"][dinfo.rank] if isinstance(ckpt["rng"], list) else ckpt["rng"]
-        set_rng_state(rng, {"sampler": sampler.rng})
-        start_step = int(ckpt["step"])
-        accum, accum_n = ckpt.get("accum", {}), ckpt.get("accum_n", {})
-        if isinstance(accum_n, int):  # checkpoints of before per-figure counts
-            accum_n = dict.fromkeys(accum, accum_n)
-        elapsed_before = float(ckpt.get("elapsed", 0.0))
-        metrics = dict(ckpt.get("last_metrics", {}))
-    logger = RunLogger(run_dir, tensorboard=True, resume_step=start_step) if dinfo.is_main else None
-
-    def checkpoint(step: int, elapsed: float) -> None:
-        rngs = [rng_state({"sampler": sampler.rng})]
-        if dinfo.world_size > 1:
-            gathered: list[Any] = [None] * dinfo.world_size
-            dist.all_gather_object(gathered, rngs[0])
-            rngs = gathered
-        if dinfo.is_main:
-            save_checkpoint(run_dir, step, {
-                "agent": agent.state_dict(), "optimizers": agent.optimizer_state_dict(),
-                "num_updates": agent.num_updates, "rng": rngs if dinfo.world_size > 1 else rngs[0],
-                "accum": accum, "accum_n": accum_n, "elapsed": elapsed, "config": config_to_dict(cfg),
-                "last_metrics": metrics,
-            })
-
-    # ---- the loop
+        run.restore(ckpt_path)
+    run.logger = RunLogger(run_dir, tensorboard=True, resume_step=run.step_count) if dinfo.is_main else None
     steps = cfg.train.steps
-    end = steps if stop_after is None else min(steps, start_step + stop_after)
-    bar = tqdm(total=steps, initial=start_step, desc="pretrain", unit="step", dynamic_ncols=True,
-               disable=None if (progress and dinfo.is_main) else True)
-    t0 = time.perf_counter()
-    last_log_t, last_log_step = t0, start_step
-    step = start_step
-    stop_signal = 0  # the signal any rank caught, agreed over the ranks after every step
-    with StopRequest("pretraining") as stop:  # SIGINT/SIGTERM: checkpoint, then leave the loop
-        try:
-            while step < end:
-                batch = sampler.sample(cfg.train.batch_size, ks=ks)  # Alg. 3 line 3: goal-relabelled batch
-                out = agent.pretrain_update(batch)  # Alg. 3 lines 4-8: Eq. 5, Eq. 6 (k = h and k = 1), Polyak
-                step += 1
-                for k, v in out.items():
-                    accum[k] = accum.get(k, 0.0) + v
-                    accum_n[k] = accum_n.get(k, 0) + 1
-                bar.update(1)
-                if step % cfg.train.log_every == 0 or step == end:
-                    now = time.perf_counter()
-                    metrics = {k: v / accum_n[k] for k, v in accum.items()}
-                    metrics["steps_per_s"] = (step - last_log_step) / max(now - last_log_t, 1e-9)
-                    metrics["samples_per_s"] = metrics["steps_per_s"] * cfg.train.batch_size * dinfo.world_size
-                    last_log_t, last_log_step = now, step
-                    accum, accum_n = {}, {}
-                    if logger is not None:
-                        logger.log(step, metrics)
-                    bar.set_postfix_str(format_metrics(metrics, BAR_KEYS + ["steps_per_s"]))
-                stop_signal = _agreed_stop_signal(stop, dinfo.world_size, device) if step < steps else 0
-                if step < steps and (step % cfg.train.checkpoint_every == 0 or stop_signal):
-                    checkpoint(step, elapsed_before + time.perf_counter() - t0)  # a stop loses nothing
-                if stop_signal:
-                    break
-        finally:
-            bar.close()
-            if logger is not None:
-                logger.close()
+    end = steps if stop_after is None else min(steps, run.step_count + stop_after)
+    try:
+        result = run_loop(run, LoopSchedule(log_every=cfg.train.log_every, checkpoint_every=cfg.train.checkpoint_every),
+                          what="pretraining", desc="pretrain", done=run.step_count, end=end, total=steps,
+                          elapsed_before=run.elapsed_before, progress=progress and dinfo.is_main)
+    finally:
+        if run.logger is not None:
+            run.logger.close()
 
-    elapsed = elapsed_before + time.perf_counter() - t0
+    step, elapsed = run.step_count, result.elapsed
     summary = {"steps": step, "finished": step >= steps, "seconds": round(elapsed, 2),
-               "last_metrics": metrics, "dataset": str(dataset.root), "world_size": dinfo.world_size}
-    if stop_signal:
-        summary["stopped_by"] = signal.Signals(stop_signal).name
+               "last_metrics": run.metrics, "dataset": str(dataset.root), "world_size": dinfo.world_size}
+    if result.stop_signal:
+        summary["stopped_by"] = signal.Signals(result.stop_signal).name
     if dinfo.world_size > 1:
         summary["replica_max_abs_diff"] = replica_divergence(agent)
     if step >= steps:
-        checkpoint(step, elapsed)
+        run.checkpoint(elapsed)
         if dinfo.is_main:
             save_model(agent, cfg, run_dir / MODEL_FILE)
             atomic_write_json(run_dir / SUMMARY_FILE, summary)
@@ -271,7 +209,86 @@ def pretrain(
     return summary
 
 
-def check_finite_settings(cfg: PretrainConfig) -> None:
+class PretrainRun:
+    """Algorithm 3's loop body and its bookkeeping, for :func:`~vision_mscp.training.loop.run_loop`."""
+
+    def __init__(self, cfg: RunConfig, run_dir: Path, agent: MSCPAgent, sampler: GoalSampler,
+                 dinfo: DistInfo, device: torch.device) -> None:
+        self.cfg, self.run_dir, self.agent, self.sampler, self.dinfo, self.device = (
+            cfg, run_dir, agent, sampler, dinfo, device)
+        self.ks = agent.target_offsets
+        self.step_count = 0
+        self.elapsed_before = 0.0  # seconds of the earlier calls (a resumed run's)
+        # per-figure sums and counts since the last log row (SCP figures come every agent.scp_update_every steps)
+        self.accum: dict[str, float] = {}
+        self.accum_n: dict[str, int] = {}
+        self.metrics: dict[str, float] = {}  # the last log row's figures
+        self._last_log_step = 0
+        self.logger: RunLogger | None = None
+
+    def restore(self, ckpt_path: Path) -> None:
+        """Networks, optimisers, RNGs, the step and the figures since the last log row, from a checkpoint."""
+        ckpt = load_checkpoint(ckpt_path, map_location=self.device)
+        self.agent.load_state_dict(ckpt["agent"])
+        self.agent.load_optimizer_state_dict(ckpt["optimizers"])
+        self.agent.num_updates = ckpt.get("num_updates", ckpt["step"])
+        rng = ckpt["rng"][self.dinfo.rank] if isinstance(ckpt["rng"], list) else ckpt["rng"]
+        set_rng_state(rng, {"sampler": self.sampler.rng})
+        self.step_count = self._last_log_step = int(ckpt["step"])
+        self.accum, self.accum_n = ckpt.get("accum", {}), ckpt.get("accum_n", {})
+        if isinstance(self.accum_n, int):  # checkpoints of before per-figure counts
+            self.accum_n = dict.fromkeys(self.accum, self.accum_n)
+        self.elapsed_before = float(ckpt.get("elapsed", 0.0))
+        self.metrics = dict(ckpt.get("last_metrics", {}))
+
+    def step(self) -> None:
+        batch = self.sampler.sample(self.cfg.train.batch_size, ks=self.ks)  # Alg. 3 line 3: goal-relabelled batch
+        out = self.agent.pretrain_update(batch)  # Alg. 3 lines 4-8: Eq. 5, Eq. 6 (k = h and k = 1), Polyak
+        self.step_count += 1
+        for k, v in out.items():
+            self.accum[k] = self.accum.get(k, 0.0) + v
+            self.accum_n[k] = self.accum_n.get(k, 0) + 1
+
+    def log(self, seconds: float) -> str:
+        """A metrics.csv row (rank 0): the mean of each figure since the last row, and the throughput."""
+        metrics = {k: v / self.accum_n[k] for k, v in self.accum.items()}
+        metrics["steps_per_s"] = (self.step_count - self._last_log_step) / max(seconds, 1e-9)
+        metrics["samples_per_s"] = metrics["steps_per_s"] * self.cfg.train.batch_size * self.dinfo.world_size
+        self._last_log_step = self.step_count
+        self.accum, self.accum_n = {}, {}
+        self.metrics = metrics
+        if self.logger is not None:
+            self.logger.log(self.step_count, metrics)
+        return format_metrics(metrics, BAR_KEYS + ["steps_per_s"])
+
+    def evaluate(self) -> str:  # pretraining has no learning-curve evaluation (eval-pretrain scores a run)
+        return ""
+
+    def checkpoint(self, elapsed: float) -> None:
+        """Every rank's RNG state is gathered; rank 0 writes the checkpoint."""
+        dinfo = self.dinfo
+        rngs = [rng_state({"sampler": self.sampler.rng})]
+        if dinfo.world_size > 1:
+            gathered: list[Any] = [None] * dinfo.world_size
+            dist.all_gather_object(gathered, rngs[0])
+            rngs = gathered
+        if dinfo.is_main:
+            save_checkpoint(self.run_dir, self.step_count, {
+                "agent": self.agent.state_dict(), "optimizers": self.agent.optimizer_state_dict(),
+                "num_updates": self.agent.num_updates, "rng": rngs if dinfo.world_size > 1 else rngs[0],
+                "accum": self.accum, "accum_n": self.accum_n, "elapsed": elapsed, "config": config_to_dict(self.cfg),
+                "last_metrics": self.metrics,
+            })
+
+    def stop_signal(self, stop: StopRequest, last_unit: bool) -> int:
+        """The signal any rank caught (agreed over the ranks after every step); none after the last step."""
+        return 0 if last_unit else _agreed_stop_signal(stop, self.dinfo.world_size, self.device)
+
+    def out_of_time(self, elapsed: float) -> bool:  # pretraining runs train.steps, with no time budget
+        return False
+
+
+def check_finite_settings(cfg: RunConfig) -> None:
     """Refuse a NaN or infinite number anywhere in the config (one line naming the key), before anything runs."""
     for section, values in config_to_dict(cfg).items():
         for key, value in (values.items() if isinstance(values, dict) else ()):
@@ -291,13 +308,13 @@ def _agreed_stop_signal(stop: StopRequest, world_size: int, device: torch.device
     return signum
 
 
-def save_model(agent: MSCPAgent, cfg: PretrainConfig, path: Path) -> None:
+def save_model(agent: MSCPAgent, cfg: RunConfig, path: Path) -> None:
     """Weights and the config that built them (what eval, online and viz load)."""
     save_torch_file(plain_data({"agent": agent.state_dict(), "config": config_to_dict(cfg),
                                 "obs_shape": list(agent.obs_shape)}, str(path)), path)
 
 
-def load_pretrained(run_dir: str | os.PathLike, device: str | torch.device = "cpu") -> tuple[MSCPAgent, PretrainConfig]:
+def load_pretrained(run_dir: str | os.PathLike, device: str | torch.device = "cpu") -> tuple[MSCPAgent, RunConfig]:
     """The agent of a finished pretraining run (``model.pt``), or of its latest checkpoint."""
     path, blob = load_final_or_latest(run_dir, MODEL_FILE, "pretraining", map_location=device)
     cfg = config_from_dict(blob["config"], source=str(path))
@@ -306,62 +323,3 @@ def load_pretrained(run_dir: str | os.PathLike, device: str | torch.device = "cp
     agent.load_state_dict(blob["agent"])
     agent.eval()
     return agent, cfg
-
-
-def _summary_line(summary: dict[str, Any]) -> str:
-    m = summary.get("last_metrics", {})
-    state = "finished" if summary["finished"] else "stopped"
-    return f"pretraining {state} at step {summary['steps']} after {summary['seconds']:.1f} s; " + format_metrics(m, BAR_KEYS)
-
-
-def cmd_pretrain(args) -> int:
-    overrides = list(args.set or [])
-    if args.dataset:
-        overrides.append(f"data.path={args.dataset}")
-    if args.resume and args.config is None:
-        saved = Path(args.out) / CONFIG_FILE
-        cfg = load_config(saved if saved.exists() else None, overrides)
-    else:
-        cfg = load_config(args.config, overrides)
-    try:
-        summary = pretrain(cfg, args.out, resume=args.resume, progress=not args.quiet, verify=not args.no_verify)
-    except OSError as exc:
-        if exc.errno != errno.ENOSPC:
-            raise
-        raise UserError(f"{exc.filename or args.out}: no space left on the device; free some space and continue with "
-                        f"vision-mscp pretrain --out {args.out} --resume (the last checkpoint is intact)") from None
-    main_rank = int(os.environ.get("RANK", "0")) == 0
-    if summary.get("already_finished"):
-        if main_rank:
-            print(f"{args.out}: pretraining already finished at step {summary['steps']}; nothing to do (to train "
-                  f"further, resume with --set train.steps=N, N > {summary['steps']})")
-        return 0
-    if main_rank:
-        print(_summary_line(summary))
-        print(json.dumps({k: v for k, v in summary.items() if k != "last_metrics"}))
-    return stopped_exit_status(summary, f"step {summary['steps']}", f"vision-mscp pretrain --out {args.out} --resume",
-                               announce=main_rank)
-
-
-def register(subparsers) -> None:
-    p = subparsers.add_parser(
-        "pretrain",
-        help="pretrain V, the fast and the slow SCP on a passive dataset (Algorithm 3)",
-        description=(
-            "Pretrain MSCP on frames only: the GCAF-IQL value V(s, g) over a 10-d goal representation "
-            "(Eq. 5), and the fast (k = 1) and slow (k = h) state-centric planners by AWR (Eq. 6). "
-            "Writes config.yaml, metrics.csv, TensorBoard logs, checkpoints and model.pt under --out. "
-            "Multi-GPU/CPU: torchrun --nproc_per_node K -m vision_mscp pretrain ..."
-        ),
-    )
-    p.add_argument("--config", help="YAML config (see configs/); keys not given keep their defaults")
-    p.add_argument("--dataset", help="passive dataset directory (sets data.path)")
-    p.add_argument("--out", required=True, metavar="RUN", help="run directory")
-    p.add_argument("--resume", action="store_true", help="continue the run in RUN from its last checkpoint")
-    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config key, e.g. train.steps=1000")
-    p.add_argument("--no-verify", action="store_true",
-                   help="skip the sha256 check of the dataset's files (sizes, shapes and episodes are still checked)")
-    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
-    p.set_defaults(func=cmd_pretrain)
-
-

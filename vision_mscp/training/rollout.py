@@ -19,7 +19,7 @@ import numpy as np
 import torch
 from gymnasium.vector import AutoresetMode
 
-from vision_mscp.config import PretrainConfig
+from vision_mscp.config import RunConfig
 from vision_mscp.errors import UserError
 
 
@@ -41,7 +41,7 @@ def random_actions(space: Any, rng: np.random.Generator, n: int) -> np.ndarray:
     return rng.uniform(space.low, space.high, size=(n, *space.shape)).astype(np.float32)
 
 
-def mujoco_kwargs(cfg: PretrainConfig, obs_shape: tuple[int, ...], **extra: Any) -> dict[str, Any]:
+def mujoco_kwargs(cfg: RunConfig, obs_shape: tuple[int, ...], **extra: Any) -> dict[str, Any]:
     """gym.make kwargs of a MuJoCo maze for an agent of ``obs_shape`` (state vectors or frames)."""
     kw: dict[str, Any] = {"obs_type": "state" if len(obs_shape) == 1 else "pixels"}
     if len(obs_shape) == 3:
@@ -52,7 +52,7 @@ def mujoco_kwargs(cfg: PretrainConfig, obs_shape: tuple[int, ...], **extra: Any)
     return kw
 
 
-def maze_kwargs(cfg: PretrainConfig, obs_shape: tuple[int, ...]) -> dict[str, Any]:
+def maze_kwargs(cfg: RunConfig, obs_shape: tuple[int, ...]) -> dict[str, Any]:
     """ProcgenMazeVectorEnv kwargs of the online config for an agent of ``obs_shape``."""
     o = cfg.online
     if len(obs_shape) != 3 or obs_shape[0] != obs_shape[1]:
@@ -101,7 +101,7 @@ class VectorRollout:
         num_envs: workers.
     """
 
-    def __init__(self, cfg: PretrainConfig, obs_shape: tuple[int, ...], num_envs: int):
+    def __init__(self, cfg: RunConfig, obs_shape: tuple[int, ...], num_envs: int):
         self.cfg = cfg
         self.env_id = cfg.online.env_id
         self.num_envs = int(num_envs)
@@ -193,7 +193,7 @@ class VectorRollout:
         self.env.close()
 
 
-def single_action_space(cfg: PretrainConfig, obs_shape: tuple[int, ...]) -> gym.Space:
+def single_action_space(cfg: RunConfig, obs_shape: tuple[int, ...]) -> gym.Space:
     """One worker's action space of the online env (without stepping it)."""
     if is_procgen_maze(cfg.online.env_id):
         from gymnasium import spaces
@@ -208,7 +208,7 @@ def single_action_space(cfg: PretrainConfig, obs_shape: tuple[int, ...]) -> gym.
         env.close()
 
 
-def probe_state_shape(cfg: PretrainConfig) -> tuple[int, ...]:
+def probe_state_shape(cfg: RunConfig) -> tuple[int, ...]:
     """The state-vector shape of a MuJoCo maze (for an agent built without a dataset or a model)."""
     env = make_mujoco_env(cfg.online.env_id, {"obs_type": "state"})
     try:

@@ -7,5 +7,5 @@
   their nearest-neighbour states, V(s, g), V(s, w) and r_f (the "SCP chain" for pretrained-only runs);
 * :mod:`~vision_mscp.viz.rerun_log`: logging to rerun with a blueprint, and the dataset viewer;
 * :mod:`~vision_mscp.viz.figures`: the PNG summary, the MP4 with the subgoal overlay, the value map;
-* :mod:`~vision_mscp.viz.cli`: the ``viz``, ``viz-dataset`` and ``value-map`` commands.
+* :mod:`~vision_mscp.commands.viz`: the ``viz``, ``viz-dataset`` and ``value-map`` commands.
 """

@@ -1,0 +1,48 @@
+"""``vision-mscp evaluate``: goal-reaching success of an online run (:mod:`vision_mscp.training.evaluate`)."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+from vision_mscp.atomic import atomic_write_json
+from vision_mscp.training.evaluate import evaluate_agent, format_results
+from vision_mscp.training.online import load_online
+
+
+def cmd_evaluate(args) -> int:
+    agent, cfg = load_online(args.run, device=args.device)
+    t0 = time.perf_counter()
+    results = evaluate_agent(agent, cfg, args.episodes, temperature=args.temperature)
+    out = {"run": str(Path(args.run)), "method": cfg.online.method, "env_id": cfg.online.env_id,
+           "temperature": args.temperature,
+           "episodes_per_split": args.episodes or cfg.online.eval_episodes, "splits": results,
+           "seconds": round(time.perf_counter() - t0, 2)}
+    if args.output:
+        atomic_write_json(args.output, out)
+    print(json.dumps(out) if args.json else format_results(results))
+    return 0
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "evaluate",
+        help="goal-reaching success of an online run (50 train + 50 held-out maze levels)",
+        description=(
+            "Evaluate an online run (vision-mscp online --out RUN) with the references' protocol: dead-end "
+            "goals far from the start, greedy actions with 5% random moves, success = reaching the goal "
+            "cell within the time limit; 50 episodes on training levels and 50 on held-out test levels "
+            "(MuJoCo mazes: the fixed tasks 1..5). Reports success per split and the mean episode length "
+            "of the successes."
+        ),
+    )
+    p.add_argument("--run", required=True, metavar="RUN", help="online run directory (model.pt or a checkpoint)")
+    p.add_argument("--episodes", type=int, default=None, help="episodes per split (default: online.eval_episodes)")
+    p.add_argument("--device", default="cpu", help="torch device (default cpu)")
+    p.add_argument("--temperature", type=float, default=0.0,
+                   help="0 (default): greedy actions, the protocol's; > 0: sample the slow SCP and the policy with "
+                        "their std / logits scaled by it, as when exploring (1.0)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--output", metavar="FILE", help="also write the JSON to FILE (atomically)")
+    p.set_defaults(func=cmd_evaluate)
