@@ -1,8 +1,10 @@
-"""MSCP's online phase (paper Algorithm 2), CleanRL style: one loop, top to bottom.
+"""MSCP's online phase (paper Algorithm 2). :meth:`OnlineRun.step` is one round, top to bottom:
 
     act (random warm-up, then slow SCP subgoal + pi_l at the exploration temperature) -> env step
-    -> replay insertion -> update_ratio gradient steps (online + offline batches) -> log
-    -> evaluate -> checkpoint
+    -> replay insertion -> update_ratio gradient steps (online + offline batches)
+
+and :func:`vision_mscp.training.loop.run_loop` (shared with pretraining) logs, evaluates and
+checkpoints on the schedule, and stops on a signal or at online.max_seconds.
 
 ``vision-mscp online --config configs/NAME.yaml --pretrained RUN --out RUN2 [--resume] [--set k=v]``
 

@@ -1,7 +1,9 @@
-"""MSCP pretraining on a passive dataset (paper Algorithm 3), CleanRL style: one loop, top to bottom.
+"""MSCP pretraining on a passive dataset (paper Algorithm 3). :meth:`PretrainRun.step` is one step:
 
     sample a goal-relabelled batch -> agent.pretrain_update (Eq. 5 value, Eq. 6 SCPs, Polyak)
-    -> log -> checkpoint
+
+and :func:`vision_mscp.training.loop.run_loop` (shared with the online phase) logs and checkpoints
+on the schedule and stops on a signal.
 
 The run directory holds ``config.yaml`` (the full resolved config), ``metrics.csv``, ``tb/``
 (TensorBoard), ``checkpoints/`` and, at the end, ``model.pt`` and ``summary.json``.
