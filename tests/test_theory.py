@@ -11,7 +11,7 @@ import pytest
 from PIL import Image
 
 from vision_mscp.cli import main
-from vision_mscp.theory.experiment import loglog_slope, measure_crossover, render_markdown
+from vision_mscp.theory.experiment import loglog_slope, measure_crossover
 from vision_mscp.theory.online import OptimisticLSVI, PassiveAdvantageBandit, run_online
 from vision_mscp.theory.passive import (
     PessimisticValueIteration,
@@ -33,6 +33,7 @@ from vision_mscp.theory.problems import (
     solve_optimal,
     transition_counts,
 )
+from vision_mscp.theory.report import render_markdown
 
 CORRIDOR = ("#####", "#S.G#", "#####")  # three cells in a row
 TINY_RIVER = ("#####", "#S~G#", "#####")  # the middle cell ignores the action

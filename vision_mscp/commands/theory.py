@@ -62,14 +62,8 @@ def run_theory_command(args: argparse.Namespace) -> int:
     started = time.perf_counter()
     from tqdm import tqdm
 
-    from vision_mscp.theory.experiment import (
-        ExperimentConfig,
-        progress_total,
-        quick_config,
-        run_experiment,
-        summary_lines,
-        write_outputs,
-    )
+    from vision_mscp.theory.experiment import ExperimentConfig, progress_total, quick_config, run_experiment
+    from vision_mscp.theory.report import summary_lines, write_outputs
 
     out_dir = Path(args.out)
     if out_dir.exists() and not out_dir.is_dir():

@@ -11,6 +11,7 @@ Modules (imported on demand, so that ``vision-mscp --help`` stays fast):
   coefficient behind Corollary 3.4.
 * :mod:`vision_mscp.theory.online` - Algorithm 4's online phase (Eq. 8, 18-20), the pure-online
   LSVI-UCB baseline and the regret of Eq. 3.
-* :mod:`vision_mscp.theory.experiment` - the regret experiment, its figure and tables.
+* :mod:`vision_mscp.theory.experiment` - the regret experiment.
+* :mod:`vision_mscp.theory.report` - its figure and tables.
 * :mod:`vision_mscp.commands.theory` - ``vision-mscp theory --out DIR``.
 """

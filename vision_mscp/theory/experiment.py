@@ -8,7 +8,9 @@ smallest ``N`` at which the passive learner's regret at ``T`` drops below the ba
 it beside Corollary 3.4's ``N >= C_dagger T / gamma^2``. The river maze is the failure case of
 Section 3: its dynamics cannot be identified from passive data, and the data misleads.
 
-Outputs (:func:`write_outputs`): ``regret.png``, ``regret_table.md`` and ``results.json``.
+The figure and tables are rendered by :mod:`vision_mscp.theory.report` (its
+:func:`~vision_mscp.theory.report.write_outputs` writes ``regret.png``, ``regret_table.md`` and
+``results.json``); this module does not import it.
 """
 
 from __future__ import annotations
@@ -17,14 +19,13 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from vision_mscp.atomic import atomic_output_file, atomic_write_json, atomic_write_text
 from vision_mscp.theory.online import OptimisticLSVI, PassiveAdvantageBandit, run_online
 from vision_mscp.theory.passive import (
+    PassiveValueResult,
     PessimisticValueIteration,
     corollary_crossover,
     coverage_coefficient,
@@ -32,6 +33,7 @@ from vision_mscp.theory.passive import (
 )
 from vision_mscp.theory.problems import (
     GoalMDP,
+    OptimalSolution,
     build_problem,
     is_identifiable,
     optimal_policy_distribution,
@@ -159,6 +161,11 @@ def _curve_steps(online_steps: int) -> list[int]:
 # ---------------------------------------------------------------------------------------------
 
 
+def feature_dim(mdp: GoalMDP) -> int:
+    """The dimension ``d = 2 |S|`` of the one-hot state-state feature ``phi(s, s')`` (Eq. 48)."""
+    return 2 * mdp.n_states  # dimension of phi(s, s') (Eq. 48)
+
+
 def _passive_counts(mdp: GoalMDP, config: ExperimentConfig, problem_index: int) -> np.ndarray:
     """Pair counts ``(seeds * len(sizes), S, S)``, seed-major, nested datasets within a seed."""
     sizes = config.passive_sizes
@@ -169,6 +176,249 @@ def _passive_counts(mdp: GoalMDP, config: ExperimentConfig, problem_index: int) 
         for j, n in enumerate(sizes):
             out[seed * len(sizes) + j] = transition_counts(froms[:n], tos[:n], mdp.n_states)
     return out
+
+
+@dataclass(frozen=True)
+class OfflinePhase:
+    """Algorithm 4's offline phase on one problem, every seed and dataset size at once.
+
+    Attributes:
+        counts: pair counts ``(seeds * len(sizes), S, S)``, seed-major (:func:`_passive_counts`).
+        betas: the offline ``beta`` of Eq. 31 per dataset, ``(seeds * len(sizes),)``.
+        pvi: the pessimistic value iteration that was solved (Eq. 13-17).
+        result: its solution; ``result.values`` is ``V_hat``, ``(seeds * len(sizes), S, G)``.
+        sup_error: ``sup_{s,g} |V_hat - V*|``, ``(seeds, len(sizes))``.
+        overestimate: ``max_{s,g} (V_hat - V*)``, ``(seeds, len(sizes))``.
+        lemma_f1: whether ``V_hat <= V*`` everywhere (Eq. 28), ``(seeds, len(sizes))``.
+        lemma_f2: whether Lemma F.2's event (Eq. 32) holds, ``(seeds, len(sizes))``.
+    """
+
+    counts: np.ndarray
+    betas: np.ndarray
+    pvi: PessimisticValueIteration
+    result: PassiveValueResult
+    sup_error: np.ndarray
+    overestimate: np.ndarray
+    lemma_f1: np.ndarray
+    lemma_f2: np.ndarray
+
+
+def run_offline_phase(
+    mdp: GoalMDP, config: ExperimentConfig, problem_index: int, v_star: np.ndarray
+) -> OfflinePhase:
+    """Sample the passive datasets and solve pessimistic value iteration for every goal on all of them
+    (Algorithm 4, lines 1-11), then compare ``V_hat`` with ``V*`` (``v_star``, ``(S, G)``)."""
+    sizes = list(config.passive_sizes)
+    seeds, n_sizes = config.seeds, len(sizes)
+    d = feature_dim(mdp)
+    counts = _passive_counts(mdp, config, problem_index)
+    betas = np.array(
+        [paper_beta(d, n, mdp.gamma, config.xi, config.offline_c, mdp.r_max) for n in sizes] * seeds
+    )
+    pvi = PessimisticValueIteration(
+        counts, mdp.outcome_sets, mdp.rewards, mdp.gamma, betas, config.offline_lambda
+    )
+    result = pvi.solve()
+    v_hat = result.values  # (B, S, G)
+    gap = (v_hat - v_star[None]).reshape(seeds, n_sizes, mdp.n_states, mdp.n_states)
+    tol = 1e-9 * mdp.v_max
+    return OfflinePhase(
+        counts=counts,
+        betas=betas,
+        pvi=pvi,
+        result=result,
+        sup_error=np.abs(gap).max(axis=(2, 3)),  # (seeds, sizes)
+        overestimate=gap.max(axis=(2, 3)),
+        lemma_f1=(gap <= tol).all(axis=(2, 3)),  # V_hat <= V* everywhere (Eq. 28)
+        lemma_f2=pvi.lemma_f2_event(v_hat).reshape(seeds, n_sizes),  # Eq. 32 on the outcome supports
+    )
+
+
+def _online_radius(mdp: GoalMDP, config: ExperimentConfig) -> tuple[float, float]:
+    """Online ``(beta, lambda)``, the same for both learners: ``beta = bonus_scale * V_max`` (Eq. 19)
+    and ``lambda = bonus_scale^2``."""
+    return config.bonus_scale * mdp.v_max, config.bonus_scale**2
+
+
+def run_passive_learner(
+    mdp: GoalMDP,
+    config: ExperimentConfig,
+    v_hat_goal: np.ndarray,
+    v_star: np.ndarray,
+    rng_keys: tuple[list[int], list[int]],
+    progress: ProgressFn | None = None,
+) -> np.ndarray:
+    """Algorithm 4's online phase: the advantage bandit (Eq. 8, 18-20) on top of each ``V_hat``.
+
+    Args:
+        v_hat_goal: ``V_hat(., target goal)``, ``(B, S)``: one online run per row.
+        v_star: ``V*``, ``(S, G)``.
+        rng_keys: seeds of the bandit's generator and of the environment's.
+
+    Returns:
+        The cumulative regret of Eq. 3, ``(B, T)``.
+    """
+    goal = mdp.target_goal
+    beta_online, lam_online = _online_radius(mdp, config)
+    bandit = PassiveAdvantageBandit(
+        v_hat_goal,
+        mdp.rewards[:, goal],
+        mdp.gamma,
+        mdp.n_actions,
+        beta_online,
+        lam_online,
+        np.random.default_rng(rng_keys[0]),
+    )
+    run = run_online(
+        mdp, bandit, config.online_steps, np.random.default_rng(rng_keys[1]), goal, v_star[:, goal], progress
+    )
+    return run.cumulative_regret
+
+
+def run_baseline(
+    mdp: GoalMDP,
+    config: ExperimentConfig,
+    v_star: np.ndarray,
+    problem_index: int,
+    progress: ProgressFn | None = None,
+) -> np.ndarray:
+    """The pure-online baseline: optimistic LSVI with no passive data, one run per seed.
+
+    Returns:
+        The cumulative regret of Eq. 3, ``(seeds, T)``.
+    """
+    goal = mdp.target_goal
+    beta_online, lam_online = _online_radius(mdp, config)
+    baseline = OptimisticLSVI(
+        mdp, goal, config.seeds, beta_online, lam_online, np.random.default_rng([problem_index, 3])
+    )
+    run = run_online(
+        mdp,
+        baseline,
+        config.online_steps,
+        np.random.default_rng([problem_index, 4]),
+        goal,
+        v_star[:, goal],
+        progress,
+    )
+    return run.cumulative_regret
+
+
+def _offline_summary(mdp: GoalMDP, sizes: list[int], offline: OfflinePhase) -> dict[str, Any]:
+    """The offline phase per ``N``, averaged or extremised over seeds (Theorem 3.2, Lemmas F.1-F.2)."""
+    n_sizes = len(sizes)
+    sup_error_mean = offline.sup_error.mean(axis=0)
+    return {
+        "beta": [float(b) for b in offline.betas[:n_sizes]],
+        "iterations": offline.result.iterations,
+        "converged": offline.result.converged,
+        "lipschitz_constant_max": float(offline.pvi.lipschitz_constant().max()),
+        "sup_error_mean": [float(v) for v in sup_error_mean],
+        "max_overestimate": [float(v) for v in offline.overestimate.max(axis=0)],
+        "lemma_f1_fraction": [float(v) for v in offline.lemma_f1.mean(axis=0)],
+        "lemma_f2_fraction": [float(v) for v in offline.lemma_f2.mean(axis=0)],
+        "sup_error_loglog_slope": loglog_slope(sizes, list(sup_error_mean), 0.5 * mdp.v_max),
+    }
+
+
+def _late_slope(cumulative: np.ndarray, quarter: int) -> np.ndarray:
+    """Regret per step over the last ``quarter`` steps: ``(Reg(T) - Reg(T - quarter)) / quarter``."""
+    return (cumulative[..., -1] - cumulative[..., -quarter - 1]) / quarter
+
+
+def _regret_summary(
+    sizes: list[int], steps: int, passive_cum: np.ndarray, online_cum: np.ndarray
+) -> dict[str, Any]:
+    """Per-``N`` aggregation over seeds of the cumulative regret (Eq. 3): at ``T``, per step over
+    the last quarter, and the growth of the second half over the first.
+
+    ``passive_cum`` is ``(seeds, len(sizes), T)``, ``online_cum`` ``(seeds, T)``.
+    """
+    half, quarter = steps // 2, max(1, steps // 4)
+    return {
+        "regret_at_T": {
+            "T": steps,
+            "passive": {str(n): _stats(passive_cum[:, j, -1]) for j, n in enumerate(sizes)},
+            "online": _stats(online_cum[:, -1]),
+        },
+        "regret_per_step_last_quarter": {
+            "passive": {
+                str(n): float(_late_slope(passive_cum[:, j], quarter).mean()) for j, n in enumerate(sizes)
+            },
+            "online": float(_late_slope(online_cum, quarter).mean()),
+        },
+        "second_half_over_first_half": {
+            "passive": {str(n): growth_ratio(passive_cum[:, j], half) for j, n in enumerate(sizes)},
+            "online": growth_ratio(online_cum, half),
+        },
+    }
+
+
+def _crossover_at(
+    sizes: list[int],
+    t_end: int,
+    passive_cum: np.ndarray,
+    online_cum: np.ndarray,
+    c_dagger: float,
+    gamma: float,
+) -> dict[str, Any]:
+    """The crossover ``N`` measured at horizon ``t_end`` beside Corollary 3.4's ``C_dagger T / gamma^2``."""
+    measured = measure_crossover(
+        sizes, list(passive_cum[:, :, t_end - 1].mean(axis=0)), float(online_cum[:, t_end - 1].mean())
+    )
+    predicted = corollary_crossover(c_dagger, t_end, gamma) if math.isfinite(c_dagger) else None
+    interpolated = measured["status"] == "interpolated"
+    ratio = measured["value"] / predicted if interpolated and predicted else None
+    return {
+        "T": t_end,
+        "predicted": predicted,
+        "measured": measured["value"],
+        "status": measured["status"],
+        "measured_over_predicted": ratio,
+    }
+
+
+def _crossover_summary(
+    mdp: GoalMDP,
+    config: ExperimentConfig,
+    counts: np.ndarray,
+    optimal: OptimalSolution,
+    passive_cum: np.ndarray,
+    online_cum: np.ndarray,
+) -> dict[str, Any]:
+    """Coverage coefficient and Corollary 3.4 (pooled largest datasets, the target goal), at each
+    fraction of ``T`` in ``config.crossover_fractions``."""
+    seeds, n_sizes, steps = config.seeds, len(config.passive_sizes), config.online_steps
+    pooled = counts.reshape(seeds, n_sizes, mdp.n_states, mdp.n_states)[:, -1].sum(axis=0)
+    pi_star = optimal_policy_distribution(optimal, mdp.target_goal)
+    c_dagger = coverage_coefficient(pooled, mdp.transitions, pi_star, mdp.gamma)
+    by_horizon = [
+        _crossover_at(
+            list(config.passive_sizes),
+            max(1, int(round(fraction * steps))),
+            passive_cum,
+            online_cum,
+            c_dagger,
+            mdp.gamma,
+        )
+        for fraction in config.crossover_fractions
+    ]
+    # None where the data misses a direction the optimal policy uses (C_dagger infinite)
+    return {
+        "coverage_coefficient": c_dagger if math.isfinite(c_dagger) else None,
+        "by_horizon": by_horizon,
+    }
+
+
+def _curves_summary(
+    sizes: list[int], steps: int, passive_cum: np.ndarray, online_cum: np.ndarray
+) -> dict[str, Any]:
+    """Mean and std regret curves per ``N`` and for the baseline, thinned to ``CURVE_POINTS`` points."""
+    return {
+        "t": _curve_steps(steps),
+        "passive": {str(n): _curve(passive_cum[:, j]) for j, n in enumerate(sizes)},
+        "online": _curve(online_cum),
+    }
 
 
 def run_problem(
@@ -186,126 +436,38 @@ def run_problem(
     goal = mdp.target_goal
     optimal = solve_optimal(mdp)
     v_star = optimal.values
-    d = 2 * mdp.n_states  # dimension of phi(s, s') (Eq. 48)
 
     # Offline phase, every goal, all datasets at once (Algorithm 4, lines 1-11).
-    counts = _passive_counts(mdp, config, problem_index)
-    betas = np.array(
-        [paper_beta(d, n, mdp.gamma, config.xi, config.offline_c, mdp.r_max) for n in sizes] * seeds
-    )
-    pvi = PessimisticValueIteration(
-        counts, mdp.outcome_sets, mdp.rewards, mdp.gamma, betas, config.offline_lambda
-    )
-    offline = pvi.solve()
-    v_hat = offline.values  # (B, S, G)
-    gap = (v_hat - v_star[None]).reshape(seeds, n_sizes, mdp.n_states, mdp.n_states)
-    tol = 1e-9 * mdp.v_max
-    sup_error = np.abs(gap).max(axis=(2, 3))  # (seeds, sizes)
-    overestimate = gap.max(axis=(2, 3))
-    lemma_f1 = (gap <= tol).all(axis=(2, 3))  # V_hat <= V* everywhere (Eq. 28)
-    lemma_f2 = pvi.lemma_f2_event(v_hat).reshape(seeds, n_sizes)  # Eq. 32 on the outcome supports
+    offline = run_offline_phase(mdp, config, problem_index, v_star)
     if progress:
         progress(OFFLINE_PROGRESS_UNITS)
 
     # Online phase: the advantage bandit on top of each V_hat, and the pure-online baseline.
-    beta_online = config.bonus_scale * mdp.v_max
-    lam_online = config.bonus_scale**2
-    bandit = PassiveAdvantageBandit(
-        v_hat[:, :, goal],
-        mdp.rewards[:, goal],
-        mdp.gamma,
-        mdp.n_actions,
-        beta_online,
-        lam_online,
-        np.random.default_rng([problem_index, 1]),
-    )
-    passive_run = run_online(
-        mdp, bandit, steps, np.random.default_rng([problem_index, 2]), goal, v_star[:, goal], progress
-    )
-    baseline = OptimisticLSVI(
-        mdp, goal, seeds, beta_online, lam_online, np.random.default_rng([problem_index, 3])
-    )
-    online_run = run_online(
-        mdp, baseline, steps, np.random.default_rng([problem_index, 4]), goal, v_star[:, goal], progress
-    )
-    passive_cum = passive_run.cumulative_regret.reshape(seeds, n_sizes, steps)
-    online_cum = online_run.cumulative_regret
-
-    # Coverage coefficient and Corollary 3.4 (pooled largest datasets, the target goal).
-    pooled = counts.reshape(seeds, n_sizes, mdp.n_states, mdp.n_states)[:, -1].sum(axis=0)
-    pi_star = optimal_policy_distribution(optimal, goal)
-    c_dagger = coverage_coefficient(pooled, mdp.transitions, pi_star, mdp.gamma)
-    by_horizon = []
-    for fraction in config.crossover_fractions:
-        t_end = max(1, int(round(fraction * steps)))
-        measured = measure_crossover(
-            sizes, list(passive_cum[:, :, t_end - 1].mean(axis=0)), float(online_cum[:, t_end - 1].mean())
-        )
-        predicted = corollary_crossover(c_dagger, t_end, mdp.gamma) if math.isfinite(c_dagger) else None
-        interpolated = measured["status"] == "interpolated"
-        ratio = measured["value"] / predicted if interpolated and predicted else None
-        by_horizon.append(
-            {
-                "T": t_end,
-                "predicted": predicted,
-                "measured": measured["value"],
-                "status": measured["status"],
-                "measured_over_predicted": ratio,
-            }
-        )
-
-    half, quarter = steps // 2, max(1, steps // 4)
-
-    def late_slope(cum: np.ndarray) -> np.ndarray:
-        return (cum[..., -1] - cum[..., -quarter - 1]) / quarter
+    passive_keys = ([problem_index, 1], [problem_index, 2])
+    passive_cum = run_passive_learner(
+        mdp, config, offline.result.values[:, :, goal], v_star, passive_keys, progress
+    ).reshape(seeds, n_sizes, steps)
+    online_cum = run_baseline(mdp, config, v_star, problem_index, progress)
 
     summary: dict[str, Any] = {
         "description": mdp.description,
         "identifiable": is_identifiable(mdp.transitions, mdp.outcome_sets),
         "n_states": mdp.n_states,
         "n_actions": mdp.n_actions,
-        "feature_dim_state_state": d,
+        "feature_dim_state_state": feature_dim(mdp),
         "gamma": mdp.gamma,
         "v_max": mdp.v_max,
         "optimal_value_at_start": float(v_star[mdp.start_state, goal]),
         "passive_sizes": sizes,
-        "offline": {
-            "beta": [float(b) for b in betas[:n_sizes]],
-            "iterations": offline.iterations,
-            "converged": offline.converged,
-            "lipschitz_constant_max": float(pvi.lipschitz_constant().max()),
-            "sup_error_mean": [float(v) for v in sup_error.mean(axis=0)],
-            "max_overestimate": [float(v) for v in overestimate.max(axis=0)],
-            "lemma_f1_fraction": [float(v) for v in lemma_f1.mean(axis=0)],
-            "lemma_f2_fraction": [float(v) for v in lemma_f2.mean(axis=0)],
-            "sup_error_loglog_slope": loglog_slope(sizes, list(sup_error.mean(axis=0)), 0.5 * mdp.v_max),
-        },
-        "regret_at_T": {
-            "T": steps,
-            "passive": {str(n): _stats(passive_cum[:, j, -1]) for j, n in enumerate(sizes)},
-            "online": _stats(online_cum[:, -1]),
-        },
-        "regret_per_step_last_quarter": {
-            "passive": {str(n): float(late_slope(passive_cum[:, j]).mean()) for j, n in enumerate(sizes)},
-            "online": float(late_slope(online_cum).mean()),
-        },
-        "second_half_over_first_half": {
-            "passive": {str(n): growth_ratio(passive_cum[:, j], half) for j, n in enumerate(sizes)},
-            "online": growth_ratio(online_cum, half),
-        },
-        # None where the data misses a direction the optimal policy uses (C_dagger infinite)
-        "crossover": {
-            "coverage_coefficient": c_dagger if math.isfinite(c_dagger) else None,
-            "by_horizon": by_horizon,
-        },
-        "curves": {
-            "t": _curve_steps(steps),
-            "passive": {str(n): _curve(passive_cum[:, j]) for j, n in enumerate(sizes)},
-            "online": _curve(online_cum),
-        },
+        "offline": _offline_summary(mdp, sizes, offline),
+        **_regret_summary(sizes, steps, passive_cum, online_cum),
+        "crossover": _crossover_summary(mdp, config, offline.counts, optimal, passive_cum, online_cum),
+        "curves": _curves_summary(sizes, steps, passive_cum, online_cum),
     }
     if name == FAILURE_PROBLEM:
-        summary["failure_case"] = _failure_details(mdp, config, counts, v_star, summary, problem_index)
+        summary["failure_case"] = _failure_details(
+            mdp, config, offline.counts, v_star, summary, problem_index
+        )
     return summary, {"passive": passive_cum, "online": online_cum}
 
 
@@ -321,8 +483,7 @@ def _failure_details(
     sizes = list(config.passive_sizes)
     seeds, n_sizes = config.seeds, len(sizes)
     largest = counts.reshape(seeds, n_sizes, mdp.n_states, mdp.n_states)[:, -1]
-    d = 2 * mdp.n_states
-    beta = paper_beta(d, sizes[-1], mdp.gamma, config.xi, config.offline_c, mdp.r_max)
+    beta = paper_beta(feature_dim(mdp), sizes[-1], mdp.gamma, config.xi, config.offline_c, mdp.r_max)
     goal, start = mdp.target_goal, mdp.start_state
     true_sets = outcome_set_from_transitions(mdp.transitions)
     values = {}
@@ -332,19 +493,8 @@ def _failure_details(
         ).solve()
         values[label] = solved.values[:, :, goal]
     # The same online learner, but on the V_hat an oracle that knows the outcome sets would compute.
-    beta_online = config.bonus_scale * mdp.v_max
-    oracle = PassiveAdvantageBandit(
-        values["true_outcome_sets"],
-        mdp.rewards[:, goal],
-        mdp.gamma,
-        mdp.n_actions,
-        beta_online,
-        config.bonus_scale**2,
-        np.random.default_rng([problem_index, 5]),
-    )
-    oracle_run = run_online(
-        mdp, oracle, config.online_steps, np.random.default_rng([problem_index, 6]), goal, v_star[:, goal]
-    )
+    oracle_keys = ([problem_index, 5], [problem_index, 6])
+    oracle_cum = run_passive_learner(mdp, config, values["true_outcome_sets"], v_star, oracle_keys)
     passive_at_t = summary["regret_at_T"]["passive"]
     online_at_t = summary["regret_at_T"]["online"]["mean"]
     return {
@@ -360,7 +510,7 @@ def _failure_details(
         "regret_at_T_online": online_at_t,
         "regret_at_T_passive_largest_N": passive_at_t[str(sizes[-1])]["mean"],
         "regret_at_T_passive_best_N": min(v["mean"] for v in passive_at_t.values()),
-        "regret_at_T_passive_true_outcome_sets_largest_N": _stats(oracle_run.cumulative_regret[:, -1]),
+        "regret_at_T_passive_true_outcome_sets_largest_N": _stats(oracle_cum[:, -1]),
         "passive_data_helps_at_some_N": any(v["mean"] <= online_at_t for v in passive_at_t.values()),
     }
 
@@ -393,274 +543,3 @@ def run_experiment(
         results["failure_case"] = problems[FAILURE_PROBLEM].pop("failure_case")
     results["elapsed_seconds"] = time.perf_counter() - started
     return results, raw
-
-
-# ---------------------------------------------------------------------------------------------
-# Reporting
-# ---------------------------------------------------------------------------------------------
-
-
-def _fmt_n(value: float | None) -> str:
-    if value is None:
-        return "-"
-    if value >= 1000:
-        return f"{value:.2g}".replace("e+0", "e").replace("e+", "e")
-    return f"{value:.0f}"
-
-
-def _fmt_c(value: float | None) -> str:
-    return "inf (data misses what pi* uses)" if value is None else f"{value:.1f}"
-
-
-def crossover_text(entry: dict[str, Any], sizes: list[int]) -> str:
-    """A readable measured crossover: a number, ``<= N_min`` or ``> N_max``."""
-    if entry["status"] == "not_reached":
-        return f"> {_fmt_n(sizes[-1])} (never helps)"
-    if entry["status"] == "below_grid":
-        return f"<= {_fmt_n(sizes[0])}"
-    return f"~{_fmt_n(entry['measured'])}"
-
-
-def render_markdown(results: dict[str, Any], command: str | None = None) -> str:
-    """The markdown report: regret at T, crossover vs Corollary 3.4, offline error, failure case."""
-    cfg = results["config"]
-    probs = results["problems"]
-    names = list(probs)
-    sizes = cfg["passive_sizes"]
-    steps = cfg["online_steps"]
-    lines = ["# Passive data vs pure online learning (Section 3, Algorithm 4)", ""]
-    if command:
-        seconds = results.get("command_seconds", results["elapsed_seconds"])
-        lines += [f"Command: `{command}` ({seconds:.1f} s inside the command, figure included).", ""]
-    lines += [
-        f"Cumulative regret (Eq. 3) after T = {steps} online steps, mean ± std over {cfg['seeds']} seeds. "
-        f"Passive rows: Algorithm 4 with N action-free transitions (offline beta = c d V_max sqrt(zeta), "
-        f"c = {cfg['offline_c']:g}); last row: optimistic LSVI with no passive data. gamma = {cfg['gamma']:g}.",
-        "",
-        "| N | "
-        + " | ".join(n + ("" if probs[n]["identifiable"] else " (not identifiable)") for n in names)
-        + " |",
-        "|---" * (len(names) + 1) + "|",
-    ]
-    for n in sizes:
-        cells = []
-        for name in names:
-            st = probs[name]["regret_at_T"]["passive"][str(n)]
-            best = st["mean"] <= probs[name]["regret_at_T"]["online"]["mean"]
-            cell = f"{st['mean']:.0f} ± {st['std']:.0f}"
-            cells.append(f"**{cell}**" if best else cell)
-        lines.append(f"| {n} | " + " | ".join(cells) + " |")
-    online_cells = [
-        f"{probs[n]['regret_at_T']['online']['mean']:.0f} ± {probs[n]['regret_at_T']['online']['std']:.0f}"
-        for n in names
-    ]
-    lines += ["| online (no passive data) | " + " | ".join(online_cells) + " |", ""]
-    lines += ["Bold: the passive learner's mean regret is at most the baseline's.", ""]
-
-    lines += [
-        "## Crossover N: measured vs Corollary 3.4",
-        "",
-        "Predicted: N = C_dagger T / gamma^2, where C_dagger is the coverage coefficient of the proof's event "
-        "E-dagger (C_dagger * (1/N) sum phi phi^T >= Sigma_{pi*, s} for all s) for the target goal, computed "
-        "from the pooled largest datasets. The corollary holds up to the constant c^2 zeta_1 / zeta_2 it drops, "
-        "so only the order of magnitude and the growth with T can be compared.",
-        "",
-        "| problem | C_dagger | T | predicted N | measured N | measured / predicted |",
-        "|---|---|---|---|---|---|",
-    ]
-    for name in names:
-        cross = probs[name]["crossover"]
-        for entry in cross["by_horizon"]:
-            ratio = entry["measured_over_predicted"]
-            lines.append(
-                f"| {name} | {_fmt_c(cross['coverage_coefficient'])} | {entry['T']} | {_fmt_n(entry['predicted'])} | "
-                f"{crossover_text(entry, sizes)} | {'-' if ratio is None else f'{ratio:.2g}'} |"
-            )
-    lines.append("")
-
-    lines += [
-        "## Offline estimation error (Theorem 3.2, Lemma F.1)",
-        "",
-        "sup over (s, g) of |V_hat - V*|, mean over seeds. Slope: log-log slope of the error against N where "
-        "it is below V_max / 2 (Theorem 3.2's rate is -1/2). Lemma F.1: the smallest fraction, over N, of seeds "
-        "with V_hat <= V* everywhere. Lemma F.2: fraction of seeds at the largest N whose regression error "
-        "|T V_hat - T_hat V_hat| stays within Gamma on every reachable pair (Eq. 32).",
-        "",
-        "| problem | "
-        + " | ".join(f"N={n}" for n in sizes)
-        + " | slope | Lemma F.1 | Lemma F.2 | VI sweeps |",
-        "|---" * (len(sizes) + 5) + "|",
-    ]
-    for name in names:
-        off = probs[name]["offline"]
-        slope = off["sup_error_loglog_slope"]
-        lines.append(
-            f"| {name} | "
-            + " | ".join(f"{e:.2f}" for e in off["sup_error_mean"])
-            + f" | {'-' if slope is None else f'{slope:.2f}'} | {min(off['lemma_f1_fraction']):.2f} "
-            f"| {off['lemma_f2_fraction'][-1]:.2f} | {off['iterations']} |"
-        )
-    lines.append("")
-
-    failure = results.get("failure_case")
-    if failure:
-        name = FAILURE_PROBLEM
-        vs = failure["value_at_start"]
-        oracle = failure["regret_at_T_passive_true_outcome_sets_largest_N"]
-        slope = probs[name]["regret_per_step_last_quarter"]
-        lines += [
-            "## Failure case: non-identifiable dynamics",
-            "",
-            f"{probs[name]['description']}.",
-            "",
-            f"- V_hat overestimates V* by up to {max(failure['max_overestimate_by_N']):.2f} "
-            f"(largest N; by N: {', '.join(f'{v:.2f}' for v in failure['max_overestimate_by_N'])}): "
-            "more data makes the wrong model more confident.",
-            f"- At the start, V* = {vs['v_star']:.2f}; V_hat = {vs['v_hat_assumed_outcome_sets']:.2f} with the "
-            f"assumed outcome sets, {vs['v_hat_true_outcome_sets']:.2f} with the true ones (N = {vs['N']}).",
-            f"- Regret at T: online {failure['regret_at_T_online']:.0f}; passive best over N "
-            f"{failure['regret_at_T_passive_best_N']:.0f}, at the largest N "
-            f"{failure['regret_at_T_passive_largest_N']:.0f}; with the true outcome sets {oracle['mean']:.0f}.",
-            f"- Regret per step over the last quarter: passive (largest N) {slope['passive'][str(sizes[-1])]:.3f}, "
-            f"online {slope['online']:.3f}.",
-            f"- Passive data helps at some N: {'yes' if failure['passive_data_helps_at_some_N'] else 'no'}.",
-            "",
-        ]
-    return "\n".join(lines)
-
-
-def plot_regret(results: dict[str, Any], raw: dict[str, dict[str, np.ndarray]], path: str | Path) -> None:
-    """Three rows per problem: regret curves with +-1 std bands; regret at T against N with both
-    crossovers; offline error against N. Written atomically as a PNG (Agg, no display)."""
-    from matplotlib import cm
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    cfg = results["config"]
-    sizes = cfg["passive_sizes"]
-    names = list(results["problems"])
-    steps = np.arange(1, cfg["online_steps"] + 1)
-    shown = sorted(set(np.linspace(0, len(sizes) - 1, min(5, len(sizes))).round().astype(int)))
-    colours = cm.viridis(np.linspace(0.0, 0.9, len(sizes)))
-    fig = Figure(figsize=(4.2 * len(names), 10.5), dpi=100, layout="constrained")
-    FigureCanvasAgg(fig)
-    axes = fig.subplots(3, len(names), squeeze=False)
-    for col, name in enumerate(names):
-        summary = results["problems"][name]
-        passive, online = raw[name]["passive"], raw[name]["online"]
-        title = name + ("" if summary["identifiable"] else " (not identifiable)")
-
-        ax = axes[0, col]
-        for j in shown:
-            mean, std = passive[:, j].mean(axis=0), passive[:, j].std(axis=0)
-            ax.plot(steps, mean, color=colours[j], label=f"passive N={sizes[j]}")
-            ax.fill_between(steps, mean - std, mean + std, color=colours[j], alpha=0.15, linewidth=0)
-        mean, std = online.mean(axis=0), online.std(axis=0)
-        ax.plot(steps, mean, color="black", linestyle="--", label="online only")
-        ax.fill_between(steps, mean - std, mean + std, color="black", alpha=0.12, linewidth=0)
-        ax.set_title(title)
-        ax.set_xlabel("online step t")
-        ax.set_ylabel("cumulative regret Reg(t) (Eq. 3)")
-        ax.legend(fontsize=7, loc="upper left")
-
-        ax = axes[1, col]
-        at_t = summary["regret_at_T"]
-        means = np.array([at_t["passive"][str(n)]["mean"] for n in sizes])
-        stds = np.array([at_t["passive"][str(n)]["std"] for n in sizes])
-        ax.errorbar(
-            sizes, means, yerr=stds, marker="o", color="tab:blue", capsize=3, label="passive + online"
-        )
-        o_mean, o_std = at_t["online"]["mean"], at_t["online"]["std"]
-        ax.axhline(o_mean, color="black", linestyle="--", label="online only")
-        ax.axhspan(o_mean - o_std, o_mean + o_std, color="black", alpha=0.1)
-        final = summary["crossover"]["by_horizon"][-1]
-        if final["predicted"] is not None:
-            ax.axvline(
-                final["predicted"], color="tab:red", linestyle=":", label="Cor. 3.4: C_dagger T / gamma^2"
-            )
-        if final["measured"] is not None and final["status"] == "interpolated":
-            ax.axvline(final["measured"], color="tab:green", linestyle="-.", label="measured crossover")
-        ax.set_xscale("log")
-        ax.set_xlabel("passive dataset size N")
-        ax.set_ylabel(f"Reg(T), T = {cfg['online_steps']}")
-        ax.legend(fontsize=7)
-
-        ax = axes[2, col]
-        off = summary["offline"]
-        ax.loglog(sizes, off["sup_error_mean"], marker="o", label="sup |V_hat - V*|")
-        over = np.array(off["max_overestimate"])
-        if (over > 0).any():
-            ax.loglog(
-                sizes,
-                np.where(over > 0, over, np.nan),
-                marker="s",
-                color="tab:red",
-                label="max (V_hat - V*) > 0: overestimate",
-            )
-        if summary["identifiable"]:
-            ref_n = np.array([sizes[len(sizes) // 2], sizes[-1]], dtype=float)
-            ref_e = off["sup_error_mean"][-1] * np.sqrt(ref_n[-1] / ref_n)
-            ax.loglog(ref_n, ref_e, color="gray", linestyle=":", label="slope -1/2 (Thm 3.2)")
-        ax.set_xlabel("passive dataset size N")
-        ax.set_ylabel("offline value error")
-        ax.legend(fontsize=7)
-    with atomic_output_file(path) as tmp:
-        fig.savefig(tmp, format="png")
-
-
-def summary_lines(results: dict[str, Any]) -> list[str]:
-    """A few readable lines for the terminal."""
-    cfg = results["config"]
-    sizes = cfg["passive_sizes"]
-    out = [
-        f"theory: {len(results['problems'])} problems, {cfg['seeds']} seeds, T={cfg['online_steps']}, "
-        f"N in {sizes[0]}..{sizes[-1]} ({results['elapsed_seconds']:.1f} s)"
-    ]
-    for name, summary in results["problems"].items():
-        at_t = summary["regret_at_T"]
-        best_n = min(at_t["passive"], key=lambda k: at_t["passive"][k]["mean"])
-        final = summary["crossover"]["by_horizon"][-1]
-        tag = "" if summary["identifiable"] else " [not identifiable]"
-        out.append(
-            f"  {name:<14} Reg(T): online {at_t['online']['mean']:.0f}, best passive {at_t['passive'][best_n]['mean']:.0f}"
-            f" (N={best_n}); crossover {crossover_text(final, sizes)} vs Cor. 3.4 {_fmt_n(final['predicted'])}{tag}"
-        )
-    failure = results.get("failure_case")
-    if failure:
-        out.append(
-            f"  failure case: V_hat overestimates V* by up to {max(failure['max_overestimate_by_N']):.2f}; "
-            + (
-                "passive data never helps"
-                if not failure["passive_data_helps_at_some_N"]
-                else "passive data helps"
-            )
-            + f" (true outcome sets would give {failure['regret_at_T_passive_true_outcome_sets_largest_N']['mean']:.0f})"
-        )
-    return out
-
-
-def write_outputs(
-    results: dict[str, Any],
-    raw: dict[str, dict[str, np.ndarray]],
-    out_dir: str | Path,
-    command: str | None = None,
-    started: float | None = None,
-) -> dict[str, Path]:
-    """Write ``regret.png``, ``regret_table.md`` and ``results.json`` into ``out_dir``, each atomically.
-
-    ``started`` (a ``time.perf_counter()`` reading) lets the tables record the command's time,
-    figure included, as ``command_seconds``.
-    """
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    paths = {
-        "png": out_dir / "regret.png",
-        "markdown": out_dir / "regret_table.md",
-        "json": out_dir / "results.json",
-    }
-    plot_regret(results, raw, paths["png"])
-    if started is not None:
-        results["command_seconds"] = time.perf_counter() - started
-    atomic_write_text(paths["markdown"], render_markdown(results, command))
-    atomic_write_json(paths["json"], results)
-    return paths
