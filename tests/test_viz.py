@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import argparse
+import os
 import subprocess
+from collections import Counter
 from pathlib import Path
 
 import cv2
@@ -20,6 +22,21 @@ from vision_mscp.viz.worlds import MazeWorld, MujocoWorld, dataset_candidates, m
 
 MAZE_ID = "vision_mscp/ProcgenMaze-v0"
 SLOW_RGB = np.array(rerun_log.SLOW_RGB)
+
+
+def rrd_entity_rows(path: str | os.PathLike) -> tuple[dict[str, int], int]:
+    """Read an .rrd with rerun's reader: ``({entity path: rows logged}, number of blueprint stores)``."""
+    from rerun.chunk import RrdReader
+
+    try:
+        reader = RrdReader(str(path))
+        rows: Counter[str] = Counter()
+        for chunk in reader.stream().to_chunks():
+            rows[chunk.entity_path] += chunk.num_rows
+        return dict(rows), len(reader.blueprints())
+    except (OSError, ValueError, RuntimeError) as exc:
+        raise UserError(f"{path}: not a readable .rrd file ({exc})") from None
+
 
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")  # shared cores: see conftest.py
@@ -235,7 +252,7 @@ def test_log_rollout_logs_the_expected_entities(tmp_path):
     assert mem.num_msgs() > 0
     path = tmp_path / "mem.rrd"
     path.write_bytes(mem.drain_as_bytes())
-    rows, blueprints = rerun_log.rrd_entity_rows(path)
+    rows, blueprints = rrd_entity_rows(path)
     n = len(ro)
     assert blueprints == 1 and cloud.source == "level"
     expected = {
@@ -258,7 +275,7 @@ def test_viz_cli_writes_rrd_png_and_mp4(tiny_run, tmp_path):
     out, png, mp4 = tmp_path / "v.rrd", tmp_path / "v.png", tmp_path / "v.mp4"
     assert run_cli(["viz", "--run", str(run), "--env", MAZE_ID, "--level", "1", "--max-steps", "3",
                     "--pca-points", "64", "-k", "2", "--out", str(out), "--png", str(png), "--mp4", str(mp4)]) == 0
-    rows, blueprints = rerun_log.rrd_entity_rows(out)
+    rows, blueprints = rrd_entity_rows(out)
     n = rows["/frames/observation"]
     assert blueprints == 1 and 2 <= n <= 4
     verify = [rerun_log.rerun_cli_path(), "rrd", "verify"]  # the pinned rerun's own verifier
@@ -266,7 +283,7 @@ def test_viz_cli_writes_rrd_png_and_mp4(tiny_run, tmp_path):
     cut = tmp_path / "cut.rrd"
     cut.write_bytes(out.read_bytes()[: out.stat().st_size // 2])
     with pytest.raises(UserError, match="not a readable"):
-        rerun_log.rrd_entity_rows(cut)
+        rrd_entity_rows(cut)
     assert subprocess.run([*verify, str(cut)], capture_output=True, timeout=60).returncode != 0
     cut.unlink()
     assert rows["/slow/neighbour_1"] == n and rows["/pca/dataset"] == 1 and rows["/series/value/v_s_w"] == n + 1
@@ -287,7 +304,7 @@ def test_viz_cli_on_a_mujoco_maze_logs_the_map(tiny_run, tmp_path):
     out = tmp_path / "m.rrd"
     assert run_cli(["viz", "--run", str(tiny_run[0]), "--env", "vision_mscp/PointMaze-UMaze-v0", "--grid", "1",
                     "--max-steps", "2", "--pca-points", "32", "-k", "1", "--out", str(out)]) == 0
-    rows, _ = rerun_log.rrd_entity_rows(out)
+    rows, _ = rrd_entity_rows(out)
     n = rows["/frames/observation"]
     assert rows["/map/walls"] == 1 and rows["/map/agent"] == n and rows["/slow/neighbour_0/marker"] == n
     assert "/frames/observation/slow_subgoal" not in rows  # the camera moves: no cell boxes on the frame
@@ -331,7 +348,7 @@ def test_mujoco_world_ground_truth(tmp_path):
 def test_viz_dataset_logs_every_frame_and_the_sidecar(tiny_run, tmp_path):
     out = tmp_path / "d.rrd"
     assert run_cli(["viz-dataset", str(tiny_run[1]), "--out", str(out), "--episodes", "1-2"]) == 0
-    rows, blueprints = rerun_log.rrd_entity_rows(out)
+    rows, blueprints = rrd_entity_rows(out)
     assert blueprints == 1
     assert rows["/frame"] == 122 and rows["/frame/agent_cell"] == 122 and rows["/episodes"] == 2
     assert rows["/sidecar/agent_cell"] == 122 + 1 and rows["/sidecar/level_id"] == 122 + 1

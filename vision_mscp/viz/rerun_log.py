@@ -27,7 +27,6 @@ import os
 import subprocess
 import sys
 import uuid
-from collections import Counter
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -266,20 +265,6 @@ def save_recording(
         rec.flush()
         rec.disconnect()
     return path
-
-
-def rrd_entity_rows(path: str | os.PathLike) -> tuple[dict[str, int], int]:
-    """Read an .rrd with rerun's reader: ``({entity path: rows logged}, number of blueprint stores)``."""
-    from rerun.chunk import RrdReader
-
-    try:
-        reader = RrdReader(str(path))
-        rows: Counter[str] = Counter()
-        for chunk in reader.stream().to_chunks():
-            rows[chunk.entity_path] += chunk.num_rows
-        return dict(rows), len(reader.blueprints())
-    except (OSError, ValueError, RuntimeError) as exc:
-        raise UserError(f"{path}: not a readable .rrd file ({exc})") from None
 
 
 def rerun_cli_path() -> str:
