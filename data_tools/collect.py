@@ -36,7 +36,8 @@ from tqdm import tqdm
 
 from vision_mscp import __version__
 from vision_mscp.atomic import atomic_write_json, make_temp_dir_beside, replace_dir
-from vision_mscp.data.dataset import DatasetWriter, check_replaceable_dataset
+from vision_mscp.data import DatasetWriter
+from vision_mscp.data.checks import check_replaceable_dataset
 from vision_mscp.errors import UserError
 
 COLLECTION_MARKER = "collect.json"

@@ -33,7 +33,8 @@ from data_tools.readers import (
     frames_per_batch,
 )
 from vision_mscp.atomic import make_temp_dir_beside
-from vision_mscp.data.dataset import DatasetWriter, PassiveDataset, check_replaceable_dataset, open_dataset
+from vision_mscp.data import DatasetWriter, PassiveDataset, open_dataset
+from vision_mscp.data.checks import check_replaceable_dataset
 from vision_mscp.errors import UserError
 
 
@@ -203,11 +204,45 @@ def ingest(
     t0 = time.perf_counter()
     options = options or DecodeOptions()
     out = Path(out)
+    _check_flags(options, append, overwrite)
+    check_output_location(sources, out)
+    base = _dataset_to_extend(out, options, append, overwrite)
+    check_memory(options.size, workers)
+    found, summary = _find_sources(sources, out, skip_bad)
+    parts_dir = make_temp_dir_beside(out.parent / f"{out.name}-parts")
+    try:
+        jobs = [(s, options, parts_dir / f"{i:06d}.npy") for i, s in enumerate(found)]
+        results = _decode_all(jobs, workers, cpus, skip_bad, progress, on_result, summary)
+        good = [r for r in results if r is not None]
+        if not good:
+            raise UserError(f"{out}: every source was bad ({len(summary.skipped)} skipped); nothing was written")
+        _write(out, good, base, overwrite, summary)
+    except OSError as exc:
+        if exc.errno == errno.ENOSPC:
+            raise UserError(f"{out}: no space left on the device; free some space and run again (nothing was written)") from None
+        raise
+    finally:
+        shutil.rmtree(parts_dir, ignore_errors=True)
+    summary.files = len(good)
+    summary.seconds = time.perf_counter() - t0
+    return summary
+
+
+def _check_flags(options: DecodeOptions, append: bool, overwrite: bool) -> None:
+    """Refuse a frame size too small to fit, and ``--append`` together with ``--overwrite``."""
     if options.size < 4:
         raise UserError(f"--size {options.size}: frames must be at least 4 pixels wide")
     if append and overwrite:
         raise UserError("--append and --overwrite contradict each other; choose one")
-    check_output_location(sources, out)
+
+
+def _dataset_to_extend(out: Path, options: DecodeOptions, append: bool, overwrite: bool) -> PassiveDataset | None:
+    """The existing dataset at ``out`` that ``--append`` adds to (None for a new dataset).
+
+    Refuses what is at ``out`` where the flags do not fit it: an existing output without
+    ``--append`` or ``--overwrite``, one that ``--overwrite`` may not replace, ``--append`` with
+    no dataset there or with frames of another size.
+    """
     base: PassiveDataset | None = None
     if out.exists():
         if append:
@@ -223,8 +258,15 @@ def ingest(
             check_replaceable_dataset(out)
     elif append:
         raise UserError(f"{out}: no dataset to append to; drop --append to create it")
+    return base
 
-    check_memory(options.size, workers)
+
+def _find_sources(sources: Sequence[str | os.PathLike], out: Path, skip_bad: bool) -> tuple[list[Source], IngestSummary]:
+    """The recordings to decode, and a summary begun with the files ignored, skipped and repeated.
+
+    With ``skip_bad`` a broken link inside a folder is listed as skipped instead of raising. A
+    recording found inside the output folder is refused.
+    """
     bad_links: list[tuple[str, str]] = []
     repeats: list[tuple[Path, Path]] = []
     found, ignored = discover_sources(sources, on_bad=(lambda p, why: bad_links.append((str(p), why))) if skip_bad
@@ -232,74 +274,100 @@ def ingest(
     check_sources_outside_output([s.path for s in found] + [f for s in found for f in s.files], out)
     summary = IngestSummary(out=str(out), ignored=[(str(p), r) for p, r in ignored], skipped=bad_links)
     summary.notes += [f"{again}: the same recording as {first}; ingested once" for again, first in repeats]
-    parts_dir = make_temp_dir_beside(out.parent / f"{out.name}-parts")
-    try:
-        jobs = [(s, options, parts_dir / f"{i:06d}.npy") for i, s in enumerate(found)]
-        results: list[SourceResult | None] = [None] * len(jobs)
-        bar = tqdm(total=len(jobs), unit="file", desc="ingest", disable=None if progress else True, dynamic_ncols=True)  # None: only on a terminal
-        frames_done = 0
+    return found, summary
 
-        def handle(i: int, fn: Callable[[], SourceResult]) -> None:
-            nonlocal frames_done
-            try:
-                res = fn()
-            except BadSourceError as exc:
-                if not skip_bad:
-                    raise
-                summary.skipped.append(_file_and_reason(jobs[i][0], exc))
-            else:
-                results[i] = res
-                frames_done += res.num_frames
-                if on_result:
-                    on_result(res)
-            bar.update(1)
-            bar.set_postfix(frames=frames_done, skipped=len(summary.skipped))
 
-        parallel = max(1, min(workers, len(jobs)))
-        threads = decoder_threads(parallel, available_cpus() if cpus is None else max(1, cpus))
-        cancel = threading.Event()  # set on the first failure: the other threads stop at their next frame
+_Job = tuple[Source, DecodeOptions, Path]  # a source, how to decode it, its part file
 
-        def decode(job: tuple[Source, DecodeOptions, Path]) -> SourceResult:
-            return decode_source(*job, decoder_threads=threads, cancel=cancel)
 
-        cv2_threads = cv2.getNumThreads()
-        cv2.setNumThreads(1)  # OpenCV's own pool (resize) off: the workers already share out the cores
+class _Outcomes:
+    """Each job's outcome, in job order: its result, or None where it was bad and skipped.
+
+    A progress bar counts the files done, with the frames decoded and files skipped so far.
+    """
+
+    def __init__(self, jobs: list[_Job], summary: IngestSummary, skip_bad: bool, progress: bool,
+                 on_result: Callable[[SourceResult], None] | None):
+        self.jobs = jobs
+        self.summary = summary
+        self.skip_bad = skip_bad
+        self.on_result = on_result
+        self.results: list[SourceResult | None] = [None] * len(jobs)
+        self.bar = tqdm(total=len(jobs), unit="file", desc="ingest", disable=None if progress else True, dynamic_ncols=True)  # None: only on a terminal
+        self.frames_done = 0
+
+    def take(self, i: int, fn: Callable[[], SourceResult]) -> None:
+        """Record what ``fn`` (decoding job ``i``) gives: a result, or a bad source skipped with ``skip_bad``."""
         try:
-            if parallel == 1:
-                for i, job in enumerate(jobs):
-                    handle(i, lambda job=job: decode(job))
-            else:
-                with cf.ThreadPoolExecutor(max_workers=parallel, thread_name_prefix="ingest") as pool:
-                    futures = {pool.submit(decode, job): i for i, job in enumerate(jobs)}
-                    try:
-                        for fut in cf.as_completed(futures):
-                            handle(futures[fut], fut.result)
-                    except BaseException:
-                        cancel.set()
-                        for f in futures:
-                            f.cancel()
-                        raise
-        finally:
-            cv2.setNumThreads(cv2_threads)
-            bar.close()
+            res = fn()
+        except BadSourceError as exc:
+            if not self.skip_bad:
+                raise
+            self.summary.skipped.append(_file_and_reason(self.jobs[i][0], exc))
+        else:
+            self.results[i] = res
+            self.frames_done += res.num_frames
+            if self.on_result:
+                self.on_result(res)
+        self.bar.update(1)
+        self.bar.set_postfix(frames=self.frames_done, skipped=len(self.summary.skipped))
 
-        good = [r for r in results if r is not None]
-        if not good:
-            raise UserError(f"{out}: every source was bad ({len(summary.skipped)} skipped); nothing was written")
-        _write(out, good, base, overwrite, summary)
-    except OSError as exc:
-        if exc.errno == errno.ENOSPC:
-            raise UserError(f"{out}: no space left on the device; free some space and run again (nothing was written)") from None
-        raise
+    def close(self) -> None:
+        """Close the progress bar."""
+        self.bar.close()
+
+
+def _decode_all(jobs: list[_Job], workers: int, cpus: int | None, skip_bad: bool, progress: bool,
+                on_result: Callable[[SourceResult], None] | None, summary: IngestSummary) -> list[SourceResult | None]:
+    """Decode every job into its part file, ``workers`` at once; the results in job order (None: skipped).
+
+    The cores are shared out between the workers' FFmpeg decoders, and OpenCV's own thread pool
+    is off meanwhile.
+    """
+    outcomes = _Outcomes(jobs, summary, skip_bad, progress, on_result)
+    parallel = max(1, min(workers, len(jobs)))
+    threads = decoder_threads(parallel, available_cpus() if cpus is None else max(1, cpus))
+    cancel = threading.Event()  # set on the first failure: the other threads stop at their next frame
+
+    def decode(job: _Job) -> SourceResult:
+        return decode_source(*job, decoder_threads=threads, cancel=cancel)
+
+    cv2_threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)  # OpenCV's own pool (resize) off: the workers already share out the cores
+    try:
+        _run_jobs(jobs, parallel, decode, outcomes.take, cancel)
     finally:
-        shutil.rmtree(parts_dir, ignore_errors=True)
-    summary.files = len([r for r in results if r is not None])
-    summary.seconds = time.perf_counter() - t0
-    return summary
+        cv2.setNumThreads(cv2_threads)
+        outcomes.close()
+    return outcomes.results
+
+
+def _run_jobs(jobs: list[_Job], parallel: int, decode: Callable[[_Job], SourceResult],
+              take: Callable[[int, Callable[[], SourceResult]], None], cancel: threading.Event) -> None:
+    """Run ``decode`` on every job, one after another or ``parallel`` at once in threads, handing each to ``take``.
+
+    On the first failure ``cancel`` is set and the jobs not yet started are cancelled, so the
+    other threads stop at their next frame.
+    """
+    if parallel == 1:
+        for i, job in enumerate(jobs):
+            take(i, lambda job=job: decode(job))
+        return
+    with cf.ThreadPoolExecutor(max_workers=parallel, thread_name_prefix="ingest") as pool:
+        futures = {pool.submit(decode, job): i for i, job in enumerate(jobs)}
+        try:
+            for fut in cf.as_completed(futures):
+                take(futures[fut], fut.result)
+        except BaseException:
+            cancel.set()
+            for f in futures:
+                f.cancel()
+            raise
 
 
 def _write(out: Path, results: list[SourceResult], base: PassiveDataset | None, overwrite: bool,
            summary: IngestSummary) -> None:
+    """Stream the decoded parts, in source order, into the dataset at ``out`` and fill in the summary."""
     # Sidecars survive only where every episode has them (the dataset's sidecars are per frame).
     keys = [set(np.load(r.sidecar_path).files) if r.sidecar_path else set() for r in results]
     if base is not None:

@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from vision_mscp.data.dataset import open_dataset, verify_dataset
+from vision_mscp.data import open_dataset, verify_dataset
 
 
 def describe(path: str | os.PathLike) -> dict[str, Any]:

@@ -13,7 +13,7 @@ import os
 import re
 import threading
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
@@ -21,7 +21,8 @@ import numpy as np
 
 from data_tools.collect import COLLECTION_MARKER, read_collection_truth
 from data_tools.frames import FrameFormatError, TimeSelector, VideoFrameFitter, process_frame
-from vision_mscp.data.dataset import NpyAppender, sha256_file
+from vision_mscp.data import sha256_file
+from vision_mscp.data.writer import NpyAppender
 from vision_mscp.errors import UserError
 
 VIDEO_EXTS = {".mp4", ".webm", ".avi", ".mkv", ".mov", ".gif"}
@@ -424,6 +425,32 @@ def decode_source(source: Source, options: DecodeOptions, part_path: Path, decod
     :class:`DecodeCancelled` and the part file is removed.
     """
     meta = _Meta()
+    frames, fitter = _open_frames(source, meta, decoder_threads, options)
+    seen = _write_part(frames, fitter, meta, options, source.path, part_path, cancel)
+    _check_frame_count(source, meta, seen.decoded, part_path)
+    if source.truth is not None:
+        meta.sidecar = _read_truth(source.truth, seen.decoded)
+    kept_arr = np.asarray(seen.kept, dtype=np.int64)
+    lengths = _episode_lengths(kept_arr, meta.terminals, seen.decoded, options.max_episode_len)
+    sidecar_path = _write_sidecar(part_path, meta.sidecar, kept_arr)
+    src_fps = meta.source_fps or options.source_fps
+    return SourceResult(
+        source=source,
+        part_path=part_path,
+        num_frames=len(seen.kept),
+        episode_lengths=lengths,
+        sha256=source_sha256(source),
+        original_size=seen.original_size,
+        source_fps=src_fps,
+        fps=seen.selector.output_fps(src_fps) if seen.selector else None,
+        decoded_frames=seen.decoded,
+        sidecar_path=sidecar_path,
+    )
+
+
+def _open_frames(source: Source, meta: _Meta, decoder_threads: int,
+                 options: DecodeOptions) -> tuple[Iterator, VideoFrameFitter | None]:
+    """The raw frames of a source (read lazily, filling ``meta``), and the fitter of a video's frames (else None)."""
     fitter: VideoFrameFitter | None = None
     if source.kind == "video":
         frames = _iter_video(source.path, meta, decoder_threads)
@@ -433,42 +460,67 @@ def decode_source(source: Source, options: DecodeOptions, part_path: Path, decod
         frames = _iter_images(source, meta)
     else:
         frames = _iter_array(source.path, meta)
-    where = source.path
+    return frames, fitter
+
+
+@dataclass
+class _Decoded:
+    """What one pass over a source's frames saw."""
+
+    decoded: int = 0  # raw frames read
+    kept: list[int] = field(default_factory=list)  # indices of the frames kept by --stride / --fps
+    selector: TimeSelector | None = None  # None where there was no frame
+    original_size: tuple[int, int] | None = None  # (height, width) of the first frame before processing
+
+
+def _write_part(frames: Iterator, fitter: VideoFrameFitter | None, meta: _Meta, options: DecodeOptions,
+                where: Path, part_path: Path, cancel: threading.Event | None) -> _Decoded:
+    """Stream the processed frames into the part file ``part_path``; on any error it is removed."""
     out = NpyAppender(part_path, (options.size, options.size, 3), np.uint8, fsync=False)  # a temporary
-    kept: list[int] = []
-    selector: TimeSelector | None = None
-    original_size = None
-    decoded = 0
     try:
-        batch: list[np.ndarray] = []
-        for i, raw in enumerate(frames):
-            if cancel is not None and cancel.is_set():
-                raise DecodeCancelled(f"{where}: cancelled")
-            if selector is None:
-                src_fps = meta.source_fps or options.source_fps
-                try:
-                    selector = TimeSelector(options.stride, options.fps, src_fps)
-                except ValueError as exc:
-                    raise BadSourceError(f"{where}: {exc}") from None
-                original_size = (raw.height, raw.width) if fitter else tuple(int(v) for v in np.shape(raw)[:2])
-            decoded += 1
-            if not selector.keep(i):
-                continue
-            try:
-                batch.append(fitter(raw) if fitter else process_frame(raw, options.size, options.fit, bgr=meta.bgr))
-            except FrameFormatError as exc:
-                raise BadSourceError(f"{where}: frame {i}: {exc}") from None
-            kept.append(i)
-            if len(batch) >= frames_per_batch(options.size):
-                out.append(np.stack(batch))
-                batch.clear()
-        if batch:
-            out.append(np.stack(batch))
+        seen = _process_frames(frames, fitter, meta, options, where, out, cancel)
         out.close()
     except BaseException:
         out.abort()
         part_path.unlink(missing_ok=True)
         raise
+    return seen
+
+
+def _process_frames(frames: Iterator, fitter: VideoFrameFitter | None, meta: _Meta, options: DecodeOptions,
+                    where: Path, out: NpyAppender, cancel: threading.Event | None) -> _Decoded:
+    """Fit every frame that ``--stride`` / ``--fps`` keeps and append them to ``out`` in batches."""
+    seen = _Decoded()
+    batch: list[np.ndarray] = []
+    for i, raw in enumerate(frames):
+        if cancel is not None and cancel.is_set():
+            raise DecodeCancelled(f"{where}: cancelled")
+        if seen.selector is None:
+            src_fps = meta.source_fps or options.source_fps
+            try:
+                seen.selector = TimeSelector(options.stride, options.fps, src_fps)
+            except ValueError as exc:
+                raise BadSourceError(f"{where}: {exc}") from None
+            seen.original_size = (raw.height, raw.width) if fitter else tuple(int(v) for v in np.shape(raw)[:2])
+        seen.decoded += 1
+        if not seen.selector.keep(i):
+            continue
+        try:
+            batch.append(fitter(raw) if fitter else process_frame(raw, options.size, options.fit, bgr=meta.bgr))
+        except FrameFormatError as exc:
+            raise BadSourceError(f"{where}: frame {i}: {exc}") from None
+        seen.kept.append(i)
+        if len(batch) >= frames_per_batch(options.size):
+            out.append(np.stack(batch))
+            batch.clear()
+    if batch:
+        out.append(np.stack(batch))
+    return seen
+
+
+def _check_frame_count(source: Source, meta: _Meta, decoded: int, part_path: Path) -> None:
+    """Refuse (removing the part file) a recording with no frames, or a video with fewer than its container says."""
+    where = source.path
     if decoded == 0:
         part_path.unlink(missing_ok=True)
         raise BadSourceError(f"{where}: the recording has zero frames; remove it")
@@ -481,36 +533,35 @@ def decode_source(source: Source, options: DecodeOptions, part_path: Path, decod
         raise BadSourceError(
             f"{where}: truncated or corrupt video (decoded {decoded} of {meta.reported_frames} frames); re-encode or remove it"
         )
-    if source.truth is not None:
-        with np.load(source.truth) as z:
-            meta.sidecar = {k: z[k] for k in z.files}
-        bad = [k for k, v in meta.sidecar.items() if len(v) != decoded]
-        if bad:
-            raise BadSourceError(
-                f"{source.truth}: ground truth {bad[0]!r} has {len(meta.sidecar[bad[0]])} rows for {decoded} "
-                "decoded frames; the collection is inconsistent, collect it again"
-            )
-    kept_arr = np.asarray(kept, dtype=np.int64)
+
+
+def _read_truth(truth: Path, decoded: int) -> dict[str, np.ndarray]:
+    """The ground truth that data-tools collect recorded, one row per decoded frame (else a BadSourceError)."""
+    with np.load(truth) as z:
+        sidecar = {k: z[k] for k in z.files}
+    bad = [k for k, v in sidecar.items() if len(v) != decoded]
+    if bad:
+        raise BadSourceError(
+            f"{truth}: ground truth {bad[0]!r} has {len(sidecar[bad[0]])} rows for {decoded} "
+            "decoded frames; the collection is inconsistent, collect it again"
+        )
+    return sidecar
+
+
+def _episode_lengths(kept: np.ndarray, terminals: np.ndarray | None, decoded: int, max_len: int | None) -> list[int]:
+    """Episode lengths among the kept frames: cut after each terminal frame, then into pieces of at most ``max_len``."""
     cuts: list[int] = []
-    if meta.terminals is not None:
+    if terminals is not None:
         # an episode ends on each frame with terminals == 1; map to positions among kept frames
-        ends = np.flatnonzero(meta.terminals[: decoded] > 0)
-        cuts = sorted({int(np.searchsorted(kept_arr, e, side="right")) for e in ends})
-    lengths = _split_lengths(len(kept), cuts, options.max_episode_len)
-    sidecar_path = None
-    if meta.sidecar:
-        sidecar_path = part_path.with_suffix(".sidecar.npz")
-        np.savez(sidecar_path, **{k: v[kept_arr] for k, v in meta.sidecar.items()})
-    src_fps = meta.source_fps or options.source_fps
-    return SourceResult(
-        source=source,
-        part_path=part_path,
-        num_frames=len(kept),
-        episode_lengths=lengths,
-        sha256=source_sha256(source),
-        original_size=original_size,
-        source_fps=src_fps,
-        fps=selector.output_fps(src_fps) if selector else None,
-        decoded_frames=decoded,
-        sidecar_path=sidecar_path,
-    )
+        ends = np.flatnonzero(terminals[: decoded] > 0)
+        cuts = sorted({int(np.searchsorted(kept, e, side="right")) for e in ends})
+    return _split_lengths(len(kept), cuts, max_len)
+
+
+def _write_sidecar(part_path: Path, sidecar: dict[str, np.ndarray], kept: np.ndarray) -> Path | None:
+    """Save the kept frames' rows of each sidecar array beside the part file; its path (None: no sidecar)."""
+    if not sidecar:
+        return None
+    sidecar_path = part_path.with_suffix(".sidecar.npz")
+    np.savez(sidecar_path, **{k: v[kept] for k, v in sidecar.items()})
+    return sidecar_path

@@ -10,7 +10,7 @@ from synthetic import index_frames, tree_bytes
 
 from data_tools.cli import main as data_tools_main
 from vision_mscp.data import DatasetWriter, open_dataset, verify_dataset, write_dataset
-from vision_mscp.data.dataset import NpyAppender
+from vision_mscp.data.writer import NpyAppender
 from vision_mscp.errors import DatasetError, UserError
 
 
@@ -48,7 +48,7 @@ def test_npy_appender_writes_a_standard_npy(tmp_path):
 
 @pytest.mark.parametrize("written", [11, 9])  # as expected, and fewer rows than expected
 def test_npy_appender_hashes_while_writing_when_it_knows_the_row_count(tmp_path, written):
-    from vision_mscp.data.dataset import sha256_file
+    from vision_mscp.data import sha256_file
 
     rows = np.random.default_rng(1).integers(0, 255, (written, 3, 4, 2), dtype=np.uint8)
     w = NpyAppender(tmp_path / "a.npy", (3, 4, 2), np.uint8, expected_rows=11)
@@ -240,7 +240,7 @@ def _age(path, seconds=3600):
 def test_one_channel_frames_where_info_says_three_are_refused(tmp_path):
     ds = make(tmp_path, sidecar=False)
     np.save(ds.root / "frames.npy", index_frames(13)[..., :1])  # (13, 8, 8, 1)
-    from vision_mscp.data.dataset import sha256_file
+    from vision_mscp.data import sha256_file
 
     fp = ds.root / "frames.npy"
     info = json.loads((ds.root / "meta/info.json").read_text())

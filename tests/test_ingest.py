@@ -26,7 +26,7 @@ from data_tools.frames import VideoFrameFitter, to_rgb
 from data_tools.ingest import ingest
 from data_tools.readers import BadSourceError, DecodeOptions, _iter_video, _Meta, natural_key
 from vision_mscp.data import open_dataset
-from vision_mscp.data.dataset import NpyAppender
+from vision_mscp.data.writer import NpyAppender
 from vision_mscp.errors import UserError
 
 
@@ -683,7 +683,7 @@ def test_output_onto_a_plain_file_or_a_link_is_refused_and_left_alone(tmp_path, 
 
 
 def test_dataset_writer_replaces_only_a_dataset_of_ours(tmp_path):
-    from vision_mscp.data.dataset import write_dataset
+    from vision_mscp.data import write_dataset
 
     (tmp_path / "plain.txt").write_text("x")
     (tmp_path / "folder").mkdir()
