@@ -1,5 +1,5 @@
 # The paper's Table 2 at CPU scale: small Procgen-style mazes (5..9 cells), 50 training levels, 64x64
-# frames; MSCP against passive HIQL, the "w/o slow SCP" ablation (Table 3) and online-only RL.
+# frames; MSCP against passive HIQL, the "w/o Ã^l" and "w/o slow SCP" ablations (Table 3) and online-only RL.
 #   vision-mscp experiment configs/experiments/table2_cpu.yaml --seeds 3 --out runs/table2_cpu
 # Rerun the same command to resume (finished jobs are skipped, interrupted ones continue from their
 # checkpoint). Relative paths here resolve against this file's folder. The report (results.md) puts the
@@ -21,7 +21,7 @@ online:                           # Algorithm 2, once a method and seed, on that
   config: ../online_procgen_maze_cpu.yaml  # online YAML (relative to this file): the latent update
   set: []                         # extra KEY=VALUE overrides for every method (online.method is the runner's)
 
-methods: [mscp, hiql, mscp_no_slow, online_only]   # presets of vision_mscp/agents/presets.py
+methods: [mscp, hiql, mscp_no_slow, mscp_no_Al, online_only]   # presets of vision_mscp/agents/presets.py
 
 method_set:                       # per-method overrides
   # online-only RL has no pretrained trunk, so it runs Algorithm 2's full update (its preset), and it gets the
