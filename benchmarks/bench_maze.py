@@ -36,7 +36,8 @@ import numpy as np
 import vision_mscp.envs  # noqa: F401  (registers the ids)
 from vision_mscp.atomic import atomic_write_json
 from vision_mscp.envs import PROCGEN_MAZE_ID
-from vision_mscp.envs.procgen_maze import ProcgenMazeEnv, ProcgenMazeVectorEnv
+from vision_mscp.envs.procgen_maze import ProcgenMazeEnv
+from vision_mscp.envs.procgen_vector import ProcgenMazeVectorEnv
 
 PROCGEN_SCRIPT = textwrap.dedent(
     """

@@ -115,7 +115,7 @@ def collect_mujoco_episode(cfg: CollectConfig, episode: int) -> tuple[np.ndarray
     import gymnasium as gym
 
     import vision_mscp.envs  # noqa: F401  (registers the ids)
-    from vision_mscp.envs.mujoco_maze import WaypointController
+    from vision_mscp.envs.waypoints import WaypointController
 
     rng = np.random.default_rng([cfg.seed, episode])
     env = gym.make(cfg.env, frame_size=cfg.frame_size, max_episode_steps=cfg.max_steps).unwrapped

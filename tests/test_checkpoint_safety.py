@@ -15,7 +15,7 @@ from gymnasium.vector import AutoresetMode
 from data_tools.collect import CollectConfig, collect
 from vision_mscp.cli import main
 from vision_mscp.config import load_config
-from vision_mscp.envs.procgen_maze import ProcgenMazeVectorEnv
+from vision_mscp.envs.procgen_vector import ProcgenMazeVectorEnv
 from vision_mscp.errors import UserError
 from vision_mscp.training.checkpoint import (
     latest_checkpoint,

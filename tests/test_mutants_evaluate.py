@@ -15,7 +15,7 @@ import pytest
 import torch
 from gymnasium import spaces
 
-import vision_mscp.envs.procgen_maze as procgen_maze
+import vision_mscp.envs.procgen_vector as procgen_vector
 from vision_mscp.commands import evaluate as evaluate_command
 from vision_mscp.config import OnlineConfig, config_from_dict
 from vision_mscp.envs.maze_core import TEST_LEVEL_START, level_seeds, moving_actions
@@ -93,7 +93,7 @@ def test_mix_random_uses_the_draw_and_leaves_the_callers_actions_alone():
 # ----------------------------------------------------------------------------- the maze path
 
 
-class _SpyMazeEnv(procgen_maze.ProcgenMazeVectorEnv):
+class _SpyMazeEnv(procgen_vector.ProcgenMazeVectorEnv):
     made: list = []
 
     def __init__(self, num_envs, **kwargs):
@@ -112,7 +112,7 @@ class _SpyMazeEnv(procgen_maze.ProcgenMazeVectorEnv):
 @pytest.fixture
 def spy_maze(monkeypatch):
     _SpyMazeEnv.made = []
-    monkeypatch.setattr(procgen_maze, "ProcgenMazeVectorEnv", _SpyMazeEnv)
+    monkeypatch.setattr(procgen_vector, "ProcgenMazeVectorEnv", _SpyMazeEnv)
     return _SpyMazeEnv.made
 
 

@@ -19,7 +19,7 @@ import torch
 from data_tools.collect import CollectConfig, collect
 from vision_mscp.config import load_config
 from vision_mscp.data import open_dataset
-from vision_mscp.envs.mujoco_maze import maze_layout
+from vision_mscp.envs.maze_layouts import maze_layout
 from vision_mscp.errors import UserError
 from vision_mscp.training.checkpoint import latest_checkpoint, list_checkpoints, load_checkpoint
 from vision_mscp.training.eval_pretrain import evaluate_state_maze

@@ -25,7 +25,8 @@ from vision_mscp.envs.maze_core import (
     get_renderer,
     level_seeds,
 )
-from vision_mscp.envs.procgen_maze import ProcgenMazeEnv, ProcgenMazeVectorEnv
+from vision_mscp.envs.procgen_maze import ProcgenMazeEnv
+from vision_mscp.envs.procgen_vector import ProcgenMazeVectorEnv
 
 MOVES = ((0, -1), (1, 0), (-1, 0), (0, 1))
 

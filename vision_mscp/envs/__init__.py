@@ -31,7 +31,7 @@ def _register() -> None:
         gym.register(
             id=PROCGEN_MAZE_ID,
             entry_point="vision_mscp.envs.procgen_maze:ProcgenMazeEnv",
-            vector_entry_point="vision_mscp.envs.procgen_maze:ProcgenMazeVectorEnv",
+            vector_entry_point="vision_mscp.envs.procgen_vector:ProcgenMazeVectorEnv",
         )
     for name in MUJOCO_MAZE_LAYOUTS:
         for robot, ids in (("point", POINT_MAZE_IDS), ("ant", ANT_MAZE_IDS)):

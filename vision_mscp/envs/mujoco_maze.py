@@ -44,6 +44,10 @@ them. ``reset(options=...)`` accepts the same keys. Start and goal positions get
 The renderer is created lazily in the process that renders, so an env can be built in a parent
 process and rendered in a worker; :func:`make_vector_env` builds a gymnasium ``AsyncVectorEnv``
 whose workers (``forkserver`` or ``spawn``) each make their own env and renderer.
+
+Modules: the grids, tasks and BFS distances are in :mod:`vision_mscp.envs.maze_layouts`, the MJCF
+and model building in :mod:`vision_mscp.envs.mujoco_model`, and the scripted waypoint oracle in
+:mod:`vision_mscp.envs.waypoints`; this module holds the env and :func:`make_vector_env`.
 """
 
 from __future__ import annotations
@@ -52,9 +56,7 @@ import atexit
 import functools
 import os
 import weakref
-from collections import deque
 from collections.abc import Sequence
-from dataclasses import dataclass
 from typing import Any
 
 import gymnasium as gym
@@ -63,379 +65,40 @@ from gymnasium import spaces
 
 from vision_mscp.envs import MUJOCO_MAZE_MAX_EPISODE_STEPS
 from vision_mscp.envs.gl_backend import ensure_gl_backend
+from vision_mscp.envs.maze_layouts import EVAL_TASKS, MAZE_LAYOUTS, Cell, MazeTask, maze_layout
+from vision_mscp.envs.mujoco_model import (
+    ANT_FRAME_SKIP,
+    ANT_STANDING_ANKLE,
+    ANT_TORSO_HEIGHT,
+    CAMERA_NAME,
+    POINT_FRAME_SKIP,
+    POINT_RADIUS,
+    build_maze_model,
+    refresh_render_kinematics,
+)
+from vision_mscp.envs.waypoints import WaypointController
 from vision_mscp.errors import UserError
 
 ensure_gl_backend()
 
 import mujoco  # noqa: E402  (imported after MUJOCO_GL is chosen)
 
-Cell = tuple[int, int]
-
-MAZE_UNIT = 4.0
-WALL_HEIGHT = 2.0  # OGBench: maze_height 0.5 * unit
-FLOOR_TEXELS_PER_CELL = 16
-# Fast visuals: no multisampling, no shadow map, coarser sphere/capsule meshes (MuJoCo's defaults are
-# offsamples 4, shadowsize 4096, numslices 28, numstacks 16), an offscreen buffer of the frame size.
-FAST_NUMSLICES, FAST_NUMSTACKS = 12, 8
-
-# D4RL-style layouts (1 = wall, 0 = free). UMaze is D4RL's U_MAZE; Medium and Large are D4RL's
-# BIG_MAZE and HARDEST_MAZE, which OGBench also uses as "medium" and "large".
-MAZE_LAYOUTS: dict[str, tuple[str, ...]] = {
-    "umaze": (
-        "11111",
-        "10001",
-        "11101",
-        "10001",
-        "11111",
-    ),
-    "medium": (
-        "11111111",
-        "10011001",
-        "10010001",
-        "11000111",
-        "10010001",
-        "10100101",
-        "10001001",
-        "11111111",
-    ),
-    "large": (
-        "111111111111",
-        "100001000001",
-        "101101010101",
-        "100000010001",
-        "101111011101",
-        "100101000001",
-        "110101010111",
-        "100100010001",
-        "111111111111",
-    ),
-}
-
-# Fixed evaluation tasks (start cell, goal cell). Medium and large are OGBench's navigate tasks
-# 1..5; UMaze's first task is D4RL's (start (1, 1), goal (3, 1)), the others are ours.
-EVAL_TASKS: dict[str, tuple[tuple[Cell, Cell], ...]] = {
-    "umaze": (((1, 1), (3, 1)), ((3, 1), (1, 1)), ((1, 2), (3, 2)), ((3, 3), (1, 1)), ((1, 3), (3, 1))),
-    "medium": (((1, 1), (6, 6)), ((6, 1), (1, 6)), ((5, 3), (4, 2)), ((6, 5), (6, 1)), ((2, 6), (1, 1))),
-    "large": (((1, 1), (7, 10)), ((5, 4), (7, 1)), ((7, 4), (1, 10)), ((3, 8), (5, 4)), ((1, 1), (5, 4))),
-}
+__all__ = [
+    "DEFAULT_MAX_EPISODE_STEPS",
+    "DEFAULT_SUCCESS_RADIUS",
+    "MujocoMazeEnv",
+    "make_vector_env",
+    # re-exported: reached as mujoco_maze.<name> by the tests and benchmarks
+    "MAZE_LAYOUTS",
+    "POINT_RADIUS",
+    "WaypointController",
+    "maze_layout",
+]
 
 # Episode lengths in env steps (10 Hz control for both robots), after D4RL / OGBench; the registered
 # ids apply them through gymnasium's TimeLimit.
 DEFAULT_MAX_EPISODE_STEPS: dict[tuple[str, str], int] = dict(MUJOCO_MAZE_MAX_EPISODE_STEPS)
 DEFAULT_SUCCESS_RADIUS = {"point": 1.0, "ant": 0.5}  # OGBench's goal tolerances
-
-CAMERA_NAME = "track"
-# Camera offset from the agent (behind and above); its optical axis (0, 1, -2) passes through the
-# agent's centre of mass, which therefore sits at the image centre. (OGBench's "back" camera.)
-_CAMERA_XML = f'<camera name="{CAMERA_NAME}" mode="trackcom" pos="0 -2.5 5" xyaxes="1 0 0 0 2 1"/>'
-
-# Point robot.
-POINT_RADIUS = 0.5
-POINT_MASS = 1.0
-POINT_DAMPING = 4.0
-POINT_GEAR = 10.0  # terminal speed gear / damping = 2.5 units/s, i.e. 0.25 units per env step
-POINT_TIMESTEP, POINT_FRAME_SKIP = 0.01, 10
-
-# Ant robot (gymnasium/dm_control ant proportions; OGBench's 10 Hz control).
-ANT_TIMESTEP, ANT_FRAME_SKIP = 0.02, 5
-ANT_TORSO_HEIGHT = 0.75
-ANT_STANDING_ANKLE = 1.0  # rad; every ankle's range is [30, 70] degrees, leg pointing down
-ANT_LEG_DIRECTIONS = ((1, 1), (-1, 1), (-1, -1), (1, -1))  # front-left, front-right, back-right, back-left
-
-
-@dataclass(frozen=True)
-class MazeTask:
-    """A start cell and a goal cell (row, column)."""
-
-    start_cell: Cell
-    goal_cell: Cell
-
-
-class MazeLayout:
-    """A maze grid with cell <-> xy conversion, BFS distances and shortest cell paths.
-
-    ``grid[i, j] == 1`` is a wall. Cell ``(i, j)`` has its centre at ``((j - 1) * unit, (i - 1) * unit)``.
-    """
-
-    def __init__(self, rows: Sequence[str] | np.ndarray, unit: float = MAZE_UNIT) -> None:
-        if isinstance(rows, np.ndarray):
-            grid = rows.astype(np.int8)
-        else:
-            grid = np.array([[int(c) for c in row] for row in rows], dtype=np.int8)
-        if grid.ndim != 2 or not np.isin(grid, (0, 1)).all():
-            raise ValueError("maze layout must be a 2-d grid of 0 (free) and 1 (wall)")
-        if not (grid[0].all() and grid[-1].all() and grid[:, 0].all() and grid[:, -1].all()):
-            raise ValueError("maze layout must be enclosed by walls")
-        self.grid = grid
-        self.unit = float(unit)
-        self.offset = self.unit  # cell (1, 1) sits at the origin
-
-    @property
-    def shape(self) -> tuple[int, int]:
-        return int(self.grid.shape[0]), int(self.grid.shape[1])
-
-    def is_free(self, cell: Cell) -> bool:
-        i, j = cell
-        return 0 <= i < self.grid.shape[0] and 0 <= j < self.grid.shape[1] and self.grid[i, j] == 0
-
-    def free_cells(self) -> list[Cell]:
-        """All free cells, in row-major order."""
-        return [(int(i), int(j)) for i, j in zip(*np.nonzero(self.grid == 0), strict=True)]
-
-    def cell_to_xy(self, cell: Cell) -> np.ndarray:
-        """Centre of a cell in world coordinates."""
-        i, j = cell
-        return np.array([j * self.unit - self.offset, i * self.unit - self.offset])
-
-    def xy_to_cell(self, xy: Sequence[float] | np.ndarray) -> Cell:
-        """The cell containing a world position."""
-        x, y = float(xy[0]), float(xy[1])
-        return int(np.floor((y + self.offset) / self.unit + 0.5)), int(
-            np.floor((x + self.offset) / self.unit + 0.5)
-        )
-
-    def bounds_xy(self) -> tuple[np.ndarray, np.ndarray]:
-        """(low, high) world corners of the whole grid, walls included."""
-        rows, cols = self.shape
-        low = np.array([-self.offset - self.unit / 2, -self.offset - self.unit / 2])
-        high = low + np.array([cols * self.unit, rows * self.unit])
-        return low, high
-
-    def bfs_distances(self, source: Cell) -> np.ndarray:
-        """BFS step counts from ``source`` to every cell (4-connected); -1 for walls and unreachable."""
-        dist = np.full(self.grid.shape, -1, dtype=np.int64)
-        if not self.is_free(source):
-            return dist
-        dist[source] = 0
-        queue: deque[Cell] = deque([source])
-        while queue:
-            i, j = queue.popleft()
-            for ni, nj in ((i - 1, j), (i, j - 1), (i + 1, j), (i, j + 1)):
-                if self.is_free((ni, nj)) and dist[ni, nj] < 0:
-                    dist[ni, nj] = dist[i, j] + 1
-                    queue.append((ni, nj))
-        return dist
-
-    def shortest_path(self, start: Cell, goal: Cell) -> list[Cell]:
-        """Cells of a shortest 4-connected path from ``start`` to ``goal``, both included ([] if none)."""
-        dist = self.bfs_distances(goal)
-        if not self.is_free(start) or dist[start] < 0:
-            return []
-        path = [start]
-        while path[-1] != goal:
-            path.append(self.next_cell_towards(path[-1], dist))
-        return path
-
-    def next_cell_towards(self, cell: Cell, dist_to_goal: np.ndarray) -> Cell:
-        """The neighbour of ``cell`` one BFS step closer to the goal whose distance map is given."""
-        i, j = cell
-        best = cell
-        for ni, nj in ((i - 1, j), (i, j - 1), (i + 1, j), (i, j + 1)):
-            if self.is_free((ni, nj)) and 0 <= dist_to_goal[ni, nj] < dist_to_goal[best]:
-                best = (ni, nj)
-        return best
-
-    def waypoints_xy(self, start_xy: np.ndarray, goal_xy: np.ndarray) -> np.ndarray:
-        """Waypoints (N, 2) for going from ``start_xy`` to ``goal_xy``: the centres of the cells of a
-        shortest path after the start cell, with the last one replaced by ``goal_xy`` itself."""
-        path = self.shortest_path(self.xy_to_cell(start_xy), self.xy_to_cell(goal_xy))
-        if not path:
-            return np.zeros((0, 2))
-        points = [self.cell_to_xy(c) for c in path[1:]] + [np.asarray(goal_xy, dtype=np.float64)]
-        if len(path) > 1:
-            points.pop(-2)
-        return np.stack(points)
-
-    def geodesic_distance(self, xy_a: np.ndarray, xy_b: np.ndarray) -> float:
-        """Cell-BFS distance between two positions, in world units (inf if unreachable)."""
-        steps = self.bfs_distances(self.xy_to_cell(xy_b))[self.xy_to_cell(xy_a)]
-        return float(steps) * self.unit if steps >= 0 else float("inf")
-
-
-def maze_layout(name: str) -> MazeLayout:
-    """The named layout (``umaze``, ``medium`` or ``large``)."""
-    if name not in MAZE_LAYOUTS:
-        raise UserError(f"maze layout {name!r}: unknown; use one of {', '.join(MAZE_LAYOUTS)}")
-    return MazeLayout(MAZE_LAYOUTS[name])
-
-
-# ---------------------------------------------------------------------------------------------
-# MJCF generation
-# ---------------------------------------------------------------------------------------------
-
-
-def _point_body_xml() -> tuple[str, str]:
-    body = f"""
-    <body name="agent" pos="0 0 {POINT_RADIUS}">
-      {_CAMERA_XML}
-      <joint name="slide_x" type="slide" axis="1 0 0" damping="{POINT_DAMPING}" limited="false"/>
-      <joint name="slide_y" type="slide" axis="0 1 0" damping="{POINT_DAMPING}" limited="false"/>
-      <geom name="agent_geom" type="sphere" size="{POINT_RADIUS}" mass="{POINT_MASS}"
-            rgba=".95 .45 .1 1" contype="1" conaffinity="1" condim="3" friction="0 0 0"/>
-    </body>"""
-    actuators = f"""
-    <motor name="force_x" joint="slide_x" gear="{POINT_GEAR}" ctrlrange="-1 1" ctrllimited="true"/>
-    <motor name="force_y" joint="slide_y" gear="{POINT_GEAR}" ctrlrange="-1 1" ctrllimited="true"/>"""
-    return body, actuators
-
-
-def _ant_body_xml() -> tuple[str, str]:
-    """A gymnasium-style ant: sphere torso, four legs of hip (yaw) and ankle (lift) hinges.
-
-    The four legs are identical up to a rotation of 90 degrees about z: every ankle axis is the leg
-    direction turned by +90 degrees, so a positive ankle angle points the foot down.
-    """
-    legs = []
-    actuators = []
-    for k, (dx, dy) in enumerate(ANT_LEG_DIRECTIONS, start=1):
-        hip = (0.2 * dx, 0.2 * dy)
-        foot = (0.4 * dx, 0.4 * dy)
-        # One white leg breaks the ant's symmetry in pixels (as OGBench does).
-        material = ' material="ant_white"' if k == 1 else ""
-        legs.append(f"""
-      <body name="leg_{k}" pos="0 0 0">
-        <geom name="hip_geom_{k}" type="capsule" size="0.08" fromto="0 0 0 {hip[0]} {hip[1]} 0"{material}/>
-        <body name="thigh_{k}" pos="{hip[0]} {hip[1]} 0">
-          <joint name="hip_{k}" type="hinge" axis="0 0 1" range="-30 30"/>
-          <geom name="thigh_geom_{k}" type="capsule" size="0.08" fromto="0 0 0 {hip[0]} {hip[1]} 0"{material}/>
-          <body name="shin_{k}" pos="{hip[0]} {hip[1]} 0">
-            <joint name="ankle_{k}" type="hinge" axis="{-dy} {dx} 0" range="30 70"/>
-            <geom name="shin_geom_{k}" type="capsule" size="0.08" fromto="0 0 0 {foot[0]} {foot[1]} 0"{material}/>
-          </body>
-        </body>
-      </body>""")
-        actuators.append(
-            f'<motor name="hip_{k}" joint="hip_{k}" gear="30" ctrlrange="-1 1" ctrllimited="true"/>'
-        )
-        actuators.append(
-            f'<motor name="ankle_{k}" joint="ankle_{k}" gear="30" ctrlrange="-1 1" ctrllimited="true"/>'
-        )
-    body = f"""
-    <body name="agent" pos="0 0 {ANT_TORSO_HEIGHT}">
-      {_CAMERA_XML}
-      <freejoint name="root"/>
-      <geom name="torso_geom" type="sphere" size="0.25"/>
-      {"".join(legs)}
-    </body>"""
-    return body, "\n    ".join(actuators)
-
-
-def build_maze_mjcf(robot: str, layout: MazeLayout, frame_size: int = 64, fast_visuals: bool = True) -> str:
-    """MJCF text of a maze with the given robot.
-
-    ``fast_visuals=True`` sets ``offsamples=0``, ``shadowsize=0``, coarser sphere and capsule meshes,
-    a frame-sized offscreen buffer and non-shadow-casting lights; ``False`` keeps MuJoCo's default
-    visual settings (the render benchmark's baseline). The floor plane's third size (its render grid
-    spacing) is one cell: MuJoCo's finer default-style grids cost most of the frame time at 64x64.
-    """
-    if robot == "point":
-        body, actuators = _point_body_xml()
-        option = f'<option timestep="{POINT_TIMESTEP}" integrator="implicitfast"/>'
-        defaults = '<default><geom contype="1" conaffinity="1"/></default>'
-        floor_collision = 'contype="0" conaffinity="0"'  # the ball floats at its radius: walls only
-    elif robot == "ant":
-        body, actuators = _ant_body_xml()
-        option = f'<option timestep="{ANT_TIMESTEP}" integrator="RK4"/>'
-        defaults = """<default>
-      <joint limited="true" armature="1" damping="1"/>
-      <geom condim="3" contype="1" conaffinity="0" margin="0.01" friction="1 0.5 0.5" solref=".02 1"
-            solimp=".8 .8 .01" density="5.0" material="ant"/>
-    </default>"""
-        floor_collision = 'contype="1" conaffinity="1"'
-    else:
-        raise UserError(f"maze robot {robot!r}: unknown; use 'point' or 'ant'")
-
-    low, high = layout.bounds_xy()
-    centre, half = (low + high) / 2, (high - low) / 2
-    rows, cols = layout.shape
-    walls = []
-    for i, j in zip(*np.nonzero(layout.grid == 1), strict=True):
-        x, y = layout.cell_to_xy((int(i), int(j)))
-        walls.append(
-            f'<geom name="wall_{i}_{j}" type="box" pos="{x} {y} {WALL_HEIGHT / 2}" '
-            f'size="{layout.unit / 2} {layout.unit / 2} {WALL_HEIGHT / 2}" material="wall" '
-            'contype="1" conaffinity="1"/>'
-        )
-    if fast_visuals:
-        quality = f'<quality offsamples="0" shadowsize="0" numslices="{FAST_NUMSLICES}" numstacks="{FAST_NUMSTACKS}"/>'
-        offscreen = f'<global offwidth="{frame_size}" offheight="{frame_size}"/>'
-        shadow = 'castshadow="false"'
-    else:
-        quality = offscreen = shadow = ""
-    return f"""<mujoco model="{robot}_maze">
-  <compiler angle="degree" inertiafromgeom="true"/>
-  {option}
-  <visual>
-    {quality}
-    {offscreen}
-    <headlight ambient=".35 .35 .35" diffuse=".45 .45 .45" specular="0 0 0"/>
-  </visual>
-  {defaults}
-  <asset>
-    <texture name="floor_tex" type="2d" builtin="flat" rgb1=".5 .5 .5"
-             width="{cols * FLOOR_TEXELS_PER_CELL}" height="{rows * FLOOR_TEXELS_PER_CELL}"/>
-    <material name="floor" texture="floor_tex" texrepeat="1 1" texuniform="false"/>
-    <material name="wall" rgba=".6 .6 .6 1"/>
-    <material name="ant" rgba=".7 .5 .3 1"/>
-    <material name="ant_white" rgba=".9 .9 .9 1"/>
-  </asset>
-  <worldbody>
-    <light name="sun" directional="true" pos="0 0 10" dir="0.2 0.3 -1" diffuse=".5 .5 .5" specular="0 0 0" {shadow}/>
-    <geom name="floor" type="plane" pos="{centre[0]} {centre[1]} 0" size="{half[0]} {half[1]} {layout.unit}"
-          material="floor" {floor_collision}/>
-    {"".join(walls)}
-    {body}
-  </worldbody>
-  <actuator>
-    {actuators}
-  </actuator>
-</mujoco>
-"""
-
-
-def floor_texture_rgb(layout: MazeLayout, texels_per_cell: int = FLOOR_TEXELS_PER_CELL) -> np.ndarray:
-    """The floor texture, (rows * n, cols * n, 3) uint8, row 0 at the smallest y.
-
-    Red rises with x and green with y (0..192, as OGBench's visual mazes); blue alternates
-    between two levels from cell to cell.
-    """
-    rows, cols = layout.shape
-    height, width = rows * texels_per_cell, cols * texels_per_cell
-    u = (np.arange(width) + 0.5) / width  # along x
-    v = (np.arange(height) + 0.5) / height  # along y
-    red = np.broadcast_to((u * 192)[None, :], (height, width))
-    green = np.broadcast_to((v * 192)[:, None], (height, width))
-    cell_parity = (
-        np.arange(height)[:, None] // texels_per_cell + np.arange(width)[None, :] // texels_per_cell
-    ) % 2
-    blue = np.where(cell_parity == 0, 96, 160)
-    return np.stack([red, green, blue], axis=-1).astype(np.uint8)
-
-
-def build_maze_model(
-    robot: str, layout: MazeLayout, frame_size: int = 64, fast_visuals: bool = True
-) -> mujoco.MjModel:
-    """Compile the maze MJCF and write the position-coloured floor texture into the model."""
-    model = mujoco.MjModel.from_xml_string(build_maze_mjcf(robot, layout, frame_size, fast_visuals))
-    tex_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_TEXTURE, "floor_tex")
-    height, width = int(model.tex_height[tex_id]), int(model.tex_width[tex_id])
-    nchannel = int(model.tex_nchannel[tex_id])
-    adr = int(model.tex_adr[tex_id])
-    rgb = floor_texture_rgb(layout)
-    # MuJoCo maps texture row 0 to the plane's +y edge, so flip rows to put row 0 (small y) at -y.
-    texels = np.ascontiguousarray(rgb[::-1])
-    if nchannel == 4:
-        texels = np.concatenate([texels, np.full((height, width, 1), 255, np.uint8)], axis=-1)
-    model.tex_data[adr : adr + height * width * nchannel] = texels.reshape(-1)
-    return model
-
-
-def refresh_render_kinematics(model: mujoco.MjModel, data: mujoco.MjData) -> None:
-    """Compute what rendering reads (body/geom poses, subtree centres of mass, camera poses) for
-    the current ``qpos``; ``mj_step`` leaves these one substep behind."""
-    mujoco.mj_kinematics(model, data)
-    mujoco.mj_comPos(model, data)
-    mujoco.mj_camlight(model, data)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -741,109 +404,6 @@ class MujocoMazeEnv(gym.Env):
             self._renderer.close()
         self._renderer = None
         self._renderer_pid = None
-
-
-# ---------------------------------------------------------------------------------------------
-# Waypoint-following controllers (for a noisy-oracle data collector)
-# ---------------------------------------------------------------------------------------------
-
-# Ant gait parameters, found by a short random search on an open floor (about 1 unit/s there, i.e.
-# a 4-unit cell in ~40 env steps): hip amplitude (rad), ankle centre and amplitude (rad), period
-# (env steps), joint PD gains, ankle phase lead (rad).
-ANT_GAIT = {
-    "hip_amp": 0.5,
-    "ankle_mid": 0.68,
-    "ankle_amp": 0.42,
-    "period": 9,
-    "kp": 2.8,
-    "kd": 0.28,
-    "lead": -0.7,
-}
-_ANT_LEG_TANGENTS = np.array([(-dy, dx) for dx, dy in ANT_LEG_DIRECTIONS], dtype=np.float64) / np.sqrt(2.0)
-_ANT_LEG_PHASES = np.array([0.0, np.pi, 0.0, np.pi])  # trot: diagonal legs move together
-
-
-def torso_yaw(qpos: np.ndarray) -> float:
-    """Heading (rad) of a free-joint body from its quaternion (w, x, y, z) at ``qpos[3:7]``."""
-    w, x, y, z = qpos[3:7]
-    return float(np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z)))
-
-
-class WaypointController:
-    """A scripted oracle that follows BFS waypoints to the goal, with optional Gaussian action noise.
-
-    Each step it aims at the centre of the next cell on a shortest cell path (the goal position
-    itself once in the goal cell). The point tracks a desired velocity (full speed 2.5 units/s).
-    The ant uses a crude trot: an open-loop gait pattern whose hip swing is steered, in the torso
-    frame, towards the waypoint, tracked by joint PD loops. It walks about 1.2 units/s, does not
-    control its heading (it need not: the swing direction is recomputed from the current yaw), and
-    cuts corners. Measured on this machine (state variant, 2 seeds x 5 fixed tasks, and 20 random
-    tasks per layout): 100% success on UMaze, Medium and Large at action noise 0, 0.2 and 0.5, no
-    flips; Large fixed tasks take 410-620 steps of the 1000 at noise 0 and up to ~750 at noise
-    0.5. It is a scripted gait, not a learned policy: its motion is periodic and jerky, so ant
-    data collected with it is less diverse than OGBench's (which used a trained low-level policy).
-    """
-
-    def __init__(
-        self, env: MujocoMazeEnv, action_noise: float = 0.0, rng: np.random.Generator | None = None
-    ) -> None:
-        self.env = env
-        self.action_noise = float(action_noise)
-        self.rng = rng if rng is not None else np.random.default_rng()
-        self._t = 0
-
-    def reset(self) -> None:
-        """Call after each ``env.reset``."""
-        self._t = 0
-
-    def target_xy(self) -> np.ndarray:
-        """The current waypoint: the next cell centre on a shortest path, or the goal position."""
-        env = self.env
-        cell = env.maze.xy_to_cell(env.agent_xy)
-        goal_dist = env.goal_bfs_distances
-        if cell == env.goal_cell or not env.maze.is_free(cell) or goal_dist[cell] < 0:
-            return env.goal_xy
-        return env.maze.cell_to_xy(env.maze.next_cell_towards(cell, goal_dist))
-
-    def clean_action(self) -> np.ndarray:
-        """The noise-free action towards the current waypoint."""
-        env = self.env
-        offset = self.target_xy() - env.agent_xy
-        if env.robot == "point":
-            # Track a desired velocity (full speed beyond one unit, proportional inside it).
-            max_speed = POINT_GEAR / POINT_DAMPING
-            desired = max_speed * offset / max(float(np.linalg.norm(offset)), 1.0)
-            velocity = env.data.qvel[:2]
-            return np.clip((POINT_DAMPING * desired + 2.0 * (desired - velocity)) / POINT_GEAR, -1.0, 1.0)
-        return self._ant_gait_action(offset)
-
-    def _ant_gait_action(self, offset: np.ndarray) -> np.ndarray:
-        gait = ANT_GAIT
-        qpos, qvel = self.env.data.qpos, self.env.data.qvel
-        yaw = torso_yaw(qpos)
-        direction = offset / max(float(np.linalg.norm(offset)), 1.0)
-        cos_yaw, sin_yaw = np.cos(yaw), np.sin(yaw)
-        body_dir = np.array(
-            [
-                cos_yaw * direction[0] + sin_yaw * direction[1],
-                -sin_yaw * direction[0] + cos_yaw * direction[1],
-            ]
-        )
-        # A leg's hip swing moves its foot along the leg's tangent: swing it along the desired direction.
-        swing = _ANT_LEG_TANGENTS @ body_dir
-        phase = 2.0 * np.pi * self._t / gait["period"] + _ANT_LEG_PHASES
-        target = np.empty(8)
-        target[0::2] = gait["hip_amp"] * swing * np.cos(phase)
-        target[1::2] = gait["ankle_mid"] + gait["ankle_amp"] * np.sin(phase + gait["lead"])
-        return np.clip(gait["kp"] * (target - qpos[7:]) - gait["kd"] * qvel[6:], -1.0, 1.0)
-
-    def __call__(self) -> np.ndarray:
-        """The next action (float32), with noise of std ``action_noise``, clipped to [-1, 1]."""
-        action = self.clean_action()
-        self._t += 1
-        if self.action_noise > 0:
-            action = action + self.action_noise * self.rng.standard_normal(action.shape)
-        return np.clip(action, -1.0, 1.0).astype(np.float32)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -248,7 +248,7 @@ def evaluate_state_maze(agent: MSCPAgent, dataset, observations: np.ndarray, lay
                         seed: int = 0) -> dict[str, Any]:
     """MuJoCo mazes, state observations: Spearman of V(s, g) against minus the geodesic (cell-BFS)
     distance over random pairs of dataset states, beside the wall-blind Euclidean baseline."""
-    from vision_mscp.envs.mujoco_maze import maze_layout
+    from vision_mscp.envs.maze_layouts import maze_layout
 
     t0 = time.perf_counter()
     maze = maze_layout(layout)

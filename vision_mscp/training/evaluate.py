@@ -101,7 +101,7 @@ def _mix_random(actions: np.ndarray, space: Any, rng: np.random.Generator, prob:
 
 def _run_maze_chunk(act: ActFn, cfg: RunConfig, obs_shape: tuple[int, ...], seeds: np.ndarray,
                     reset_seed: int, rng: np.random.Generator, prob: float) -> tuple[np.ndarray, np.ndarray]:
-    from vision_mscp.envs.procgen_maze import ProcgenMazeVectorEnv
+    from vision_mscp.envs.procgen_vector import ProcgenMazeVectorEnv
 
     kw = maze_kwargs(cfg, obs_shape)
     kw.update(goal_mode="dead_end_far", num_levels=0, start_level=0)

@@ -1,7 +1,7 @@
 """Vector envs for the online loop and evaluation, behind one small array interface.
 
 :class:`VectorRollout` hides the difference between the batched NumPy maze
-(:class:`~vision_mscp.envs.procgen_maze.ProcgenMazeVectorEnv`) and gymnasium vector envs of the
+(:class:`~vision_mscp.envs.procgen_vector.ProcgenMazeVectorEnv`) and gymnasium vector envs of the
 MuJoCo mazes: ``reset()`` gives (obs, goal) arrays, ``step(actions)`` a :class:`StepResult` with
 same-step autoreset (the ended episode's last observation in ``final_obs``). The observation key
 follows the agent: frames ("image") or state vectors ("state").
@@ -108,7 +108,7 @@ class VectorRollout:
         self.obs_key = "state" if len(obs_shape) == 1 else "image"
         self.is_maze = is_procgen_maze(self.env_id)
         if self.is_maze:
-            from vision_mscp.envs.procgen_maze import ProcgenMazeVectorEnv
+            from vision_mscp.envs.procgen_vector import ProcgenMazeVectorEnv
 
             self.env: Any = ProcgenMazeVectorEnv(self.num_envs, autoreset_mode=AutoresetMode.SAME_STEP,
                                                  **maze_kwargs(cfg, obs_shape))
@@ -159,7 +159,7 @@ class VectorRollout:
 
     def get_state(self) -> dict[str, Any] | None:
         """The whole env state for an exact resume, as plain data (the maze), or None where it cannot be
-        saved (MuJoCo): the maze's :meth:`~vision_mscp.envs.procgen_maze.ProcgenMazeVectorEnv.get_state`,
+        saved (MuJoCo): the maze's :meth:`~vision_mscp.envs.procgen_vector.ProcgenMazeVectorEnv.get_state`,
         the running episodes' lengths and the latest observation and goal frames (uint8 tensors)."""
         if not self.is_maze:
             return None
