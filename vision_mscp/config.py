@@ -6,12 +6,17 @@ Procgen maze, Table 6). An unknown key, a value of the wrong type or an invalid 
 :class:`~vision_mscp.errors.UserError` that names the file and the dotted key.
 
     cfg = load_config("configs/tiny_cpu.yaml", ["train.steps=200", "agent.lr=1e-3"])
+    cfg = load_config("tiny_cpu")  # the same file, found by name among the packaged configs
     save_config(cfg, run_dir / "config.yaml")
+
+The configs ship in the package (``vision_mscp/configs/``; the clone's ``configs/`` links there):
+:func:`resolve_config_path` turns a name such as ``procgen_maze_cpu`` into its file.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import importlib.resources
 import math
 import os
 import random
@@ -207,7 +212,7 @@ class TrainConfig:
     seed: int = 0
     """Seed of the network initialisation, the sampler and torch/numpy/random."""
     device: str = "auto"
-    """"auto" (cuda if available, else cpu), "cpu", "cuda" or "cuda:N"."""
+    """"auto" (cuda if available, else cpu), "cpu", "cuda", "cuda:N" or "mps" (an Apple GPU; never chosen by auto)."""
     amp: bool = True
     """bf16 autocast of the forward passes on GPU (ignored on CPU)."""
     cpu_bf16: bool = False
@@ -227,7 +232,7 @@ class TrainConfig:
         if self.seed < 0:
             raise ValueError(f"train.seed must be >= 0, got {self.seed}")
         if not _is_device_name(self.device):
-            raise ValueError(f"train.device must be auto, cpu, cuda or cuda:N, got {self.device!r}")
+            raise ValueError(f"train.device must be auto, cpu, cuda, cuda:N or mps, got {self.device!r}")
 
 
 @dataclass
@@ -554,12 +559,63 @@ def load_config(path: str | os.PathLike | None, overrides: list[str] | tuple[str
     """
     if path is None:
         return config_from_dict({}, overrides, source="defaults")
+    path = resolve_config_path(path)
     return config_from_dict(read_yaml(path), overrides, source=str(path))
 
 
+# The packaged configs' folders: configs for pretrain/online, experiments/ for vision-mscp experiment.
+_PACKAGED_SUBDIR = {"config": "", "experiment": "experiments"}
+
+
+def packaged_configs_dir() -> Path:
+    """The folder of the configs that ship in the package (``vision_mscp/configs``)."""
+    return Path(str(importlib.resources.files("vision_mscp") / "configs"))
+
+
+def packaged_config_names(what: str = "config") -> list[str]:
+    """The names ``--config NAME`` accepts ("config"), or those of the packaged experiments ("experiment")."""
+    folder = packaged_configs_dir() / _PACKAGED_SUBDIR.get(what, "")
+    return sorted(p.stem for p in folder.glob("*.yaml"))
+
+
+def resolve_config_path(path: str | os.PathLike, what: str = "config") -> Path:
+    """``path`` when it is a file; else a packaged config found by name, or a one-line UserError.
+
+    A value that is not an existing file and has no path separator is a packaged name, with or without
+    ``.yaml``: ``procgen_maze_cpu`` is ``vision_mscp/configs/procgen_maze_cpu.yaml``; for an experiment
+    (``what="experiment"``) ``table2_cpu`` is ``vision_mscp/configs/experiments/table2_cpu.yaml``.
+    ``experiments/table2_cpu`` also finds that file when no such path exists here. Any other value is
+    returned as it is (reading it reports a missing file).
+    """
+    given = Path(path)
+    if given.is_file():
+        return given
+    text = os.fspath(path)
+    stem = text[: -len(".yaml")] if text.endswith(".yaml") else text
+    root = packaged_configs_dir()
+    if not any(sep and sep in text for sep in ("/", os.sep, os.altsep)):
+        candidate = root / _PACKAGED_SUBDIR.get(what, "") / f"{stem}.yaml"
+        if stem and candidate.is_file():
+            return candidate
+        names = ", ".join(packaged_config_names(what))
+        raise UserError(f"{text}: no such {what} file, nor a packaged {what} of that name "
+                        f"(packaged: {names}); give a path or one of these names")
+    parts = Path(stem).parts
+    if len(parts) == 2 and parts[0] == _PACKAGED_SUBDIR["experiment"] and not given.exists():
+        candidate = root / parts[0] / f"{parts[1]}.yaml"
+        if candidate.is_file():
+            return candidate
+    return given
+
+
 def read_yaml(path: str | os.PathLike, what: str = "config") -> Any:
-    """The parsed YAML of a file; a missing, unreadable or malformed file is a one-line UserError."""
-    path = Path(path)
+    """The parsed YAML of a file; a missing, unreadable or malformed file is a one-line UserError.
+
+    A config (``what="config"``) may be a packaged name (:func:`resolve_config_path`):
+    ``read_yaml("procgen_maze_cpu")``. Other files (an experiment: its relative paths resolve against
+    its folder) are paths; their readers call :func:`resolve_config_path` first to accept names.
+    """
+    path = resolve_config_path(path) if what == "config" else Path(path)
     try:
         text = path.read_text()
     except FileNotFoundError:
@@ -599,21 +655,25 @@ def save_config(cfg: RunConfig, path: str | os.PathLike) -> None:
 
 
 def _is_device_name(name: str) -> bool:
-    if name in ("auto", "cpu", "cuda"):
+    if name in ("auto", "cpu", "cuda", "mps"):
         return True
     return name.startswith("cuda:") and name[5:].isdigit()
 
 
 def resolve_device(name: str = "auto") -> torch.device:
-    """"auto" -> cuda when available, else cpu; "cpu"; "cuda" / "cuda:N" (UserError if unavailable)."""
+    """"auto" -> cuda when available, else cpu; "cpu"; "cuda" / "cuda:N" / "mps" (UserError if unavailable)."""
     import torch
 
     if not _is_device_name(name):
-        raise UserError(f"train.device: unknown device {name!r}; use auto, cpu, cuda or cuda:N")
+        raise UserError(f"train.device: unknown device {name!r}; use auto, cpu, cuda, cuda:N or mps")
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if name == "cpu":
         return torch.device("cpu")
+    if name == "mps":
+        if not torch.backends.mps.is_available():
+            raise UserError("train.device: mps requested but no Apple GPU (MPS) is available; use --set train.device=cpu")
+        return torch.device("mps")
     if not torch.cuda.is_available():
         raise UserError(f"train.device: {name} requested but no CUDA device is available; use --set train.device=cpu")
     dev = torch.device(name)

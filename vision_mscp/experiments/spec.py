@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from vision_mscp.agents.presets import PRESETS, method_spec
-from vision_mscp.config import OnlineConfig, read_yaml
+from vision_mscp.config import OnlineConfig, read_yaml, resolve_config_path
 from vision_mscp.errors import UserError
 
 #: A method preset's name in the tables, in the order methods appear in every table and the CSV (the paper's
@@ -126,8 +126,8 @@ def _stage(data: Any, where: str, source: Path) -> tuple[Path, tuple[str, ...]]:
 
 def load_experiment(path: str | os.PathLike) -> Experiment:
     """Read and validate an experiment YAML (unknown keys and methods are UserErrors naming them)."""
-    source = Path(path).resolve()
-    raw = read_yaml(path, "experiment")
+    source = resolve_config_path(path, "experiment").resolve()
+    raw = read_yaml(source, "experiment")
     raw = _check_keys(raw, _TOP_KEYS, "", source)
     for key in ("dataset", "pretrain", "online", "methods"):
         if key not in raw:
