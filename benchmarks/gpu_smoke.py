@@ -37,7 +37,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from data_tools.collect import CollectConfig, collect  # noqa: E402
-from vision_mscp.config import load_config, resolve_device  # noqa: E402
+from vision_mscp.config import load_config  # noqa: E402
+from vision_mscp.runtime import resolve_device  # noqa: E402
 from vision_mscp.training.online import build_online_config, online  # noqa: E402
 from vision_mscp.training.pretrain import pretrain  # noqa: E402
 

@@ -9,16 +9,9 @@ import pytest
 import torch
 import yaml
 
-from vision_mscp.config import (
-    RunConfig,
-    config_to_dict,
-    load_config,
-    parse_override,
-    resolve_device,
-    save_config,
-    seed_everything,
-)
+from vision_mscp.config import RunConfig, config_to_dict, load_config, parse_override, save_config
 from vision_mscp.errors import UserError
+from vision_mscp.runtime import resolve_device, seed_everything
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 

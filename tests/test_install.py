@@ -14,16 +14,16 @@ import pytest
 import torch
 from packaging.requirements import Requirement
 
-from vision_mscp.config import (
-    load_config,
+from vision_mscp.config import load_config
+from vision_mscp.config_files import (
     packaged_config_names,
     packaged_configs_dir,
     read_yaml,
     resolve_config_path,
-    resolve_device,
 )
 from vision_mscp.errors import UserError
 from vision_mscp.experiments import load_experiment
+from vision_mscp.runtime import resolve_device
 from vision_mscp.training.online import build_online_config
 
 tomllib = pytest.importorskip("tomllib")  # Python 3.11+, to read pyproject.toml

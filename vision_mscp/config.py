@@ -16,23 +16,19 @@ The configs ship in the package (``vision_mscp/configs/``; the clone's ``configs
 from __future__ import annotations
 
 import dataclasses
-import importlib.resources
 import math
 import os
-import random
 import typing
 from dataclasses import dataclass, field
-from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal
+from typing import Any, Literal
 
 import numpy as np
 import yaml
 
 from vision_mscp.atomic import atomic_write_text
+from vision_mscp.config_files import read_yaml, resolve_config_path
 from vision_mscp.errors import UserError
-
-if TYPE_CHECKING:  # torch is imported where it is used: the data layer reads this module without it
-    import torch
+from vision_mscp.runtime import is_device_name
 
 
 @dataclass
@@ -231,7 +227,7 @@ class TrainConfig:
                 raise ValueError(f"train.{name} must be >= 1, got {getattr(self, name)}")
         if self.seed < 0:
             raise ValueError(f"train.seed must be >= 0, got {self.seed}")
-        if not _is_device_name(self.device):
+        if not is_device_name(self.device):
             raise ValueError(f"train.device must be auto, cpu, cuda, cuda:N or mps, got {self.device!r}")
 
 
@@ -563,73 +559,6 @@ def load_config(path: str | os.PathLike | None, overrides: list[str] | tuple[str
     return config_from_dict(read_yaml(path), overrides, source=str(path))
 
 
-# The packaged configs' folders: configs for pretrain/online, experiments/ for vision-mscp experiment.
-_PACKAGED_SUBDIR = {"config": "", "experiment": "experiments"}
-
-
-def packaged_configs_dir() -> Path:
-    """The folder of the configs that ship in the package (``vision_mscp/configs``)."""
-    return Path(str(importlib.resources.files("vision_mscp") / "configs"))
-
-
-def packaged_config_names(what: str = "config") -> list[str]:
-    """The names ``--config NAME`` accepts ("config"), or those of the packaged experiments ("experiment")."""
-    folder = packaged_configs_dir() / _PACKAGED_SUBDIR.get(what, "")
-    return sorted(p.stem for p in folder.glob("*.yaml"))
-
-
-def resolve_config_path(path: str | os.PathLike, what: str = "config") -> Path:
-    """``path`` when it is a file; else a packaged config found by name, or a one-line UserError.
-
-    A value that is not an existing file and has no path separator is a packaged name, with or without
-    ``.yaml``: ``procgen_maze_cpu`` is ``vision_mscp/configs/procgen_maze_cpu.yaml``; for an experiment
-    (``what="experiment"``) ``table2_cpu`` is ``vision_mscp/configs/experiments/table2_cpu.yaml``.
-    ``experiments/table2_cpu`` also finds that file when no such path exists here. Any other value is
-    returned as it is (reading it reports a missing file).
-    """
-    given = Path(path)
-    if given.is_file():
-        return given
-    text = os.fspath(path)
-    stem = text[: -len(".yaml")] if text.endswith(".yaml") else text
-    root = packaged_configs_dir()
-    if not any(sep and sep in text for sep in ("/", os.sep, os.altsep)):
-        candidate = root / _PACKAGED_SUBDIR.get(what, "") / f"{stem}.yaml"
-        if stem and candidate.is_file():
-            return candidate
-        names = ", ".join(packaged_config_names(what))
-        raise UserError(f"{text}: no such {what} file, nor a packaged {what} of that name "
-                        f"(packaged: {names}); give a path or one of these names")
-    parts = Path(stem).parts
-    if len(parts) == 2 and parts[0] == _PACKAGED_SUBDIR["experiment"] and not given.exists():
-        candidate = root / parts[0] / f"{parts[1]}.yaml"
-        if candidate.is_file():
-            return candidate
-    return given
-
-
-def read_yaml(path: str | os.PathLike, what: str = "config") -> Any:
-    """The parsed YAML of a file; a missing, unreadable or malformed file is a one-line UserError.
-
-    A config (``what="config"``) may be a packaged name (:func:`resolve_config_path`):
-    ``read_yaml("procgen_maze_cpu")``. Other files (an experiment: its relative paths resolve against
-    its folder) are paths; their readers call :func:`resolve_config_path` first to accept names.
-    """
-    path = resolve_config_path(path) if what == "config" else Path(path)
-    try:
-        text = path.read_text()
-    except FileNotFoundError:
-        raise UserError(f"{path}: {what} file not found; check the path") from None
-    except OSError as e:
-        raise UserError(f"{path}: cannot read the {what} ({e.strerror}); check permissions") from None
-    try:
-        return yaml.safe_load(text)
-    except yaml.YAMLError as e:
-        mark = getattr(e, "problem_mark", None)
-        where = f" at line {mark.line + 1}" if mark is not None else ""
-        raise UserError(f"{path}: invalid YAML{where}; fix the syntax") from None
-
-
 def config_to_dict(cfg: RunConfig) -> dict[str, Any]:
     """A plain nested dict (tuples as lists), ready for YAML or JSON."""
 
@@ -649,43 +578,3 @@ def save_config(cfg: RunConfig, path: str | os.PathLike) -> None:
         config_to_dict(cfg), sort_keys=False, default_flow_style=None
     )
     atomic_write_text(path, text)
-
-
-# ----------------------------------------------------------------------------- runtime
-
-
-def _is_device_name(name: str) -> bool:
-    if name in ("auto", "cpu", "cuda", "mps"):
-        return True
-    return name.startswith("cuda:") and name[5:].isdigit()
-
-
-def resolve_device(name: str = "auto") -> torch.device:
-    """"auto" -> cuda when available, else cpu; "cpu"; "cuda" / "cuda:N" / "mps" (UserError if unavailable)."""
-    import torch
-
-    if not _is_device_name(name):
-        raise UserError(f"train.device: unknown device {name!r}; use auto, cpu, cuda, cuda:N or mps")
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name == "cpu":
-        return torch.device("cpu")
-    if name == "mps":
-        if not torch.backends.mps.is_available():
-            raise UserError("train.device: mps requested but no Apple GPU (MPS) is available; use --set train.device=cpu")
-        return torch.device("mps")
-    if not torch.cuda.is_available():
-        raise UserError(f"train.device: {name} requested but no CUDA device is available; use --set train.device=cpu")
-    dev = torch.device(name)
-    if dev.index is not None and dev.index >= torch.cuda.device_count():
-        raise UserError(f"train.device: {name} requested but only {torch.cuda.device_count()} CUDA device(s) exist")
-    return dev
-
-
-def seed_everything(seed: int) -> None:
-    """Seed Python's, NumPy's and torch's global generators (all devices)."""
-    random.seed(seed)
-    np.random.seed(seed)  # noqa: NPY002 - seeds third-party code that uses the legacy global generator
-    import torch
-
-    torch.manual_seed(seed)

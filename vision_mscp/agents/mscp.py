@@ -33,7 +33,7 @@ from torch import nn
 
 from vision_mscp.agents.guard import GuardedOptimizers, NonFiniteLossError  # noqa: F401 (re-exported)
 from vision_mscp.agents.losses import next_frame_contrast_loss, polyak_update, scp_awr_loss, value_loss
-from vision_mscp.config import AgentConfig, NetworkConfig, RunConfig, resolve_device
+from vision_mscp.config import AgentConfig, NetworkConfig, RunConfig
 from vision_mscp.errors import UserError
 from vision_mscp.nets.encoders import frames_to_input, make_encoder
 from vision_mscp.nets.heads import (
@@ -44,6 +44,7 @@ from vision_mscp.nets.heads import (
     ValueEnsemble,
     length_normalize,
 )
+from vision_mscp.runtime import resolve_device
 
 
 @functools.lru_cache(maxsize=1)

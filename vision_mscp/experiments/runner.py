@@ -28,7 +28,8 @@ from tqdm import tqdm
 
 from vision_mscp import __version__
 from vision_mscp.atomic import atomic_write_json, atomic_write_text
-from vision_mscp.config import deep_merge, read_yaml
+from vision_mscp.config import deep_merge
+from vision_mscp.config_files import read_yaml
 from vision_mscp.errors import UserError
 from vision_mscp.experiments.spec import (
     DATASET_MARKER,

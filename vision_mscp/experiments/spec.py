@@ -18,7 +18,8 @@ from pathlib import Path
 from typing import Any, Literal
 
 from vision_mscp.agents.presets import PRESETS, method_spec
-from vision_mscp.config import OnlineConfig, read_yaml, resolve_config_path
+from vision_mscp.config import OnlineConfig
+from vision_mscp.config_files import read_yaml, resolve_config_path
 from vision_mscp.errors import UserError
 
 #: A method preset's name in the tables, in the order methods appear in every table and the CSV (the paper's

@@ -46,20 +46,13 @@ from vision_mscp.agents.mscp import MSCPAgent
 from vision_mscp.agents.online import ActionSpec, OnlineMSCP
 from vision_mscp.agents.presets import method_spec, update_mode
 from vision_mscp.atomic import atomic_output_file, atomic_write_json
-from vision_mscp.config import (
-    RunConfig,
-    config_from_dict,
-    config_to_dict,
-    deep_merge,
-    read_yaml,
-    resolve_device,
-    save_config,
-    seed_everything,
-)
+from vision_mscp.config import RunConfig, config_from_dict, config_to_dict, deep_merge, save_config
+from vision_mscp.config_files import read_yaml
 from vision_mscp.data import GoalSampler, open_dataset
 from vision_mscp.data.latent_replay import LatentReplay
 from vision_mscp.data.replay import ReplayBuffer
 from vision_mscp.errors import UserError
+from vision_mscp.runtime import resolve_device, seed_everything
 from vision_mscp.training.checkpoint import (
     CHECKPOINT_DIR,
     check_run_dir,

@@ -31,16 +31,10 @@ import torch.distributed as dist
 
 from vision_mscp.agents.mscp import MSCPAgent
 from vision_mscp.atomic import atomic_write_json
-from vision_mscp.config import (
-    RunConfig,
-    config_from_dict,
-    config_to_dict,
-    resolve_device,
-    save_config,
-    seed_everything,
-)
+from vision_mscp.config import RunConfig, config_from_dict, config_to_dict, save_config
 from vision_mscp.data import GoalSampler, open_dataset
 from vision_mscp.errors import UserError
+from vision_mscp.runtime import resolve_device, seed_everything
 from vision_mscp.training.checkpoint import (
     check_run_dir,
     finished_run_summary,
