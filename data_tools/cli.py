@@ -6,10 +6,16 @@ import argparse
 import json
 import math
 
-from data_tools import collect
 from vision_mscp import __version__
 from vision_mscp.cli import OneLineErrorParser, run
+from vision_mscp.commands import DefaultsHelpFormatter, RawDescriptionDefaultsHelpFormatter
 from vision_mscp.errors import UserError
+
+# Building the parser imports neither torch nor OpenCV: the commands import data_tools' modules when they run.
+#: ``data_tools.collect.POLICIES`` and ``FORMATS`` (importing collect loads OpenCV and the envs; tests/test_cli.py
+#: checks that these agree)
+COLLECT_POLICIES = ("random", "noisy-oracle")
+COLLECT_FORMATS = ("dataset", "mp4", "png")
 
 EPILOG = """\
 examples:
@@ -67,6 +73,9 @@ def cmd_check(args: argparse.Namespace) -> int:
     from data_tools.inspect import check
 
     problems = check(args.dir)
+    if args.json:
+        print(json.dumps({"dir": str(args.dir), "ok": not problems, "problems": [str(p) for p in problems]}))
+        return 1 if problems else 0
     if problems:
         print(f"{args.dir}: CORRUPT, {len(problems)} problem(s):")
         for p in problems:
@@ -105,7 +114,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="data-tools",
         description="Turn frame-only recordings into passive datasets for vision-mscp, and look at them.",
         epilog=EPILOG,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        formatter_class=RawDescriptionDefaultsHelpFormatter,
     )
     parser.add_argument("--version", action="version", version=f"data-tools (vision-mscp) {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
@@ -122,21 +131,22 @@ def build_parser() -> argparse.ArgumentParser:
             "frames. The dataset is written atomically: a failure leaves nothing behind and never "
             "touches an existing dataset."
         ),
+        formatter_class=DefaultsHelpFormatter,
     )
     p.add_argument("sources", nargs="+", metavar="SRC", help="video files, image folders, .npy/.npz files, or folders of them")
     p.add_argument("--out", required=True, metavar="DIR", help="dataset directory to create")
     p.add_argument("--size", type=_frame_size, default=64, metavar="S",
-                   help=f"output frames are SxS (default 64, at most {MAX_SIZE})")
+                   help=f"output frames are SxS (at most {MAX_SIZE})")
     p.add_argument("--fit", choices=["crop", "pad"], default="crop",
-                   help="non-square frames: centre-crop (default) or pad with black")
-    p.add_argument("--stride", type=_positive_int, default=1, metavar="K", help="keep every K-th frame (default 1)")
+                   help="non-square frames: centre-crop or pad with black")
+    p.add_argument("--stride", type=_positive_int, default=1, metavar="K", help="keep every K-th frame")
     p.add_argument("--fps", type=_positive_float, default=None, metavar="F", help="subsample in time to F frames per second")
     p.add_argument("--source-fps", type=_positive_float, default=None, metavar="F",
                    help="frame rate of image folders and arrays (videos carry their own)")
     p.add_argument("--max-episode-len", type=_positive_int, default=None, metavar="L",
                    help="split episodes longer than L frames")
     p.add_argument("--workers", type=_positive_int, default=1, metavar="N",
-                   help="decode N files at once, in threads (default 1); the cores are shared out between "
+                   help="decode N files at once, in threads; the cores are shared out between "
                         "them, and a worker with cores to spare gives FFmpeg's decoder several threads, so one "
                         "worker already keeps 2 cores busy")
     p.add_argument("--append", action="store_true", help="add the recordings to the existing dataset DIR (atomically)")
@@ -148,28 +158,33 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_ingest)
 
     p = sub.add_parser("check", help="verify a dataset's files, sizes and sha256 checksums",
-                       description="Verify every file of a dataset (presence, size, sha256). Exit 1 on any problem.")
+                       description="Verify every file of a dataset (presence, size, sha256). Exit 1 on any problem.",
+                       formatter_class=DefaultsHelpFormatter)
     p.add_argument("dir", metavar="DIR")
+    p.add_argument("--json", action="store_true", help="print one JSON object: dir, ok, problems (a list of lines)")
     p.set_defaults(func=cmd_check)
 
     p = sub.add_parser("inspect", help="counts, frame size, episode lengths and provenance",
-                       description="Describe a dataset: counts, frame size, episode-length distribution, provenance.")
+                       description="Describe a dataset: counts, frame size, episode-length distribution, provenance.",
+                       formatter_class=DefaultsHelpFormatter)
     p.add_argument("dir", metavar="DIR")
     p.add_argument("--json", action="store_true", help="machine-readable output (keys frames, episodes, height, width, ...)")
     p.set_defaults(func=cmd_inspect)
 
     p = sub.add_parser("export", help="write the dataset in another format (OGBench-style .npz)",
                        description="Export to an OGBench-compatible .npz: observations uint8 (N,H,W,3) and "
-                                   "terminals (N,) set to 1 on each episode's last frame.")
+                                   "terminals (N,) set to 1 on each episode's last frame.",
+                       formatter_class=DefaultsHelpFormatter)
     p.add_argument("dir", metavar="DIR")
-    p.add_argument("--format", choices=["npz"], default="npz", help="output format (npz)")
+    p.add_argument("--format", choices=["npz"], default="npz", help="output format")
     p.add_argument("--out", required=True, metavar="F", help="output file (.npz)")
     p.add_argument("--compress", action="store_true", help="zip-compress the arrays (smaller, slower)")
     p.add_argument("--with-sidecar", action="store_true", help="also export the ground-truth sidecar arrays")
     p.set_defaults(func=cmd_export)
 
     p = sub.add_parser("preview", help="a contact sheet (.png) or a video (.mp4) of the dataset",
-                       description="Write a contact sheet (.png: one row per episode) or a video (.mp4).")
+                       description="Write a contact sheet (.png: one row per episode) or a video (.mp4).",
+                       formatter_class=DefaultsHelpFormatter)
     p.add_argument("dir", metavar="DIR")
     p.add_argument("--out", required=True, metavar="F.png|F.mp4")
     p.add_argument("--episodes", type=_positive_int, default=8, metavar="E", help="episodes shown (spread evenly)")
@@ -185,17 +200,20 @@ def main(argv: list[str] | None = None) -> int:
     return run(build_parser(), argv)
 
 
-if __name__ == "__main__":
-    raise SystemExit(main())
-
 
 def cmd_collect(args: argparse.Namespace) -> int:
+    from data_tools import collect
+
     cfg = collect.CollectConfig(env=args.env, levels=args.levels, episodes=args.episodes, max_steps=args.max_steps,
                         policy=args.policy, epsilon=args.epsilon, action_noise=args.action_noise, split=args.split,
                         start_level=args.start_level, seed=args.seed, frame_size=args.size, fps=args.fps,
                         video_scale=args.video_scale, distribution=args.distribution)
     summary = collect.collect(cfg, args.out, fmt=args.format, workers=args.workers, overwrite=args.overwrite,
                       progress=not args.quiet)
+    if args.json:
+        print(json.dumps({**summary, "env": cfg.env, "policy": cfg.policy, "out": str(args.out), "format": args.format},
+                         default=str))
+        return 0
     fps = summary["frames"] / max(summary["seconds"], 1e-9)
     print(f"collected {summary['episodes']} episode(s), {summary['frames']} frames of {cfg.env} "
           f"({cfg.policy}) in {summary['seconds']:.1f} s ({fps:,.0f} frames/s) -> {args.out} [{args.format}]")
@@ -213,27 +231,33 @@ def register_collect(subparsers) -> None:
             "recorded: frames only. Ground truth (agent cells or positions, actions, level ids) goes "
             "to a separate sidecar. Maze levels are visited round-robin: episode i uses level i mod N."
         ),
+        formatter_class=DefaultsHelpFormatter,
     )
     p.add_argument("--env", required=True, help="environment id, e.g. vision_mscp/ProcgenMaze-v0")
-    p.add_argument("--levels", type=int, default=10, metavar="N", help="number of maze levels (default 10)")
-    p.add_argument("--episodes", type=int, default=20, metavar="E", help="episodes in total (default 20)")
-    p.add_argument("--max-steps", type=int, default=200, metavar="T", help="steps per episode at most (default 200)")
-    p.add_argument("--policy", choices=collect.POLICIES, default="noisy-oracle",
-                   help="random actions, or a noisy shortest-path / waypoint oracle (default)")
-    p.add_argument("--epsilon", type=float, default=0.25, help="maze: probability of a random action (default 0.25)")
-    p.add_argument("--action-noise", type=float, default=0.3, help="MuJoCo: Gaussian action noise std (default 0.3)")
+    p.add_argument("--levels", type=int, default=10, metavar="N", help="number of maze levels")
+    p.add_argument("--episodes", type=int, default=20, metavar="E", help="episodes in total")
+    p.add_argument("--max-steps", type=int, default=200, metavar="T", help="steps per episode at most")
+    p.add_argument("--policy", choices=COLLECT_POLICIES, default="noisy-oracle",
+                   help="random actions, or a noisy shortest-path / waypoint oracle")
+    p.add_argument("--epsilon", type=float, default=0.25, help="maze: probability of a random action")
+    p.add_argument("--action-noise", type=float, default=0.3, help="MuJoCo: Gaussian action noise std")
     p.add_argument("--distribution", choices=["easy", "hard", "small"], default="easy",
                    help="maze sizes: Procgen's easy (3..15 cells) or hard (3..25), or small (5..9, for CPU runs)")
     p.add_argument("--split", choices=["train", "test"], default="train", help="maze levels: training or held-out")
-    p.add_argument("--start-level", type=int, default=0, help="first training level seed (default 0)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the policy's randomness (default 0)")
-    p.add_argument("--size", type=int, default=64, help="frame size in pixels (default 64)")
-    p.add_argument("--fps", type=float, default=15.0, help="frame rate written into videos (default 15)")
+    p.add_argument("--start-level", type=int, default=0, help="first training level seed")
+    p.add_argument("--seed", type=int, default=0, help="seed of the policy's randomness")
+    p.add_argument("--size", type=int, default=64, help="frame size in pixels")
+    p.add_argument("--fps", type=float, default=15.0, help="frame rate written into videos")
     p.add_argument("--video-scale", type=int, default=4,
-                   help="mp4: upscale frames K times (nearest) so the codec keeps detail (default 4)")
-    p.add_argument("--format", choices=collect.FORMATS, default="mp4", help="mp4 or png recordings, or a dataset")
+                   help="mp4: upscale frames K times (nearest) so the codec keeps detail")
+    p.add_argument("--format", choices=COLLECT_FORMATS, default="mp4", help="mp4 or png recordings, or a dataset")
     p.add_argument("--out", required=True, metavar="DIR")
     p.add_argument("--workers", type=int, default=1, metavar="N", help="collect N episodes in parallel")
     p.add_argument("--overwrite", action="store_true", help="replace an existing DIR")
+    p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_collect)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

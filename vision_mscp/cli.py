@@ -1,7 +1,8 @@
 """The ``vision-mscp`` command line. Thin: parse arguments, then call into the library.
 
 Each feature module exposes ``register(subparsers)``, which adds its sub-command and sets
-``func`` (a callable taking the parsed arguments and returning an exit code).
+``func`` (a callable taking the parsed arguments and returning an exit code). Building the parser imports
+no torch (the modules import the library inside their ``cmd_*`` functions): ``--help`` is quick.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ COMMAND_MODULES: list[str] = [
     "vision_mscp.commands.experiment",
     "vision_mscp.commands.viz",
     "vision_mscp.commands.theory",
+    "vision_mscp.commands.config",
 ]
 
 

@@ -4,28 +4,31 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
-import torch
-
-from vision_mscp.agents.mscp import MSCPAgent
-from vision_mscp.atomic import atomic_write_json
-from vision_mscp.data import open_dataset
-from vision_mscp.envs import ANT_MAZE_IDS, POINT_MAZE_IDS
-from vision_mscp.envs.maze_core import level_seeds
+from vision_mscp.commands import DefaultsHelpFormatter
 from vision_mscp.errors import UserError
-from vision_mscp.training.ceilings import protocol_config
-from vision_mscp.training.eval_pretrain import (
-    evaluate_pretraining,
-    evaluate_state_maze,
-    format_report,
-    load_scored_agent,
-    training_levels,
-)
-from vision_mscp.training.pretrain import training_observations
 
 
-@torch.no_grad()  # scoped: an in-process caller (a test, a notebook) keeps autograd afterwards
 def cmd_eval_pretrain(args) -> int:
+    import torch
+
+    with torch.no_grad():  # scoped: an in-process caller (a test, a notebook) keeps autograd afterwards
+        return _cmd_eval_pretrain(args)
+
+
+def _cmd_eval_pretrain(args) -> int:
+    from vision_mscp.agents.mscp import MSCPAgent
+    from vision_mscp.atomic import atomic_write_json
+    from vision_mscp.envs.maze_core import level_seeds
+    from vision_mscp.training.ceilings import protocol_config
+    from vision_mscp.training.eval_pretrain import (
+        evaluate_pretraining,
+        format_report,
+        load_scored_agent,
+        training_levels,
+    )
+
     agent, cfg = load_scored_agent(args.run, args.step)
     if "ProcgenMaze" not in args.env:
         return _cmd_eval_state_maze(args, agent, cfg)
@@ -54,7 +57,13 @@ def cmd_eval_pretrain(args) -> int:
     return 0
 
 
-def _cmd_eval_state_maze(args, agent: MSCPAgent, cfg) -> int:
+def _cmd_eval_state_maze(args, agent: Any, cfg: Any) -> int:
+    from vision_mscp.atomic import atomic_write_json
+    from vision_mscp.data import open_dataset
+    from vision_mscp.envs import ANT_MAZE_IDS, POINT_MAZE_IDS
+    from vision_mscp.training.eval_pretrain import evaluate_state_maze, format_report
+    from vision_mscp.training.pretrain import training_observations
+
     if args.env not in (*POINT_MAZE_IDS, *ANT_MAZE_IDS):
         raise UserError(f"--env {args.env}: eval-pretrain knows vision_mscp/ProcgenMaze-v0 and the MuJoCo mazes")
     dataset = open_dataset(cfg.data.path)
@@ -79,6 +88,7 @@ def register(subparsers) -> None:
             "fast SCP's prediction, under the evaluation protocol. RUN may be a pretraining or an online run. "
             "Writes RUN/eval_pretrain.json."
         ),
+        formatter_class=DefaultsHelpFormatter,
     )
     p.add_argument("--run", required=True, help="pretraining run directory")
     p.add_argument("--env", default="vision_mscp/ProcgenMaze-v0",
@@ -88,19 +98,19 @@ def register(subparsers) -> None:
                    help="maze distribution (default: what the dataset was collected with, else easy)")
     p.add_argument("--train-levels", type=int, default=None, metavar="N",
                    help="training levels are [0, N) (default: the dataset's level_id sidecar)")
-    p.add_argument("--test-levels", type=int, default=20, metavar="N", help="held-out test levels (default 20)")
-    p.add_argument("--pairs", type=int, default=2000, help="(s, g) pairs per split for the value (default 2000)")
-    p.add_argument("--scp-pairs", type=int, default=200, help="(s, g) pairs for the SCP metrics (default 200)")
+    p.add_argument("--test-levels", type=int, default=20, metavar="N", help="held-out test levels")
+    p.add_argument("--pairs", type=int, default=2000, help="(s, g) pairs per split for the value")
+    p.add_argument("--scp-pairs", type=int, default=200, help="(s, g) pairs for the SCP metrics")
     p.add_argument("--episodes", type=int, default=50, metavar="N",
-                   help="episodes a split for the ceilings (the lookahead agents' success; 0: skip them; default 50)")
+                   help="episodes a split for the ceilings (the lookahead agents' success), 0 to skip them")
     p.add_argument("--max-steps", type=int, default=100, metavar="T",
-                   help="time limit of a ceiling episode (default 100, as configs/online_procgen_maze_cpu.yaml)")
+                   help="time limit of a ceiling episode, as in configs/online_procgen_maze_cpu.yaml")
     p.add_argument("--random-prob", type=float, default=0.05, metavar="P",
-                   help="probability of a random move in a ceiling episode (default 0.05, the references')")
+                   help="probability of a random move in a ceiling episode, the references'")
     p.add_argument("--table-goals", type=int, default=8, metavar="N",
-                   help="goals a level for value_step_accuracy and value_by_distance (0: skip; default 8)")
+                   help="goals a level for value_step_accuracy and value_by_distance, 0 to skip them")
     p.add_argument("--step", type=int, default=None, metavar="N",
                    help="score the run's checkpoint of step N (checkpoints/step_N.pt) instead of its final model")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="seed of the sampled levels and (s, g) pairs")
     p.add_argument("--json", action="store_true", help="print the full JSON report")
     p.set_defaults(func=cmd_eval_pretrain)

@@ -5,13 +5,38 @@ from __future__ import annotations
 import json
 import time
 from pathlib import Path
+from typing import Any
 
-from vision_mscp.atomic import atomic_write_json
-from vision_mscp.training.evaluate import evaluate_agent, format_results
-from vision_mscp.training.online import load_online
+from vision_mscp.commands import DefaultsHelpFormatter
+
+# The library's functions, imported when called (building the parser imports no torch); module-level names,
+# so a test can replace them.
+
+
+def load_online(run: str | Path, device: str = "cpu") -> tuple[Any, Any]:
+    """:func:`vision_mscp.training.online.load_online`: the (OnlineMSCP, config) of an online run."""
+    from vision_mscp.training.online import load_online as load
+
+    return load(run, device=device)
+
+
+def evaluate_agent(agent: Any, cfg: Any, episodes: int | None = None, temperature: float = 0.0) -> dict[str, Any]:
+    """:func:`vision_mscp.training.evaluate.evaluate_agent`: success per split."""
+    from vision_mscp.training.evaluate import evaluate_agent as evaluate
+
+    return evaluate(agent, cfg, episodes, temperature=temperature)
+
+
+def format_results(results: dict[str, Any]) -> str:
+    """:func:`vision_mscp.training.evaluate.format_results`: one line of success per split."""
+    from vision_mscp.training.evaluate import format_results as fmt
+
+    return fmt(results)
 
 
 def cmd_evaluate(args) -> int:
+    from vision_mscp.atomic import atomic_write_json
+
     agent, cfg = load_online(args.run, device=args.device)
     t0 = time.perf_counter()
     results = evaluate_agent(agent, cfg, args.episodes, temperature=args.temperature)
@@ -29,6 +54,7 @@ def register(subparsers) -> None:
     p = subparsers.add_parser(
         "evaluate",
         help="goal-reaching success of an online run (50 train + 50 held-out maze levels)",
+        formatter_class=DefaultsHelpFormatter,
         description=(
             "Evaluate an online run (vision-mscp online --out RUN) with the references' protocol: dead-end "
             "goals far from the start, greedy actions with 5% random moves, success = reaching the goal "
@@ -39,7 +65,7 @@ def register(subparsers) -> None:
     )
     p.add_argument("--run", required=True, metavar="RUN", help="online run directory (model.pt or a checkpoint)")
     p.add_argument("--episodes", type=int, default=None, help="episodes per split (default: online.eval_episodes)")
-    p.add_argument("--device", default="cpu", help="torch device (default cpu)")
+    p.add_argument("--device", default="cpu", help="torch device")
     p.add_argument("--temperature", type=float, default=0.0,
                    help="0 (default): greedy actions, the protocol's; > 0: sample the slow SCP and the policy with "
                         "their std / logits scaled by it, as when exploring (1.0)")

@@ -2,28 +2,25 @@
 
 from __future__ import annotations
 
+import contextlib
+import json
 import shlex
 import sys
 from pathlib import Path
 
+from vision_mscp.commands import DefaultsHelpFormatter
 from vision_mscp.errors import UserError
-from vision_mscp.experiments import (
-    check_experiment_dir,
-    job_status,
-    load_experiment,
-    parse_seeds,
-    plan_jobs,
-    read_manifest,
-    run_experiment,
-    runner_wrote,
-    write_report,
-)
-from vision_mscp.experiments.runner import _legacy_experiment, _Terminated
-from vision_mscp.experiments.spec import MANIFEST_FILE, _load_records
+
+#: what --dry-run says it would do with a job, by the job's status
+_ACTIONS = {"finished": "finished, skip", "resumable": "resume", "partial": "restart (partial folder)", "absent": "new"}
 
 
 def cmd_experiment(args) -> int:
     """Run, resume, dry-run or only report the experiment of ``args``; the exit code."""
+    from vision_mscp.experiments import load_experiment, parse_seeds, plan_jobs, read_manifest, write_report
+    from vision_mscp.experiments.runner import _legacy_experiment
+    from vision_mscp.experiments.spec import MANIFEST_FILE, _load_records
+
     exp = load_experiment(args.experiment)
     out = Path(args.out).resolve()
     if args.report_only:
@@ -32,33 +29,67 @@ def cmd_experiment(args) -> int:
                             "the report of a folder an experiment ran in (nothing was written)")
         seeds = parse_seeds(args.seeds) if args.seeds else _load_records(out).get("seeds", [])
         expected = plan_jobs(exp, out, seeds) if seeds else []
-        for p in write_report(exp, out, expected):
+        paths = write_report(exp, out, expected)
+        if args.json:
+            print(json.dumps({"experiment": exp.name, "out": str(out), "seeds": list(seeds),
+                              "wrote": [str(p) for p in paths]}))
+        for p in [] if args.json else paths:
             print(p)
         return 0
     if not args.seeds:
         raise UserError("--seeds is required to run an experiment (a count such as 3, or a list such as 0,2)")
     seeds = parse_seeds(args.seeds)
     if args.dry_run:
-        check_experiment_dir(out)
-        for j in plan_jobs(exp, out, seeds):
-            status = job_status(j)
-            how = {"finished": "finished, skip", "resumable": "resume", "partial": "restart (partial folder)",
-                   "absent": "new"}[status]
-            if status == "partial" and not runner_wrote(out, j):
-                how = "refused: a folder this experiment did not write"
+        return _dry_run(args, exp, out, seeds)
+    return _run(args, exp, out, seeds)
+
+
+def _dry_run(args, exp, out: Path, seeds: list[int]) -> int:
+    """Print the jobs of the experiment, what would happen to each and its command; run nothing."""
+    from vision_mscp.experiments import check_experiment_dir, job_status, plan_jobs, runner_wrote
+
+    check_experiment_dir(out)
+    jobs = []
+    for j in plan_jobs(exp, out, seeds):
+        status = job_status(j)
+        how = _ACTIONS[status]
+        if status == "partial" and not runner_wrote(out, j):
+            how = "refused: a folder this experiment did not write"
+        command = shlex.join(j.command) + (" --resume" if status == "resumable" else "")
+        jobs.append({"name": j.name, "kind": j.kind, "method": j.method, "seed": j.seed, "status": status,
+                     "action": how, "deps": list(j.deps), "out": str(j.out), "command": command})
+        if not args.json:
             deps = f" after {', '.join(j.deps)}" if j.deps else ""
-            print(f"{j.name} [{how}]{deps}\n    {shlex.join(j.command)}{' --resume' if status == 'resumable' else ''}")
-        return 0
+            print(f"{j.name} [{how}]{deps}\n    {command}")
+    if args.json:
+        print(json.dumps({"experiment": exp.name, "out": str(out), "seeds": list(seeds), "jobs": jobs}))
+    return 0
+
+
+def _run(args, exp, out: Path, seeds: list[int]) -> int:
+    """Run (or resume) the experiment; with --json, one JSON object on stdout at the end (the rest on stderr)."""
+    from vision_mscp.experiments import job_status, plan_jobs, run_experiment
+    from vision_mscp.experiments.runner import _Terminated
+    from vision_mscp.experiments.spec import REPORT_MD
+
     if args.jobs is not None and args.jobs < 1:
         raise UserError(f"--jobs {args.jobs}: give at least 1")
+    quiet_stdout = contextlib.redirect_stdout(sys.stderr) if args.json else contextlib.nullcontext()
     try:
-        return run_experiment(exp, out, seeds, jobs=args.jobs, progress=not args.quiet)
+        with quiet_stdout:
+            code = run_experiment(exp, out, seeds, jobs=args.jobs, progress=not args.quiet)
     except KeyboardInterrupt:
         print("interrupted: finished jobs are kept; run the same command to resume", file=sys.stderr)
         return 130
     except _Terminated:
         print("terminated: finished jobs are kept; run the same command to resume", file=sys.stderr)
         return 143
+    if args.json:
+        jobs = {j.name: job_status(j) for j in plan_jobs(exp, out, seeds)}
+        print(json.dumps({"experiment": exp.name, "out": str(out), "seeds": list(seeds), "exit": code,
+                          "finished": all(s == "finished" for s in jobs.values()), "jobs": jobs,
+                          "report": str(out / REPORT_MD)}))
+    return code
 
 
 def register(subparsers) -> None:
@@ -72,6 +103,7 @@ def register(subparsers) -> None:
             "Rerun the same command to resume. Writes DIR/results.md (paper Tables 2, 3, 8 shaped), "
             "results.csv and curves.png."
         ),
+        formatter_class=DefaultsHelpFormatter,
     )
     p.add_argument("experiment", metavar="EXPERIMENT_YAML", help="e.g. configs/experiments/table2_cpu.yaml")
     p.add_argument("--out", required=True, metavar="DIR", help="experiment directory (created; reused to resume)")
@@ -80,5 +112,8 @@ def register(subparsers) -> None:
                    help="subprocesses at once (default: the number of cores); each gets cores // N threads")
     p.add_argument("--dry-run", action="store_true", help="print the jobs and their commands; run nothing")
     p.add_argument("--report-only", action="store_true", help="only rewrite the report from the finished runs")
+    p.add_argument("--json", action="store_true",
+                   help="print one JSON object: the jobs (--dry-run), the files written (--report-only), or each "
+                        "job's status after the run (the runner's own lines then go to stderr)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_experiment)

@@ -9,6 +9,7 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
+from vision_mscp.commands import RawDescriptionDefaultsHelpFormatter
 from vision_mscp.errors import UserError
 
 DESCRIPTION = """\
@@ -34,7 +35,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "theory",
         help="regret experiment for the paper's theory (passive data vs pure online learning)",
         description=DESCRIPTION,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        formatter_class=RawDescriptionDefaultsHelpFormatter,
     )
     parser.add_argument("--out", required=True, metavar="DIR", help="output folder (created if missing)")
     parser.add_argument(

@@ -3,18 +3,24 @@
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import numpy as np
-import torch
-
-from vision_mscp.envs import ALL_ENV_IDS, PROCGEN_MAZE_ID
+from vision_mscp.commands import DefaultsHelpFormatter, RawDescriptionDefaultsHelpFormatter
 from vision_mscp.errors import UserError
-from vision_mscp.viz.rollout import ActFn, EnvTransition, SCPChainTransition, Transition
+
+if TYPE_CHECKING:  # the library is imported when a command runs: building the parser imports no torch
+    from vision_mscp.viz.rollout import ActFn, Transition
+
+#: ``vision_mscp.envs.PROCGEN_MAZE_ID`` and ``ALL_ENV_IDS``, spelled out here: importing ``vision_mscp.envs``
+#: imports gymnasium, too slow for ``--help`` (tests/test_cli.py checks that the two agree).
+PROCGEN_MAZE_ID = "vision_mscp/ProcgenMaze-v0"
+ALL_ENV_IDS = (PROCGEN_MAZE_ID, *(f"vision_mscp/{robot}Maze-{layout}-v0" for robot in ("Point", "Ant")
+                                  for layout in ("UMaze", "Medium", "Large")))
 
 #: Policy loaders, tried in order by ``viz``: ``loader(run_dir, agent, device) -> act | None`` where
 #: ``act(frame, goal_frame, record) -> action`` (``record.slow.latent`` is the slow SCP's subgoal w).
@@ -23,6 +29,8 @@ POLICY_LOADERS: list[Callable[[Path, Any, str], ActFn | None]] = []
 
 
 def _inference_setup(seed: int) -> None:
+    import torch
+
     torch.manual_seed(seed)  # SCP sampling with --temperature > 0 draws from torch's global RNG
 
 
@@ -98,6 +106,8 @@ def _world(args: argparse.Namespace, frame_size: int, cfg: Any = None) -> Any:
 
 
 def _transition(run: Path, agent: Any, world: Any, device: str, temperature: float) -> Transition:
+    from vision_mscp.viz.rollout import EnvTransition, SCPChainTransition
+
     for loader in POLICY_LOADERS:
         act = loader(run, agent, device)
         if act is not None:
@@ -134,15 +144,21 @@ def cmd_viz(args: argparse.Namespace) -> int:
     ro = rollout(agent, world, transition, source=source, k=args.num_neighbours, max_steps=args.max_steps,
                  temperature=args.temperature, horizon=cfg.agent.slow_horizon)
     d = ro.series("true_distance")
-    print(f"{ro.mode}: {len(ro)} states on {world.describe()}; stopped by {ro.stop_reason}; "
-          f"true distance {d[0]:g} -> {d[-1]:g}")
+    report: dict[str, Any] = {"run": str(args.run), "mode": ro.mode, "states": len(ro), "world": world.describe(),
+                              "stop_reason": ro.stop_reason, "true_distance_start": float(d[0]),
+                              "true_distance_end": float(d[-1]), "wrote": {}}
+    _say(args, f"{ro.mode}: {len(ro)} states on {world.describe()}; stopped by {ro.stop_reason}; "
+               f"true distance {d[0]:g} -> {d[-1]:g}")
     if args.png:
         info = figures.summary_figure(ro, args.png)
-        print(f"wrote {info.path} ({info.width}x{info.height})")
+        report["wrote"]["png"] = str(info.path)
+        _say(args, f"wrote {info.path} ({info.width}x{info.height})")
     if args.mp4:
         video = figures.rollout_video(ro, args.mp4, scale=args.scale, fps=args.fps)
-        print(f"wrote {video.path} ({video.frames} frames, {video.width}x{video.height})")
+        report["wrote"]["mp4"] = str(video.path)
+        _say(args, f"wrote {video.path} ({video.frames} frames, {video.width}x{video.height})")
     if not (args.out or args.serve):
+        _print_report(args, report)
         return 0
     cloud = reference_cloud(agent, world, dataset, args.pca_points, args.seed)
     pca = PCA.fit(cloud.latents)
@@ -154,24 +170,43 @@ def cmd_viz(args: argparse.Namespace) -> int:
     def log(rec: Any) -> None:
         rerun_log.log_rollout(rec, ro, pca, cloud, summary)
 
-    return _write_or_serve(args, log, blueprint, "viz")
+    return _write_or_serve(args, log, blueprint, "viz", report)
 
 
-def _write_or_serve(args: argparse.Namespace, log: Callable[[Any], None], blueprint: Any, stem: str) -> int:
+def _say(args: argparse.Namespace, line: str) -> None:
+    """Print a line of the readable report (nothing with --json: the JSON object says it)."""
+    if not args.json:
+        print(line)
+
+
+def _print_report(args: argparse.Namespace, report: dict[str, Any]) -> None:
+    """With --json, print ``report`` as one JSON object."""
+    if args.json:
+        print(json.dumps(report, default=float), flush=True)
+
+
+def _write_or_serve(args: argparse.Namespace, log: Callable[[Any], None], blueprint: Any, stem: str,
+                    report: dict[str, Any]) -> int:
+    """Write the recording (--out) and/or serve it (--serve); the report is printed before serving blocks."""
     from vision_mscp.viz import rerun_log
 
     if args.out:
         path = rerun_log.save_recording(args.out, log, blueprint)
-        print(f"wrote {path} (open it with: rerun {path})")
+        report["wrote"]["rrd"] = str(path)
+        _say(args, f"wrote {path} (open it with: rerun {path})")
+        _print_report(args, report)
         if args.serve:
             return rerun_log.serve_rrd(path, args.web_port, args.grpc_port)
         return 0
     with tempfile.TemporaryDirectory(prefix="vision-mscp-viz-") as tmp:
         path = rerun_log.save_recording(Path(tmp) / f"{stem}.rrd", log, blueprint)
+        _print_report(args, report)
         return rerun_log.serve_rrd(path, args.web_port, args.grpc_port)
 
 
 def cmd_viz_dataset(args: argparse.Namespace) -> int:
+    import numpy as np
+
     from vision_mscp.data import open_dataset
     from vision_mscp.viz import rerun_log
 
@@ -187,12 +222,14 @@ def cmd_viz_dataset(args: argparse.Namespace) -> int:
               f"--max-frames {args.max_frames}); choose others with --episodes", file=sys.stderr)
         episodes = episodes[:keep]
     blueprint = rerun_log.dataset_blueprint(rerun_log.dataset_series_names(ds))
+    report: dict[str, Any] = {"dataset": str(ds.root), "episodes": len(episodes), "frames": 0, "wrote": {}}
 
     def log(rec: Any) -> None:
         n = rerun_log.log_dataset(rec, ds, episodes)
-        print(f"logged {n} frames of {len(episodes)} episodes from {ds.root}")
+        report["frames"] = int(n)
+        _say(args, f"logged {n} frames of {len(episodes)} episodes from {ds.root}")
 
-    return _write_or_serve(args, log, blueprint, "dataset")
+    return _write_or_serve(args, log, blueprint, "dataset", report)
 
 
 def cmd_value_map(args: argparse.Namespace) -> int:
@@ -203,6 +240,10 @@ def cmd_value_map(args: argparse.Namespace) -> int:
     agent, cfg = _load_agent(args.run, args.device)
     world = _world(args, int(agent.obs_shape[0]), cfg)
     vmap = figures.value_map_figure(world, figures.value_map(world, figures.agent_value_fn(agent)), args.png)
+    if args.json:
+        print(json.dumps({"run": str(args.run), "world": world.describe(), "spearman": float(vmap.spearman),
+                          "spearman_wall_blind": float(vmap.spearman_wall_blind), "png": str(vmap.path)}))
+        return 0
     print(f"value map of {world.describe()}: Spearman(V, -true distance) = {vmap.spearman:.3f} "
           f"(wall-blind baseline {vmap.spearman_wall_blind:.3f}); wrote {vmap.path}")
     return 0
@@ -222,22 +263,22 @@ def _world_args(p: argparse.ArgumentParser, goal_required: bool = False) -> None
     p.add_argument("--distribution", default=None, choices=("easy", "hard", "small"),
                    help="maze distribution mode (default: the one the run's dataset was collected with, else easy)")
     p.add_argument("--grid", type=int, default=3, metavar="N",
-                   help="MuJoCo: candidate states on an N x N lattice in every free cell (default 3)")
-    p.add_argument("--device", default="cpu", help="torch device for the networks (default cpu)")
+                   help="MuJoCo: candidate states on an N x N lattice in every free cell")
+    p.add_argument("--device", default="cpu", help="torch device for the networks")
 
 
 def _viewer_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--serve", action="store_true",
                    help="open the recording in rerun's web viewer on this machine (127.0.0.1 only) until Ctrl-C")
-    p.add_argument("--web-port", type=int, default=9090, help="web viewer port for --serve (default 9090)")
-    p.add_argument("--grpc-port", type=int, default=9876, help="data port for --serve (default 9876)")
+    p.add_argument("--web-port", type=int, default=9090, help="web viewer port for --serve")
+    p.add_argument("--grpc-port", type=int, default=9876, help="data port for --serve")
 
 
 def register(subparsers: Any) -> None:
     p = subparsers.add_parser(
         "viz",
         help="roll out a run and log its latent subgoals to rerun (and/or a PNG summary, an MP4)",
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        formatter_class=RawDescriptionDefaultsHelpFormatter,
         description=(
             "Make a run's 10-d latent subgoals visible. At every step of a rollout the slow SCP's subgoal w and\n"
             "the fast SCP's prediction are shown by their nearest-neighbour states in latent space (every rendered\n"
@@ -262,25 +303,28 @@ def register(subparsers: Any) -> None:
     p.add_argument("--png", metavar="FILE.png",
                    help="also write a summary figure: frames with both SCPs' neighbours, the value curve, the maze path")
     p.add_argument("--mp4", metavar="FILE.mp4", help="also write the rollout as a video with the subgoal overlay")
-    p.add_argument("--fps", type=float, default=2.0, help="video frames (steps) per second (default 2)")
-    p.add_argument("--scale", type=int, default=4, help="video upscaling of the frames, nearest neighbour (default 4)")
-    p.add_argument("--max-steps", type=int, default=30, help="most transitions of the rollout (default 30)")
+    p.add_argument("--fps", type=float, default=2.0, help="video frames (steps) per second")
+    p.add_argument("--scale", type=int, default=4, help="video upscaling of the frames, nearest neighbour")
+    p.add_argument("--max-steps", type=int, default=30, help="most transitions of the rollout")
     p.add_argument("--neighbours", choices=("level", "dataset"), default="level",
                    help="retrieve neighbours among every rendered state of the level (default) or the run's dataset "
                         "frames (of this level, where the sidecar says)")
-    p.add_argument("-k", "--num-neighbours", type=int, default=3, help="neighbours shown per SCP (default 3)")
+    p.add_argument("-k", "--num-neighbours", type=int, default=3, help="neighbours shown per SCP")
     p.add_argument("--max-candidates", type=int, default=2048,
                    help="--neighbours dataset: at most this many dataset frames (a seeded random subset)")
     p.add_argument("--pca-points", type=int, default=1000,
-                   help="dataset (state, future goal) pairs whose phi([g ; s]) the PCA is fitted on (default 1000)")
+                   help="dataset (state, future goal) pairs whose phi([g ; s]) the PCA is fitted on")
     p.add_argument("--temperature", type=float, default=0.0,
                    help="SCP sampling temperature (default 0: the means, a deterministic chain)")
-    p.add_argument("--seed", type=int, default=0, help="seed of sampling and subsets (default 0)")
+    p.add_argument("--seed", type=int, default=0, help="seed of sampling and subsets")
+    p.add_argument("--json", action="store_true",
+                   help="print one JSON object: the rollout's mode, length, stop reason, true distances, files written")
     p.set_defaults(func=cmd_viz)
 
     d = subparsers.add_parser(
         "viz-dataset",
         help="log a dataset's episodes to rerun: frames on a timeline plus the ground-truth sidecar",
+        formatter_class=DefaultsHelpFormatter,
         description=(
             "Log a passive dataset like LeRobot's dataset visualiser: every frame on the 'index' timeline (also "
             "'frame_index' and 'timestamp' within its episode), the ground-truth sidecar (agent_cell, agent_xy, "
@@ -293,12 +337,14 @@ def register(subparsers: Any) -> None:
     _viewer_args(d)
     d.add_argument("--episodes", metavar="SPEC", help="episodes to log, e.g. 0-9,12 (default: all)")
     d.add_argument("--max-frames", type=int, default=50_000,
-                   help="stop adding episodes past this many frames (default 50000; ~12 KB a 64x64 frame)")
+                   help="stop adding episodes past this many frames (~12 KB a 64x64 frame)")
+    d.add_argument("--json", action="store_true", help="print one JSON object: dataset, episodes, frames, file written")
     d.set_defaults(func=cmd_viz_dataset)
 
     v = subparsers.add_parser(
         "value-map",
         help="heat map of V(s, g) over every free cell of a maze, beside minus the true distance",
+        formatter_class=DefaultsHelpFormatter,
         description=(
             "Render the agent on every free cell of the maze, evaluate V(s, g) for one goal, and draw it as a heat "
             "map beside the ideal shape (minus the BFS maze distance). The title gives the Spearman rank "
@@ -309,4 +355,6 @@ def register(subparsers: Any) -> None:
     v.add_argument("--run", required=True, metavar="RUN", help="a pretraining or online run directory")
     _world_args(v)  # --goal defaults as in viz: the dead end farthest from the start
     v.add_argument("--png", required=True, metavar="FILE.png", help="where to write the figure")
+    v.add_argument("--json", action="store_true",
+                   help="print one JSON object: the Spearman correlations of V and of the wall-blind baseline")
     v.set_defaults(func=cmd_value_map)

@@ -16,10 +16,15 @@ updates the update ratio asks for: Algorithm 2's loop body). After each unit, in
 
 Periods count the phase's own units of work (``unit_size`` of them a unit: pretraining steps, env steps), so
 a period that is not a multiple of ``unit_size`` still fires once each time it is crossed.
+
+Progress: a tqdm bar on a terminal; where stderr is not one (nohup, a batch scheduler, a log file) the bar is
+off, and a plain line goes to stderr every ``progress_every`` seconds instead (:class:`PlainProgress`).
+``progress=False`` prints neither.
 """
 
 from __future__ import annotations
 
+import sys
 import time
 from dataclasses import dataclass
 from typing import Protocol
@@ -79,6 +84,36 @@ class LoopResult:
     """True when the time budget ended the loop."""
 
 
+class PlainProgress:
+    """One plain progress line on stderr at most every ``every`` seconds, for a stream that is no terminal:
+    ``pretrain: 1200/5000 step (24%), 3.1 step/s, 6:27 elapsed, 20:25 left; value_loss=0.41 ...``
+    (the description, units done / total, the rate of this call, and the postfix text the bar would show)."""
+
+    def __init__(self, desc: str, total: int, initial: int, every: float, start: float) -> None:
+        self.desc, self.total, self.initial, self.every = desc, total, initial, every
+        self.start = self.last = start
+
+    def maybe_print(self, n: int, postfix: str, now: float) -> None:
+        """Print the line for ``n`` units done when ``every`` seconds have passed since the last one."""
+        if now - self.last < self.every:
+            return
+        self.last = now
+        elapsed = now - self.start
+        rate = (n - self.initial) / elapsed if elapsed > 0 else 0.0
+        pct = f" ({100 * n / self.total:.0f}%)" if self.total else ""
+        left = f", {tqdm.format_interval((self.total - n) / rate)} left" if rate > 0 and self.total >= n else ""
+        line = (f"{self.desc}: {n}/{self.total} step{pct}, {rate:.3g} step/s, "
+                f"{tqdm.format_interval(elapsed)} elapsed{left}")
+        print(line + (f"; {postfix}" if postfix else ""), file=sys.stderr, flush=True)
+
+
+def _isatty(stream: object) -> bool:
+    try:
+        return bool(stream.isatty())  # type: ignore[attr-defined]
+    except (AttributeError, ValueError):  # no such method, or a closed stream
+        return False
+
+
 def crossed(count: int, delta: int, every: int) -> bool:
     """True when going from ``count - delta`` to ``count`` crossed a multiple of ``every`` (never for every <= 0)."""
     return every > 0 and count // every > (count - delta) // every
@@ -95,17 +130,23 @@ def run_loop(
     total: int,
     elapsed_before: float = 0.0,
     progress: bool = True,
+    progress_every: float = 60.0,
 ) -> LoopResult:
     """Run ``phase`` from unit ``done`` to unit ``end`` (<= ``total``, the run's last) on ``schedule``.
 
     ``what`` names the run in the stop message ("pretraining"), ``desc`` labels the progress bar.
-    ``elapsed_before``: the seconds of earlier calls (a resumed run's).
+    ``elapsed_before``: the seconds of earlier calls (a resumed run's). ``progress``: a bar on a terminal, else
+    a plain line on stderr every ``progress_every`` seconds; False: neither.
     """
     size = schedule.unit_size
     bar = tqdm(total=total * size, initial=done * size, desc=desc, unit="step", dynamic_ncols=True,
                disable=None if progress else True)
     t0 = time.perf_counter()
     last_log = t0
+    # tqdm's disable=None turned the bar off as stderr is no terminal (nohup, a batch job): plain lines instead
+    off_terminal = progress and bar.disable and not _isatty(sys.stderr)
+    plain = PlainProgress(desc, total * size, done * size, progress_every, t0) if off_terminal else None
+    postfix = ""
     result = LoopResult(done=done, elapsed=elapsed_before)
     with StopRequest(what) as stop:  # SIGINT/SIGTERM: checkpoint, then leave the loop
         try:
@@ -116,10 +157,14 @@ def run_loop(
                 count, last_unit = result.done * size, result.done >= total
                 if crossed(count, size, schedule.log_every) or result.done == end:  # 1. log
                     now = time.perf_counter()
-                    bar.set_postfix_str(phase.log(now - last_log))
+                    postfix = phase.log(now - last_log)
+                    bar.set_postfix_str(postfix)
                     last_log = now
                 if crossed(count, size, schedule.eval_every) and not last_unit:  # 2. evaluate
-                    bar.set_postfix_str(phase.evaluate())
+                    postfix = phase.evaluate()
+                    bar.set_postfix_str(postfix)
+                if plain is not None:
+                    plain.maybe_print(count, postfix, time.perf_counter())
                 signum = phase.stop_signal(stop, last_unit)
                 stopping = bool(signum) and not last_unit
                 if (crossed(count, size, schedule.checkpoint_every) or stopping) and not last_unit:  # 3. checkpoint
