@@ -104,7 +104,7 @@ def test_every_help_works_and_shows_each_default_once(prog, argv, capsys):
 def test_a_default_is_shown_in_the_projects_words():
     """The formatter appends "(default X)" where the help does not already speak of the default."""
     text = " ".join(_help(["evaluate"]).split())
-    assert "--device DEVICE torch device (default cpu)" in text
+    assert "--device DEVICE torch device: auto (cuda if present, else cpu), cpu, cuda[:N], mps (default auto)" in text
     assert "--episodes EPISODES episodes per split (default: online.eval_episodes)" in text
     text = " ".join(_help(["viz"]).split())
     assert "--max-steps MAX_STEPS most transitions of the rollout (default 30)" in text

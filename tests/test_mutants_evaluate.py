@@ -298,11 +298,12 @@ def _parse(*argv):
 def test_the_evaluate_command_line():
     _, args = _parse("--run", "R")
     assert (args.run, args.episodes, args.device, args.temperature, args.json, args.output) == (
-        "R", None, "cpu", 0.0, False, None)
+        "R", None, "auto", 0.0, False, None)  # the configs' default device, as every command's
     assert args.func is evaluate_command.cmd_evaluate
     _, args = _parse("--run", "R", "--episodes", "3", "--device", "cuda", "--temperature", "0.5", "--json",
                      "--output", "o.json")
     assert (args.episodes, args.device, args.temperature, args.json, args.output) == (3, "cuda", 0.5, True, "o.json")
+    assert _parse("--run", "R", "--out", "p.json")[1].output == "p.json"  # --out, as every command; --output kept
     parser, _ = _parse("--run", "R")
     with pytest.raises(SystemExit) as stop:
         parser.parse_args(["evaluate"])  # --run is required
@@ -335,11 +336,12 @@ def test_the_evaluate_help_states_the_protocol_with_the_configs_defaults(capsys)
     assert re.search(rf"(?<!\S){description}(?!\S)", text)
     for line in (r"--run RUN online run directory \(model\.pt or a checkpoint\)",
                  r"--episodes EPISODES episodes per split \(default: online\.eval_episodes\)",
-                 r"--device DEVICE torch device \(default cpu\)",
+                 r"--device DEVICE torch device: auto \(cuda if present, else cpu\), cpu, cuda\[:N\], mps \(default auto\)",
                  r"--temperature TEMPERATURE 0 \(default\): greedy actions, the protocol's; > 0: sample the slow SCP "
                  r"and the policy with their std / logits scaled by it, as when exploring \(1\.0\)",
                  r"--json print one JSON object",
-                 r"--output FILE also write the JSON to FILE \(atomically\)"):
+                 r"--out FILE, --output FILE also write the JSON to FILE \(atomically\); --output: the old spelling, kept "
+                 r"for one release"):
         assert re.search(rf"(?<!\S){line}(?!\S)", text), line
 
 

@@ -489,6 +489,9 @@ def test_cli_online_then_evaluate_json(maze, tmp_path, capsys):
     assert args.func(args) == 0
     out = json.loads(capsys.readouterr().out)
     assert set(out["splits"]) == {"train", "test"} and out["splits"]["train"]["num_episodes"] == 2
+    # --run names the pretraining run to start from, as in every other command; --pretrained still works
+    run_args = parser.parse_args(["online", "--run", "P", "--out", "O"])
+    assert run_args.pretrained == "P" == parser.parse_args(["online", "--pretrained", "P", "--out", "O"]).pretrained
 
 
 def test_state_pointmaze_runs_with_a_tanh_gaussian_policy(tmp_path):

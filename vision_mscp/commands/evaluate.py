@@ -36,8 +36,9 @@ def format_results(results: dict[str, Any]) -> str:
 
 def cmd_evaluate(args) -> int:
     from vision_mscp.atomic import atomic_write_json
+    from vision_mscp.runtime import resolve_device
 
-    agent, cfg = load_online(args.run, device=args.device)
+    agent, cfg = load_online(args.run, device=str(resolve_device(args.device)))  # "auto": cuda if present, else cpu
     t0 = time.perf_counter()
     results = evaluate_agent(agent, cfg, args.episodes, temperature=args.temperature)
     out = {"run": str(Path(args.run)), "method": cfg.online.method, "env_id": cfg.online.env_id,
@@ -65,10 +66,11 @@ def register(subparsers) -> None:
     )
     p.add_argument("--run", required=True, metavar="RUN", help="online run directory (model.pt or a checkpoint)")
     p.add_argument("--episodes", type=int, default=None, help="episodes per split (default: online.eval_episodes)")
-    p.add_argument("--device", default="cpu", help="torch device")
+    p.add_argument("--device", default="auto", help="torch device: auto (cuda if present, else cpu), cpu, cuda[:N], mps")
     p.add_argument("--temperature", type=float, default=0.0,
                    help="0 (default): greedy actions, the protocol's; > 0: sample the slow SCP and the policy with "
                         "their std / logits scaled by it, as when exploring (1.0)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
-    p.add_argument("--output", metavar="FILE", help="also write the JSON to FILE (atomically)")
+    p.add_argument("--out", "--output", dest="output", metavar="FILE",
+                   help="also write the JSON to FILE (atomically); --output: the old spelling, kept for one release")
     p.set_defaults(func=cmd_evaluate)

@@ -57,7 +57,9 @@ def register(subparsers) -> None:
         ),
     )
     p.add_argument("--config", help="online YAML (see configs/online_*.yaml); applied on top of the pretrained config")
-    p.add_argument("--pretrained", metavar="RUN", help="pretraining run directory (not needed for online_only)")
+    p.add_argument("--run", "--pretrained", dest="pretrained", metavar="RUN",
+                   help="the pretraining run to start from (not needed for online_only); --pretrained: the old "
+                        "spelling, kept for one release")
     p.add_argument("--out", required=True, metavar="RUN2", help="online run directory")
     p.add_argument("--resume", action="store_true", help="continue the run in RUN2 from its last checkpoint")
     p.add_argument("--set", action="append", metavar="KEY=VALUE",

@@ -129,6 +129,9 @@ def cmd_viz(args: argparse.Namespace) -> int:
     if args.num_neighbours < 1 or args.max_steps < 0:
         raise UserError("viz: --num-neighbours must be >= 1 and --max-steps >= 0")
     _inference_setup(args.seed)
+    from vision_mscp.runtime import resolve_device
+
+    args.device = str(resolve_device(args.device))  # "auto": cuda if present, else cpu
     agent, cfg = _load_agent(args.run, args.device)
     world = _world(args, int(agent.obs_shape[0]), cfg)
     if tuple(world.frame_shape) != tuple(agent.obs_shape):
@@ -237,6 +240,9 @@ def cmd_value_map(args: argparse.Namespace) -> int:
 
     _check_suffix(args.png, ".png", "--png")
     _inference_setup(0)
+    from vision_mscp.runtime import resolve_device
+
+    args.device = str(resolve_device(args.device))  # "auto": cuda if present, else cpu
     agent, cfg = _load_agent(args.run, args.device)
     world = _world(args, int(agent.obs_shape[0]), cfg)
     vmap = figures.value_map_figure(world, figures.value_map(world, figures.agent_value_fn(agent)), args.png)
@@ -264,7 +270,8 @@ def _world_args(p: argparse.ArgumentParser, goal_required: bool = False) -> None
                    help="maze distribution mode (default: the one the run's dataset was collected with, else easy)")
     p.add_argument("--grid", type=int, default=3, metavar="N",
                    help="MuJoCo: candidate states on an N x N lattice in every free cell")
-    p.add_argument("--device", default="cpu", help="torch device for the networks")
+    p.add_argument("--device", default="auto", help="torch device for the networks: auto (cuda if present, else cpu), "
+                                                     "cpu, cuda[:N], mps")
 
 
 def _viewer_args(p: argparse.ArgumentParser) -> None:
