@@ -23,7 +23,7 @@ examples:
   data-tools ingest run.mp4 --out data/maze --append       # add a recording to a dataset
   data-tools inspect data/maze --json
   data-tools check data/maze                               # sizes and sha256 of every file
-  data-tools export data/maze --format npz --out maze.npz  # OGBench-style observations/terminals
+  data-tools export data/maze --format npz --out maze.npz  # ogbench.load_dataset reads it
   data-tools preview data/maze --out sheet.png
 """
 
@@ -96,8 +96,9 @@ def cmd_inspect(args: argparse.Namespace) -> int:
 def cmd_export(args: argparse.Namespace) -> int:
     from data_tools.export import export_npz
 
-    out = export_npz(args.dir, args.out, compress=args.compress, with_sidecar=args.with_sidecar)
-    print(f"wrote {out}")
+    notes: list[str] = []
+    out = export_npz(args.dir, args.out, compress=args.compress, with_sidecar=args.with_sidecar, notes=notes)
+    print("\n".join([f"wrote {out}", *(f"note: {n}" for n in notes)]))
     return 0
 
 
@@ -172,14 +173,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_inspect)
 
     p = sub.add_parser("export", help="write the dataset in another format (OGBench-style .npz)",
-                       description="Export to an OGBench-compatible .npz: observations uint8 (N,H,W,3) and "
-                                   "terminals (N,) set to 1 on each episode's last frame.",
+                       description="Export to an .npz that ogbench.load_dataset reads: observations uint8 "
+                                   "(N,H,W,3), terminals float32 (N,) set to 1.0 on each episode's last frame, "
+                                   "actions from the dataset's actions sidecar, and qpos/qvel where a sidecar holds "
+                                   "them (a MuJoCo collect's 'state' is split into them). A dataset without an "
+                                   "actions sidecar gets a PLACEHOLDER: actions = zeros float32 (N,1) and "
+                                   "actions_placeholder = True; never real actions (ingest drops them again). "
+                                   "See docs/interchange.md.",
                        formatter_class=DefaultsHelpFormatter)
     p.add_argument("dir", metavar="DIR")
     p.add_argument("--format", choices=["npz"], default="npz", help="output format")
     p.add_argument("--out", required=True, metavar="F", help="output file (.npz)")
     p.add_argument("--compress", action="store_true", help="zip-compress the arrays (smaller, slower)")
-    p.add_argument("--with-sidecar", action="store_true", help="also export the ground-truth sidecar arrays")
+    p.add_argument("--with-sidecar", action="store_true", help="also export the other ground-truth sidecar arrays under their own names")
     p.set_defaults(func=cmd_export)
 
     p = sub.add_parser("preview", help="a contact sheet (.png) or a video (.mp4) of the dataset",

@@ -216,6 +216,7 @@ def ingest(
         good = [r for r in results if r is not None]
         if not good:
             raise UserError(f"{out}: every source was bad ({len(summary.skipped)} skipped); nothing was written")
+        summary.notes += skipped_key_notes(good)
         _write(out, good, base, overwrite, summary)
     except OSError as exc:
         if exc.errno == errno.ENOSPC:
@@ -226,6 +227,19 @@ def ingest(
     summary.files = len(good)
     summary.seconds = time.perf_counter() - t0
     return summary
+
+
+def skipped_key_notes(results: Sequence[SourceResult]) -> list[str]:
+    """One note per npz key left out of the sidecar, for each reason: the file (or how many files) and why."""
+    by_key: dict[tuple[str, str], list[Path]] = {}
+    for r in results:
+        for key, why in r.skipped_keys:
+            by_key.setdefault((key, why), []).append(r.source.path)
+    notes = []
+    for (key, why), paths in by_key.items():
+        where = str(paths[0]) if len(paths) == 1 else f"{len(paths)} files (first {paths[0]})"
+        notes.append(f"npz key {key!r} of {where} not kept: {why}")
+    return notes
 
 
 def _check_flags(options: DecodeOptions, append: bool, overwrite: bool) -> None:

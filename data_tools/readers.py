@@ -20,6 +20,7 @@ import cv2
 import numpy as np
 
 from data_tools.collect import COLLECTION_MARKER, read_collection_truth
+from data_tools.export import PLACEHOLDER_KEY
 from data_tools.frames import FrameFormatError, TimeSelector, VideoFrameFitter, process_frame
 from vision_mscp.data import sha256_file
 from vision_mscp.data.writer import NpyAppender
@@ -81,6 +82,7 @@ class SourceResult:
     fps: float | None
     decoded_frames: int
     sidecar_path: Path | None = None
+    skipped_keys: list[tuple[str, str]] = field(default_factory=list)  # npz keys left out: (key, why)
 
 
 def natural_key(path: Path | str) -> list:
@@ -194,6 +196,7 @@ class _Meta:
         self.reported_frames: int | None = None
         self.terminals: np.ndarray | None = None
         self.sidecar: dict[str, np.ndarray] = {}
+        self.skipped_keys: list[tuple[str, str]] = []  # npz keys not kept: (key, why)
         self.bgr = False
 
 
@@ -315,15 +318,7 @@ def _iter_array(path: Path, meta: _Meta) -> Iterator[np.ndarray]:
                     meta.terminals = np.asarray(z["terminals"]).reshape(-1)
                     if len(meta.terminals) != n:
                         raise BadSourceError(f"{path}: 'terminals' has {len(meta.terminals)} entries for {n} frames")
-                for k in keys:
-                    if k in _NOT_SIDECAR or k == key:
-                        continue
-                    v = z[k]
-                    if v.ndim >= 1 and len(v) == n and v.dtype.kind in "biuf" and int(np.prod(v.shape[1:])) <= 256:
-                        if not re.fullmatch(r"[A-Za-z0-9_]+", k):
-                            raise BadSourceError(f"{path}: array {k!r} would become ground truth, but its name is not "
-                                                 "plain (letters, digits, underscores); rename it and save the file again")
-                        meta.sidecar[k] = np.asarray(v)
+                _read_npz_sidecar(z, keys, key, n, path, meta)
     except BadSourceError:
         raise
     except (ValueError, OSError, EOFError) as exc:
@@ -335,6 +330,54 @@ def _iter_array(path: Path, meta: _Meta) -> Iterator[np.ndarray]:
     to_pixels = array_pixel_converter(arr, path)
     for i in range(len(arr)):
         yield to_pixels(arr[i])
+
+
+def _placeholder_flag(z) -> bool:
+    """Whether an npz says its ``actions`` are a placeholder (``data-tools export`` of a dataset without actions)."""
+    if PLACEHOLDER_KEY not in z.files:
+        return False
+    flag = z[PLACEHOLDER_KEY]
+    return flag.ndim == 0 and flag.dtype.kind in "biu" and bool(flag)
+
+
+def _read_npz_sidecar(z, keys: list[str], frame_key: str, n: int, path: Path, meta: _Meta) -> None:
+    """Keep each per-step array of an npz (OGBench's actions, qpos, qvel, ...) as ground truth in ``meta.sidecar``.
+
+    A per-step array is numeric, has one row per frame (first dimension ``n``) and at most 256 values
+    a row. Every other key is left out and listed, with the reason, in ``meta.skipped_keys`` (the
+    ingest summary notes them); so are placeholder actions (``actions_placeholder`` set by
+    ``data-tools export``), which were never taken.
+    """
+    placeholder = _placeholder_flag(z)
+    for k in keys:
+        if k == frame_key or k == "terminals":
+            continue
+        if k == PLACEHOLDER_KEY and placeholder:
+            continue
+        if k == "actions" and placeholder:
+            meta.skipped_keys.append((k, f"a placeholder ('{PLACEHOLDER_KEY}' is set), not actions that were taken"))
+            continue
+        if k == "next_observations":
+            meta.skipped_keys.append((k, "derived from the observations (OGBench's loader rebuilds it)"))
+            continue
+        if k in _NOT_SIDECAR:
+            meta.skipped_keys.append((k, f"frames besides {frame_key!r}, which were ingested"))
+            continue
+        v = z[k]
+        if v.ndim == 0:
+            meta.skipped_keys.append((k, "a single value, not one per step"))
+        elif len(v) != n:
+            meta.skipped_keys.append((k, f"first dimension {len(v)}, not the {n} steps of {frame_key!r}"))
+        elif v.dtype.kind not in "biuf":
+            meta.skipped_keys.append((k, f"dtype {v.dtype} is not numeric"))
+        elif int(np.prod(v.shape[1:])) > 256:
+            meta.skipped_keys.append((k, f"{int(np.prod(v.shape[1:]))} values a step, more than the 256 of ground "
+                                         "truth (frames?)"))
+        else:
+            if not re.fullmatch(r"[A-Za-z0-9_]+", k):
+                raise BadSourceError(f"{path}: array {k!r} would become ground truth, but its name is not "
+                                     "plain (letters, digits, underscores); rename it and save the file again")
+            meta.sidecar[k] = np.asarray(v)
 
 
 def array_pixel_converter(arr: np.ndarray, path: Path) -> Callable[[np.ndarray], np.ndarray]:
@@ -445,6 +488,7 @@ def decode_source(source: Source, options: DecodeOptions, part_path: Path, decod
         fps=seen.selector.output_fps(src_fps) if seen.selector else None,
         decoded_frames=seen.decoded,
         sidecar_path=sidecar_path,
+        skipped_keys=list(meta.skipped_keys),
     )
 
 

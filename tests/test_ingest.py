@@ -228,7 +228,8 @@ def test_ogbench_npz_splits_on_terminals_and_keeps_actions_out_of_frames(tmp_pat
     # export back: OGBench keys, terminals on each episode's last frame
     assert run_cli("export", ds.root, "--format", "npz", "--out", tmp_path / "out.npz") == 0
     with np.load(tmp_path / "out.npz") as z:
-        assert set(z.files) == {"observations", "terminals"}
+        assert set(z.files) == {"observations", "terminals", "actions"}  # actions from the sidecar
+        np.testing.assert_array_equal(z["actions"], actions)
         np.testing.assert_array_equal(z["observations"], obs)
         np.testing.assert_array_equal(np.flatnonzero(z["terminals"]), [9, 19, 24])
 
