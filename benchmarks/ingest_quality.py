@@ -2,12 +2,12 @@
 
     .venv/bin/python benchmarks/ingest_quality.py [--episodes 8] [--max-steps 100]
 
-Records the same maze episodes twice with ``data-tools collect`` (same seed): as MPEG-4 videos (4x
+Records the same maze episodes twice with ``data-tools collect`` (same seed): as H.264 videos (4x
 upscaled, as ``collect --format mp4`` writes them) and as exact PNG frames. It then ingests the
 videos and compares the 64x64 frames with the PNGs:
 - ingest as it is (PyAV decoding, the fit in FFmpeg's filter graph: ``VideoFrameFitter``);
 - what ingest did before it used PyAV: OpenCV's BGR frames through ``process_frame``.
-Both see the same MPEG-4 loss; the difference between them is the decoding and the fit.
+Both see the same H.264 loss; the difference between them is the decoding and the fit.
 """
 
 from __future__ import annotations
@@ -71,7 +71,7 @@ def report(args: argparse.Namespace, tmp: Path) -> None:
     ours = [ds.frames[a:b] for a, b in zip(ds.episodes.starts, ds.episodes.stops, strict=True)]
     old = [opencv_frames(v) for v in videos]
     rec = np.concatenate(truth)
-    print(f"{len(videos)} maze episodes, {len(rec)} frames of 64x64, recorded as MPEG-4 at "
+    print(f"{len(videos)} maze episodes, {len(rec)} frames of 64x64, recorded as H.264 at "
           f"{64 * args.video_scale}x{64 * args.video_scale}; PSNR against the exact frames:")
     print(f"  data-tools ingest (PyAV, FFmpeg filter graph)          {psnr(np.concatenate(ours), rec):6.2f} dB")
     print(f"  OpenCV decoding + process_frame (ingest until PyAV)    {psnr(np.concatenate(old), rec):6.2f} dB")

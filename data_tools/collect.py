@@ -39,6 +39,7 @@ from vision_mscp.atomic import atomic_write_json, make_temp_dir_beside, replace_
 from vision_mscp.data import DatasetWriter
 from vision_mscp.data.checks import check_replaceable_dataset
 from vision_mscp.errors import UserError
+from vision_mscp.video import write_mp4
 
 COLLECTION_MARKER = "collect.json"
 FORMATS = ("dataset", "mp4", "png")
@@ -154,20 +155,13 @@ def collect_episode(cfg: CollectConfig, episode: int) -> tuple[np.ndarray, dict[
 
 
 def _write_mp4(path: Path, frames: np.ndarray, fps: float, scale: int = 4) -> None:
-    """MPEG-4 video, upscaled ``scale`` times with nearest neighbour.
+    """H.264 MP4 (:func:`vision_mscp.video.write_mp4`), upscaled ``scale`` times with nearest neighbour.
 
-    OpenCV's MPEG-4 encoder has a fixed quality: at 64x64 a maze round trip keeps only ~27 dB
-    PSNR, at 4x (256x256, area-resized back by ingest) ~40 dB, at 1.7x the file size.
+    Upscaling keeps the maze's cell edges away from the 4:2:0 chroma blocks and the codec's
+    smallest transforms: at 64x64 a maze round trip keeps only ~27 dB PSNR, at 4x (256x256,
+    area-resized back by ingest) ~51 dB (``tests/test_video.py``).
     """
-    h, w = frames.shape[1:3]
-    size = (w * scale, h * scale)
-    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, size)
-    if not writer.isOpened():
-        raise UserError(f"{path}: cannot open an MP4 writer (OpenCV without FFmpeg?); use --format png")
-    for f in frames:
-        big = cv2.resize(f, size, interpolation=cv2.INTER_NEAREST) if scale > 1 else f
-        writer.write(np.ascontiguousarray(big[:, :, ::-1]))
-    writer.release()
+    write_mp4(path, frames, fps, scale=scale)
 
 
 def _write_pngs(folder: Path, frames: np.ndarray) -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+from collections.abc import Iterator
 from pathlib import Path
 
 import cv2
@@ -11,6 +12,7 @@ import numpy as np
 from vision_mscp.atomic import atomic_output_file
 from vision_mscp.data.dataset import open_dataset
 from vision_mscp.errors import UserError
+from vision_mscp.video import write_mp4
 
 
 def _label(img: np.ndarray, text: str, scale: float = 0.35) -> np.ndarray:
@@ -48,7 +50,7 @@ def contact_sheet(path: str | os.PathLike, episodes: int = 8, per_row: int = 10,
 
 def write_preview(path: str | os.PathLike, out: str | os.PathLike, episodes: int = 8, per_row: int = 10,
                   max_frames: int = 2000, fps: float | None = None, scale: int = 4) -> Path:
-    """Write a PNG contact sheet or an MP4 of the first frames of evenly spread episodes."""
+    """Write a PNG contact sheet or an H.264 MP4 of the first frames of evenly spread episodes."""
     out = Path(out)
     ext = out.suffix.lower()
     if ext == ".png":
@@ -66,23 +68,17 @@ def write_preview(path: str | os.PathLike, out: str | os.PathLike, episodes: int
     size = (w * scale, h * scale)
     video_fps = fps or ds.fps or 15.0
     ids = pick_episodes(ds.num_episodes, episodes)
-    budget = max_frames
-    with atomic_output_file(out) as tmp:
-        tmp_mp4 = tmp.with_suffix(".mp4")  # OpenCV picks the container from the extension
-        writer = cv2.VideoWriter(str(tmp_mp4), cv2.VideoWriter_fourcc(*"mp4v"), float(video_fps), size)
-        if not writer.isOpened():
-            raise UserError(f"{out}: cannot open an MP4 writer (OpenCV without FFmpeg?); write a .png instead")
-        try:
-            for e in ids:
-                start, stop = int(ds.episodes.starts[e]), int(ds.episodes.stops[e])
-                for t in range(start, min(stop, start + budget)):
-                    frame = cv2.resize(np.asarray(ds.frames[t]), size, interpolation=cv2.INTER_NEAREST)
-                    writer.write(_label(frame, f"episode {e}  t={t - start}", 0.45)[:, :, ::-1].copy())
-                budget -= min(stop - start, budget)
-                if budget <= 0:
-                    break
-        finally:
-            writer.release()
-        if tmp_mp4 != tmp:
-            os.replace(tmp_mp4, tmp)
+
+    def labelled_frames() -> Iterator[np.ndarray]:
+        budget = max_frames
+        for e in ids:
+            start, stop = int(ds.episodes.starts[e]), int(ds.episodes.stops[e])
+            for t in range(start, min(stop, start + budget)):
+                frame = cv2.resize(np.asarray(ds.frames[t]), size, interpolation=cv2.INTER_NEAREST)
+                yield _label(frame, f"episode {e}  t={t - start}", 0.45)
+            budget -= min(stop - start, budget)
+            if budget <= 0:
+                break
+
+    write_mp4(out, labelled_frames(), video_fps)  # H.264, written atomically
     return out

@@ -24,6 +24,7 @@ from mpl_toolkits.axes_grid1 import make_axes_locatable  # noqa: E402
 
 from vision_mscp.atomic import atomic_output_file  # noqa: E402
 from vision_mscp.errors import UserError  # noqa: E402
+from vision_mscp.video import VideoInfo, write_mp4  # noqa: E402
 from vision_mscp.viz.retrieval import LatentModel, values_of  # noqa: E402
 from vision_mscp.viz.rollout import Rollout  # noqa: E402
 from vision_mscp.viz.worlds import MazeWorld, VizWorld  # noqa: E402
@@ -278,30 +279,9 @@ def rollout_frames(rollout: Rollout, scale: int = 4) -> list[np.ndarray]:
     return pictures
 
 
-@dataclass
-class VideoInfo:
-    path: Path
-    frames: int
-    width: int
-    height: int
-    fps: float
-
-
 def rollout_video(rollout: Rollout, out_mp4: str | os.PathLike, scale: int = 4, fps: float = 2.0) -> VideoInfo:
-    """The rollout as an MPEG-4 video (codec ``mp4v``), one picture per step, frames upscaled (nearest)."""
-    pictures = rollout_frames(rollout, scale)
-    height, width = pictures[0].shape[:2]
-    out = Path(out_mp4)
-    with atomic_output_file(out) as tmp:
-        writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), float(fps), (width, height))
-        if not writer.isOpened():
-            raise UserError(f"{out}: OpenCV cannot write MPEG-4 video here (no mp4v encoder); use --png instead")
-        try:
-            for p in pictures:
-                writer.write(cv2.cvtColor(p, cv2.COLOR_RGB2BGR))
-        finally:
-            writer.release()
-    return VideoInfo(out, len(pictures), width, height, float(fps))
+    """The rollout as an H.264 MP4 (:func:`vision_mscp.video.write_mp4`), one picture per step, frames upscaled (nearest)."""
+    return write_mp4(out_mp4, rollout_frames(rollout, scale), fps)
 
 
 # ---------------------------------------------------------------------------------------------- value map
