@@ -14,7 +14,7 @@ from vision_mscp.errors import UserError
 # Building the parser imports neither torch nor OpenCV: the commands import data_tools' modules when they run.
 #: ``data_tools.collect.POLICIES`` and ``FORMATS`` (importing collect loads OpenCV and the envs; tests/test_cli.py
 #: checks that these agree)
-COLLECT_POLICIES = ("random", "noisy-oracle")
+COLLECT_POLICIES = ("random", "noisy-oracle", "navigate")
 COLLECT_FORMATS = ("dataset", "mp4", "png")
 
 EPILOG = """\
@@ -24,6 +24,8 @@ examples:
   data-tools inspect data/maze --json
   data-tools check data/maze                               # sizes and sha256 of every file
   data-tools export data/maze --format npz --out maze.npz  # ogbench.load_dataset reads it
+  data-tools ingest lerobot/ --out data/lr --camera observation.images.top  # a LeRobot v3.0/v2.1 root
+  data-tools export data/maze --format lerobot --out maze_lerobot/ # LeRobot v3.0
   data-tools preview data/maze --out sheet.png
 """
 
@@ -43,6 +45,8 @@ def _positive_float(text: str) -> float:
 
 
 MAX_SIZE = 4096
+#: ``data_tools.lerobot.DEFAULT_TASK`` (not imported: building the parser loads nothing heavy)
+DEFAULT_TASK = "reach the goal"
 
 
 def _frame_size(text: str) -> int:
@@ -59,7 +63,7 @@ def cmd_ingest(args: argparse.Namespace) -> int:
     if args.stride != 1 and args.fps is not None:
         raise UserError("--stride and --fps both subsample in time; give one of them")
     options = DecodeOptions(size=args.size, fit=args.fit, stride=args.stride, fps=args.fps,
-                            source_fps=args.source_fps, max_episode_len=args.max_episode_len)
+                            source_fps=args.source_fps, max_episode_len=args.max_episode_len, camera=args.camera)
     summary = ingest(args.sources, args.out, options, workers=args.workers, overwrite=args.overwrite,
                      append=args.append, skip_bad=args.skip_bad, progress=not args.quiet)
     if args.json:
@@ -94,10 +98,22 @@ def cmd_inspect(args: argparse.Namespace) -> int:
 
 
 def cmd_export(args: argparse.Namespace) -> int:
-    from data_tools.export import export_npz
-
     notes: list[str] = []
-    out = export_npz(args.dir, args.out, compress=args.compress, with_sidecar=args.with_sidecar, notes=notes)
+    if args.format == "lerobot":
+        from data_tools.lerobot import export_lerobot
+
+        if args.compress:
+            raise UserError("--compress applies to --format npz (LeRobot's parquet files are compressed already)")
+        out = export_lerobot(args.dir, args.out, fps=args.fps, video_scale=args.video_scale, task=args.task,
+                             with_sidecar=args.with_sidecar, notes=notes)
+    else:
+        from data_tools.export import export_npz
+
+        for flag, value, default in (("--fps", args.fps, None), ("--video-scale", args.video_scale, 1),
+                                     ("--task", args.task, DEFAULT_TASK)):
+            if value != default:
+                raise UserError(f"{flag} applies to --format lerobot")
+        out = export_npz(args.dir, args.out, compress=args.compress, with_sidecar=args.with_sidecar, notes=notes)
     print("\n".join([f"wrote {out}", *(f"note: {n}" for n in notes)]))
     return 0
 
@@ -124,17 +140,19 @@ def build_parser() -> argparse.ArgumentParser:
         "ingest", help="recordings (videos, image folders, .npy/.npz) -> a passive dataset",
         description=(
             "Decode recordings into a passive dataset: frames only, one episode per video file or "
-            "image folder (OGBench .npz files split on 'terminals'). Folders are searched "
+            "image folder (OGBench .npz files split on 'terminals'; a LeRobot v3.0 or v2.1 dataset, given by "
+            "its root folder, keeps its episodes, frames from one camera). Folders are searched "
             "recursively; images of one folder are taken in natural order (frame_2 before frame_10). "
             "Frames are turned upright (a video's rotation metadata), centre-cropped (or padded) to a "
             "square and resized with area interpolation; videos are decoded with FFmpeg (PyAV). "
-            "Actions or other ground truth in .npz files go to the sidecar, never into the passive "
+            "Actions or other ground truth in .npz files (LeRobot: numeric columns) go to the sidecar, never into the passive "
             "frames. The dataset is written atomically: a failure leaves nothing behind and never "
             "touches an existing dataset."
         ),
         formatter_class=DefaultsHelpFormatter,
     )
-    p.add_argument("sources", nargs="+", metavar="SRC", help="video files, image folders, .npy/.npz files, or folders of them")
+    p.add_argument("sources", nargs="+", metavar="SRC",
+                   help="video files, image folders, .npy/.npz files, LeRobot dataset roots, or folders of them")
     p.add_argument("--out", required=True, metavar="DIR", help="dataset directory to create")
     p.add_argument("--size", type=_frame_size, default=64, metavar="S",
                    help=f"output frames are SxS (at most {MAX_SIZE})")
@@ -146,6 +164,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="frame rate of image folders and arrays (videos carry their own)")
     p.add_argument("--max-episode-len", type=_positive_int, default=None, metavar="L",
                    help="split episodes longer than L frames")
+    p.add_argument("--camera", default=None, metavar="KEY",
+                   help="LeRobot datasets: the video feature to take frames from, e.g. observation.images.top "
+                        "(default: the first video feature of meta/info.json)")
     p.add_argument("--workers", type=_positive_int, default=1, metavar="N",
                    help="decode N files at once, in threads; the cores are shared out between "
                         "them, and a worker with cores to spare gives FFmpeg's decoder several threads, so one "
@@ -172,20 +193,29 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="machine-readable output (keys frames, episodes, height, width, ...)")
     p.set_defaults(func=cmd_inspect)
 
-    p = sub.add_parser("export", help="write the dataset in another format (OGBench-style .npz)",
+    p = sub.add_parser("export", help="write the dataset in another format (OGBench-style .npz, LeRobot v3.0)",
                        description="Export to an .npz that ogbench.load_dataset reads: observations uint8 "
                                    "(N,H,W,3), terminals float32 (N,) set to 1.0 on each episode's last frame, "
                                    "actions from the dataset's actions sidecar, and qpos/qvel where a sidecar holds "
                                    "them (a MuJoCo collect's 'state' is split into them). A dataset without an "
                                    "actions sidecar gets a PLACEHOLDER: actions = zeros float32 (N,1) and "
                                    "actions_placeholder = True; never real actions (ingest drops them again). "
-                                   "See docs/interchange.md.",
+                                   "--format lerobot writes a LeRobot v3.0 dataset folder: the frames as an H.264 "
+                                   "(yuv420p) video feature observation.image, action and observation.state from the "
+                                   "actions and state sidecars, meta/info.json, stats.json, tasks.parquet and the "
+                                   "episodes. See docs/interchange.md.",
                        formatter_class=DefaultsHelpFormatter)
     p.add_argument("dir", metavar="DIR")
-    p.add_argument("--format", choices=["npz"], default="npz", help="output format")
-    p.add_argument("--out", required=True, metavar="F", help="output file (.npz)")
+    p.add_argument("--format", choices=["npz", "lerobot"], default="npz", help="output format")
+    p.add_argument("--out", required=True, metavar="F|DIR", help="output file (.npz) or LeRobot dataset folder")
     p.add_argument("--compress", action="store_true", help="zip-compress the arrays (smaller, slower)")
     p.add_argument("--with-sidecar", action="store_true", help="also export the other ground-truth sidecar arrays under their own names")
+    p.add_argument("--video-scale", type=_positive_int, default=1, metavar="K",
+                   help="lerobot: upscale frames K times (nearest) in the video; 2 or more keeps colours through "
+                        "yuv420p's halved chroma (about 28 dB at 1, 46 dB at 2 on maze frames)")
+    p.add_argument("--fps", type=_positive_float, default=None, metavar="F",
+                   help="lerobot: frame rate to record (default: the dataset's)")
+    p.add_argument("--task", default=DEFAULT_TASK, metavar="TEXT", help="lerobot: the one task of meta/tasks.parquet")
     p.set_defaults(func=cmd_export)
 
     p = sub.add_parser("preview", help="a contact sheet (.png) or a video (.mp4) of the dataset",
@@ -242,9 +272,11 @@ def register_collect(subparsers) -> None:
     p.add_argument("--env", required=True, help="environment id, e.g. vision_mscp/ProcgenMaze-v0")
     p.add_argument("--levels", type=int, default=10, metavar="N", help="number of maze levels")
     p.add_argument("--episodes", type=int, default=20, metavar="E", help="episodes in total")
-    p.add_argument("--max-steps", type=int, default=200, metavar="T", help="steps per episode at most")
+    p.add_argument("--max-steps", type=int, default=None, metavar="T",
+                   help="steps per episode at most (default 1000 for --policy navigate, 200 otherwise)")
     p.add_argument("--policy", choices=COLLECT_POLICIES, default="noisy-oracle",
-                   help="random actions, or a noisy shortest-path / waypoint oracle")
+                   help="random actions, a noisy shortest-path / waypoint oracle to one goal, or navigate (MuJoCo "
+                        "mazes): the waypoint oracle walking from one random goal to the next for all T steps")
     p.add_argument("--epsilon", type=float, default=0.25, help="maze: probability of a random action")
     p.add_argument("--action-noise", type=float, default=0.3, help="MuJoCo: Gaussian action noise std")
     p.add_argument("--distribution", choices=["easy", "hard", "small"], default="easy",

@@ -15,7 +15,13 @@ goes into a separate sidecar. Output formats:
 
 Policies: ``random`` (uniform actions) and ``noisy-oracle``: in the maze a shortest-path walk
 to random goal cells, re-targeted each time one is reached, with epsilon-random actions; in the
-MuJoCo mazes the waypoint-following controller to a random goal with Gaussian action noise.
+MuJoCo mazes the waypoint-following controller to a random goal with Gaussian action noise, the
+episode ending at the goal. ``navigate`` (MuJoCo mazes only; after OGBench's ``navigate``
+datasets): the same controller with the same noise, but reaching a goal (within the env's success
+radius) draws a new random goal cell instead of ending the episode, so every episode runs its
+``max_steps`` (1,000 by default for this policy) and wanders through many goals; the goal walked to
+at each frame goes to the ``goal_cell`` sidecar. The Procgen maze's ``noisy-oracle`` already walks
+that way, so ``navigate`` is refused there.
 """
 
 from __future__ import annotations
@@ -43,7 +49,10 @@ from vision_mscp.video import write_mp4
 
 COLLECTION_MARKER = "collect.json"
 FORMATS = ("dataset", "mp4", "png")
-POLICIES = ("random", "noisy-oracle")
+POLICIES = ("random", "noisy-oracle", "navigate")
+#: ``max_steps`` when not given: navigate episodes are OGBench's 1,000 steps, the others end sooner
+DEFAULT_MAX_STEPS = {"navigate": 1000}
+DEFAULT_MAX_STEPS_OTHER = 200
 
 
 @dataclass(frozen=True)
@@ -53,7 +62,7 @@ class CollectConfig:
     env: str
     levels: int = 10
     episodes: int = 20
-    max_steps: int = 200
+    max_steps: int | None = None  # None: DEFAULT_MAX_STEPS of the policy (1,000 for navigate, else 200)
     policy: str = "noisy-oracle"
     epsilon: float = 0.25
     action_noise: float = 0.3
@@ -64,6 +73,10 @@ class CollectConfig:
     fps: float = 15.0
     video_scale: int = 4
     distribution: str = "easy"
+
+    def __post_init__(self) -> None:
+        if self.max_steps is None:
+            object.__setattr__(self, "max_steps", DEFAULT_MAX_STEPS.get(self.policy, DEFAULT_MAX_STEPS_OTHER))
 
 
 def _is_maze(env_id: str) -> bool:
@@ -112,23 +125,29 @@ def collect_maze_episode(cfg: CollectConfig, episode: int) -> tuple[np.ndarray, 
 
 
 def collect_mujoco_episode(cfg: CollectConfig, episode: int) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-    """One MuJoCo-maze episode: to a random goal (or until ``max_steps``), frames and ground truth."""
+    """One MuJoCo-maze episode, frames and ground truth: to a random goal (or until ``max_steps``),
+    or, for ``navigate``, ``max_steps`` steps from goal to goal (``max_steps + 1`` frames)."""
     import gymnasium as gym
 
     import vision_mscp.envs  # noqa: F401  (registers the ids)
-    from vision_mscp.envs.waypoints import WaypointController
+    from vision_mscp.envs.waypoints import NavigateController, WaypointController
 
     rng = np.random.default_rng([cfg.seed, episode])
-    env = gym.make(cfg.env, frame_size=cfg.frame_size, max_episode_steps=cfg.max_steps).unwrapped
+    navigate = cfg.policy == "navigate"
+    kwargs = {"terminate_at_goal": False} if navigate else {}
+    env = gym.make(cfg.env, frame_size=cfg.frame_size, max_episode_steps=cfg.max_steps, **kwargs).unwrapped
     try:
         obs, info = env.reset(seed=int(rng.integers(2**31)))
-        controller = WaypointController(env, action_noise=cfg.action_noise, rng=rng)
+        controller = (NavigateController if navigate else WaypointController)(env, action_noise=cfg.action_noise,
+                                                                              rng=rng)
         def state() -> np.ndarray:  # what the env's state variant observes: [qpos, qvel]
             return np.concatenate([env.data.qpos, env.data.qvel]).astype(np.float32)
 
-        frames, xy, actions, states = [obs["image"]], [info["agent_xy"]], [], [state()]
+        frames, xy, actions, states, goals = [obs["image"]], [info["agent_xy"]], [], [state()], []
         for _ in range(cfg.max_steps):
             a = env.action_space.sample() if cfg.policy == "random" else controller()
+            if navigate:
+                goals.append(controller.goal_cell)  # the goal this frame's action walks to (drawn anew once reached)
             obs, _, terminated, truncated, info = env.step(a)
             frames.append(obs["image"])
             xy.append(info["agent_xy"])
@@ -137,6 +156,9 @@ def collect_mujoco_episode(cfg: CollectConfig, episode: int) -> tuple[np.ndarray
             if terminated or truncated:
                 break
         actions.append(np.zeros_like(actions[-1]))  # no action at the last frame
+        if navigate:
+            controller.update_goal()
+            goals.append(controller.goal_cell)
     finally:
         env.close()
     truth = {
@@ -145,6 +167,8 @@ def collect_mujoco_episode(cfg: CollectConfig, episode: int) -> tuple[np.ndarray
         "actions": np.stack(actions).astype(np.float32),
         "level_id": np.zeros(len(frames), dtype=np.int64),
     }
+    if navigate:
+        truth["goal_cell"] = np.asarray(goals, dtype=np.int16)  # (T+1, 2) row, column of the goal walked to
     return np.stack(frames).astype(np.uint8), truth
 
 
@@ -186,6 +210,9 @@ def collect(cfg: CollectConfig, out: str | os.PathLike, fmt: str = "mp4", worker
         raise UserError(f"--format {fmt}: choose one of {', '.join(FORMATS)}")
     if cfg.policy not in POLICIES:
         raise UserError(f"--policy {cfg.policy}: choose one of {', '.join(POLICIES)}")
+    if cfg.policy == "navigate" and _is_maze(cfg.env):
+        raise UserError(f"--policy navigate: only for the MuJoCo mazes; in {cfg.env} use --policy noisy-oracle, "
+                        "which already walks to a new random goal cell each time it reaches one")
     out = Path(out)
     if out.exists() or out.is_symlink():
         if not overwrite:

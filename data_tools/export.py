@@ -1,12 +1,12 @@
-"""``data-tools export``: leave our format for others (an OGBench-compatible .npz).
+"""``data-tools export``: leave our format for others (an OGBench-compatible .npz; LeRobot v3.0: data_tools/lerobot.py).
 
 The keys and dtypes follow what ``ogbench.utils.load_dataset`` (ogbench 1.2.2) reads; see
 docs/interchange.md. In short:
 
 * ``observations``: the frames, uint8 (N, H, W, 3), as OGBench's visual datasets;
 * ``terminals``: float32 (N,), 1.0 on each episode's last frame (OGBench's trajectory ends);
-* ``actions``: the dataset's ``actions`` sidecar (float32 (N, A) for continuous actions, int32 (N,)
-  for discrete ones), or, where the dataset has none, a **placeholder** of zeros float32 (N, 1)
+* ``actions``: the dataset's ``actions`` sidecar (or ``action``, a LeRobot ingest's) (float32 (N, A) for
+  continuous actions, int32 (N,) for discrete ones), or, where the dataset has none, a **placeholder** of zeros float32 (N, 1)
   together with ``actions_placeholder`` = True (a 0-d bool): never a real action, and
   ``data-tools ingest`` drops it again;
 * ``qpos`` / ``qvel`` (float32) where the dataset knows them: ``qpos``/``qvel`` sidecars (an ingested
@@ -65,16 +65,18 @@ def ogbench_arrays(ds: PassiveDataset, with_sidecar: bool = False) -> tuple[dict
     arrays: dict[str, np.ndarray] = {"observations": np.asarray(ds.frames), "terminals": terminals}
     names = set(ds.sidecar_names)
     used: set[str] = set()
-    if "actions" in names:
-        actions = np.asarray(ds.sidecar("actions"))
+    action_key = "actions" if "actions" in names else "action" if "action" in names else None  # action: LeRobot's
+    if action_key is not None:
+        actions = np.asarray(ds.sidecar(action_key))
         if actions.dtype.kind == "f":
             arrays["actions"] = actions.astype(np.float32, copy=False)
         elif actions.dtype.kind in "biu":
             arrays["actions"] = actions.astype(np.int32, copy=False)  # discrete (OGBench's powderworld: int32)
         else:
-            raise UserError(f"{ds.root}: sidecar 'actions' is {actions.dtype}, not numbers; it cannot be exported")
-        used.add("actions")
-        notes.append(f"actions: from the dataset's sidecar, {arrays['actions'].dtype} {list(arrays['actions'].shape)}")
+            raise UserError(f"{ds.root}: sidecar {action_key!r} is {actions.dtype}, not numbers; it cannot be exported")
+        used.add(action_key)
+        notes.append(f"actions: from the dataset's sidecar{'' if action_key == 'actions' else ' ' + repr(action_key)}, "
+                     f"{arrays['actions'].dtype} {list(arrays['actions'].shape)}")
     else:
         arrays["actions"] = np.zeros((n, PLACEHOLDER_ACTION_DIM), dtype=np.float32)
         arrays[PLACEHOLDER_KEY] = np.asarray(True)

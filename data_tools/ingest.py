@@ -209,6 +209,9 @@ def ingest(
     base = _dataset_to_extend(out, options, append, overwrite)
     check_memory(options.size, workers)
     found, summary = _find_sources(sources, out, skip_bad)
+    if options.camera is not None and not any(s.kind == "lerobot" for s in found):
+        raise UserError(f"--camera {options.camera}: chooses the camera of a LeRobot dataset, but no source is one "
+                        "(a LeRobot dataset is given by its root folder, the one holding meta/info.json)")
     parts_dir = make_temp_dir_beside(out.parent / f"{out.name}-parts")
     try:
         jobs = [(s, options, parts_dir / f"{i:06d}.npy") for i, s in enumerate(found)]
@@ -216,7 +219,7 @@ def ingest(
         good = [r for r in results if r is not None]
         if not good:
             raise UserError(f"{out}: every source was bad ({len(summary.skipped)} skipped); nothing was written")
-        summary.notes += skipped_key_notes(good)
+        summary.notes += [n for r in good for n in r.notes] + skipped_key_notes(good)
         _write(out, good, base, overwrite, summary)
     except OSError as exc:
         if exc.errno == errno.ENOSPC:
@@ -230,15 +233,16 @@ def ingest(
 
 
 def skipped_key_notes(results: Sequence[SourceResult]) -> list[str]:
-    """One note per npz key left out of the sidecar, for each reason: the file (or how many files) and why."""
-    by_key: dict[tuple[str, str], list[Path]] = {}
+    """One note per npz key (LeRobot column) left out of the sidecar, for each reason: the file (or how many files) and why."""
+    by_key: dict[tuple[str, str, str], list[Path]] = {}
     for r in results:
+        what = "LeRobot column" if r.source.kind == "lerobot" else "npz key"
         for key, why in r.skipped_keys:
-            by_key.setdefault((key, why), []).append(r.source.path)
+            by_key.setdefault((what, key, why), []).append(r.source.path)
     notes = []
-    for (key, why), paths in by_key.items():
+    for (what, key, why), paths in by_key.items():
         where = str(paths[0]) if len(paths) == 1 else f"{len(paths)} files (first {paths[0]})"
-        notes.append(f"npz key {key!r} of {where} not kept: {why}")
+        notes.append(f"{what} {key!r} of {where} not kept: {why}")
     return notes
 
 
@@ -420,6 +424,7 @@ def _write(out: Path, results: list[SourceResult], base: PassiveDataset | None, 
                 "source_fps": r.source_fps,
                 "fps": r.fps,
                 "decoded_frames": r.decoded_frames,
+                **r.provenance,
             }
             pos = 0
             for n in r.episode_lengths:

@@ -1,9 +1,10 @@
-"""Readers, one per kind of recording: video files, image folders, .npy/.npz arrays.
+"""Readers, one per kind of recording: video files, image folders, .npy/.npz arrays, LeRobot datasets.
 
 :func:`discover_sources` turns the paths a user gives into a list of :class:`Source` s (one
 episode-producing recording each); :func:`decode_source` decodes one of them, processes every
 frame (:mod:`data_tools.frames`) and streams the result into a part file, so that no reader ever
-holds a whole long video in memory.
+holds a whole long video in memory. A folder whose ``meta/info.json`` names a LeRobot
+``codebase_version`` is one source of many episodes, read by :mod:`data_tools.lerobot`.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ import numpy as np
 from data_tools.collect import COLLECTION_MARKER, read_collection_truth
 from data_tools.export import PLACEHOLDER_KEY
 from data_tools.frames import FrameFormatError, TimeSelector, VideoFrameFitter, process_frame
+from data_tools.lerobot import enclosing_lerobot_root, is_lerobot_root
 from vision_mscp.data import sha256_file
 from vision_mscp.data.writer import NpyAppender
 from vision_mscp.errors import UserError
@@ -50,7 +52,7 @@ class DecodeCancelled(Exception):
 class Source:
     """One recording: a video file, an image folder or an array file."""
 
-    kind: str  # "video", "images" or "array"
+    kind: str  # "video", "images", "array" or "lerobot" (a LeRobot dataset root)
     path: Path
     files: tuple[Path, ...] = ()  # the frames of an image folder, in natural order
     truth: Path | None = None  # ground truth of a recording made by data-tools collect
@@ -66,6 +68,7 @@ class DecodeOptions:
     fps: float | None = None
     source_fps: float | None = None
     max_episode_len: int | None = None
+    camera: str | None = None  # LeRobot datasets: the video feature to take frames from (None: the first)
 
 
 @dataclass
@@ -83,6 +86,8 @@ class SourceResult:
     decoded_frames: int
     sidecar_path: Path | None = None
     skipped_keys: list[tuple[str, str]] = field(default_factory=list)  # npz keys left out: (key, why)
+    notes: list[str] = field(default_factory=list)  # for the ingest summary
+    provenance: dict = field(default_factory=dict)  # added to the source's provenance entry
 
 
 def natural_key(path: Path | str) -> list:
@@ -98,8 +103,10 @@ def discover_sources(
 ) -> tuple[list[Source], list[tuple[Path, str]]]:
     """Sources under the given paths (folders searched recursively), and files ignored, with reasons.
 
-    Raises :class:`UserError` for a path that does not exist, a folder with nothing to ingest,
-    and a non-image file inside a folder of images. A broken or looping link inside a folder is a
+    A folder that is a LeRobot dataset root (``meta/info.json`` with a ``codebase_version``) is
+    one source of kind ``"lerobot"`` and is not searched further; a path inside one is refused
+    (its videos hold several episodes each). Raises :class:`UserError` for a path that does not
+    exist, a folder with nothing to ingest, and a non-image file inside a folder of images. A broken or looping link inside a folder is a
     :class:`BadSourceError`, or, with ``on_bad``, reported to it (path, reason) and left out. A
     recording reached twice (a file given twice, a folder and a file or folder inside it, links to
     one file) is taken once; with ``duplicates``, each repeat is appended as (repeat, first).
@@ -112,6 +119,7 @@ def discover_sources(
             raise UserError(f"{p}: a broken or looping link ({os.readlink(p)}); fix or remove it")
         if not p.exists():
             raise UserError(f"{p}: no such file or folder; check the path")
+        _refuse_part_of_lerobot(p)
         if p.is_file():
             kind = _file_kind(p)
             if kind is None:
@@ -126,10 +134,14 @@ def discover_sources(
         found_before = len(sources)
         for dirpath, dirnames, filenames in os.walk(p):
             dirnames[:] = sorted((d for d in dirnames if not d.startswith(".")), key=natural_key)
+            d = Path(dirpath)
+            if is_lerobot_root(d):  # its episodes and columns come from its metadata, not file by file
+                dirnames[:] = []
+                sources.append(Source("lerobot", d))
+                continue
             if COLLECTION_MARKER in filenames:  # a collection: frames/ are recordings, ground_truth/ is not
                 dirnames[:] = [d for d in dirnames if d != "ground_truth"]
                 filenames = [f for f in filenames if f != COLLECTION_MARKER]
-            d = Path(dirpath)
             files = []
             for f in sorted((d / f for f in filenames if not f.startswith(".")), key=natural_key):
                 if f.is_symlink() and not f.exists():
@@ -149,6 +161,9 @@ def discover_sources(
                     raise BadSourceError(
                         f"{f}: not an image, in the image folder {d}; move it out of the folder or delete it"
                     )
+                elif f.suffix.lower() == ".parquet":
+                    ignored.append((f, "unsupported file type .parquet (a LeRobot dataset is read from its root, "
+                                       "the folder holding meta/info.json)"))
                 else:
                     ignored.append((f, f"unsupported file type {f.suffix or '(none)'}"))
             if images:
@@ -157,9 +172,20 @@ def discover_sources(
             Source(s.kind, s.path, s.files, read_collection_truth(s.path)) for s in sources[found_before:]
         ]
         if len(sources) == found_before:
-            what = "is empty" if not any(p.iterdir()) else "holds no videos, image folders or .npy/.npz arrays"
+            what = ("is empty" if not any(p.iterdir())
+                    else "holds no videos, image folders, .npy/.npz arrays or LeRobot datasets")
             raise UserError(f"{p}: the folder {what}; nothing to ingest")
     return _unique_sources(sources, duplicates), ignored
+
+
+def _refuse_part_of_lerobot(p: Path) -> None:
+    """Refuse a path inside a LeRobot dataset: its files hold several episodes each, and its columns live apart."""
+    if is_lerobot_root(p):
+        return
+    root = enclosing_lerobot_root(p)
+    if root is not None:
+        raise UserError(f"{p}: is part of the LeRobot dataset {root}; give the dataset's root folder {root} (and "
+                        "--camera KEY to choose a camera), so that its episodes and columns are kept")
 
 
 def _unique_sources(sources: list[Source], duplicates: list[tuple[Path, Path]] | None) -> list[Source]:
@@ -465,8 +491,13 @@ def decode_source(source: Source, options: DecodeOptions, part_path: Path, decod
     shares out the cores) and are fitted in FFmpeg's filter graph; GIFs, image folders and arrays
     go through :func:`~data_tools.frames.process_frame`. Only the frames kept by ``--stride`` or
     ``--fps`` are processed. Once ``cancel`` is set, the next frame raises
-    :class:`DecodeCancelled` and the part file is removed.
+    :class:`DecodeCancelled` and the part file is removed. A LeRobot dataset root goes to
+    :func:`data_tools.lerobot.decode_lerobot`.
     """
+    if source.kind == "lerobot":
+        from data_tools.lerobot import decode_lerobot
+
+        return decode_lerobot(source, options, part_path, decoder_threads, cancel)
     meta = _Meta()
     frames, fitter = _open_frames(source, meta, decoder_threads, options)
     seen = _write_part(frames, fitter, meta, options, source.path, part_path, cancel)

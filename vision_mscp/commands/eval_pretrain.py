@@ -93,7 +93,8 @@ def register(subparsers) -> None:
     p.add_argument("--run", required=True, help="pretraining run directory")
     p.add_argument("--env", default="vision_mscp/ProcgenMaze-v0",
                    help="vision_mscp/ProcgenMaze-v0 (rendered levels, BFS truth) or a MuJoCo maze id "
-                        "(dataset states, geodesic truth)")
+                        "(dataset states, geodesic truth; the wall score ranks pairs within bins of equal "
+                        "Euclidean distance)")
     p.add_argument("--distribution", choices=["easy", "hard", "small"], default=None,
                    help="maze distribution (default: what the dataset was collected with, else easy)")
     p.add_argument("--train-levels", type=int, default=None, metavar="N",

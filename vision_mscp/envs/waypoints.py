@@ -1,5 +1,6 @@
 """The scripted waypoint-following oracle of the MuJoCo mazes (:class:`WaypointController`, the
-noisy-oracle policy of ``data_tools collect``), with the ant's gait constants and :func:`torso_yaw`.
+noisy-oracle policy of ``data_tools collect``), its wandering variant (:class:`NavigateController`,
+the navigate policy), with the ant's gait constants and :func:`torso_yaw`.
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ import numpy as np
 from vision_mscp.envs.mujoco_model import ANT_LEG_DIRECTIONS, POINT_DAMPING, POINT_GEAR
 
 if TYPE_CHECKING:
+    from vision_mscp.envs.maze_layouts import Cell
     from vision_mscp.envs.mujoco_maze import MujocoMazeEnv
 
 
@@ -58,18 +60,37 @@ class WaypointController:
         self.action_noise = float(action_noise)
         self.rng = rng if rng is not None else np.random.default_rng()
         self._t = 0
+        self._goal: tuple[np.ndarray, Cell, np.ndarray] | None = None  # own goal (xy, cell, BFS map); None: the env's
 
     def reset(self) -> None:
-        """Call after each ``env.reset``."""
+        """Call after each ``env.reset``: back to the env's goal."""
         self._t = 0
+        self._goal = None
+
+    def set_goal(self, goal_xy: np.ndarray) -> None:
+        """Walk to ``goal_xy`` instead of the env's goal (until :meth:`reset`)."""
+        maze = self.env.maze
+        xy = np.asarray(goal_xy, dtype=np.float64).copy()
+        cell = maze.xy_to_cell(xy)
+        self._goal = (xy, cell, maze.bfs_distances(cell))
+
+    @property
+    def goal_xy(self) -> np.ndarray:
+        """The position the controller walks to: its own goal, or the env's."""
+        return self._goal[0].copy() if self._goal is not None else self.env.goal_xy
+
+    @property
+    def goal_cell(self) -> Cell:
+        """The cell of :attr:`goal_xy`."""
+        return self._goal[1] if self._goal is not None else self.env.goal_cell
 
     def target_xy(self) -> np.ndarray:
         """The current waypoint: the next cell centre on a shortest path, or the goal position."""
         env = self.env
         cell = env.maze.xy_to_cell(env.agent_xy)
-        goal_dist = env.goal_bfs_distances
-        if cell == env.goal_cell or not env.maze.is_free(cell) or goal_dist[cell] < 0:
-            return env.goal_xy
+        goal_dist = self._goal[2] if self._goal is not None else env.goal_bfs_distances
+        if cell == self.goal_cell or not env.maze.is_free(cell) or goal_dist[cell] < 0:
+            return self.goal_xy
         return env.maze.cell_to_xy(env.maze.next_cell_towards(cell, goal_dist))
 
     def clean_action(self) -> np.ndarray:
@@ -111,3 +132,44 @@ class WaypointController:
         if self.action_noise > 0:
             action = action + self.action_noise * self.rng.standard_normal(action.shape)
         return np.clip(action, -1.0, 1.0).astype(np.float32)
+
+
+class NavigateController(WaypointController):
+    """:class:`WaypointController` that wanders: it walks to a goal, and once within the env's
+    ``success_radius`` of it draws a new one, a uniformly random free cell other than the one just
+    reached, its position jittered by the env's ``position_noise`` as the env's own goals are.
+
+    The first goal is the env's (drawn by ``env.reset``); the env should be made with
+    ``terminate_at_goal=False`` so that reaching it does not end the episode. The policy of
+    ``data-tools collect --policy navigate``: long episodes that visit many goals, after OGBench's
+    ``navigate`` datasets (which walk a trained low-level policy, not this scripted gait).
+    ``goals_reached`` counts the goals reached since the last :meth:`reset`.
+    """
+
+    def __init__(
+        self, env: MujocoMazeEnv, action_noise: float = 0.0, rng: np.random.Generator | None = None
+    ) -> None:
+        super().__init__(env, action_noise=action_noise, rng=rng)
+        self.goals_reached = 0
+
+    def reset(self) -> None:
+        super().reset()
+        self.goals_reached = 0
+
+    def update_goal(self) -> bool:
+        """Draw a new goal if the current one is reached; whether it was."""
+        env = self.env
+        if float(np.linalg.norm(env.agent_xy - self.goal_xy)) > env.success_radius:
+            return False
+        reached = self.goal_cell
+        free = [c for c in env.maze.free_cells() if c != reached]
+        cell = free[int(self.rng.integers(len(free)))]
+        noise = self.rng.uniform(-env.position_noise, env.position_noise, size=2)
+        self.set_goal(env.maze.cell_to_xy(cell) + noise)
+        self.goals_reached += 1
+        return True
+
+    def __call__(self) -> np.ndarray:
+        """The next action towards the current goal, after drawing a new goal if this one is reached."""
+        self.update_goal()
+        return super().__call__()

@@ -25,6 +25,11 @@ local scores greedy descent needs: ``value_step_accuracy_*`` (the share of (s, g
 neighbour by V lies on a shortest path) and ``value_by_distance_*`` (V's mean and spread per bin of
 true distance, beside the exact discounted value). ``--run`` may also be an online run: the same
 figures then score its fine-tuned value and SCPs.
+
+On the MuJoCo mazes (``--env vision_mscp/PointMaze-Medium-v0`` ...; :func:`evaluate_state_maze`)
+the pairs are dataset states with their recorded positions: ``value_spearman_geodesic`` against
+minus the cell-BFS geodesic distance, beside ``euclidean_spearman_geodesic``, and
+``value_wall_spearman``, the same within bins of equal Euclidean distance (0 wall-blind, 1 exact).
 """
 
 from __future__ import annotations
@@ -111,17 +116,18 @@ def value_metrics(agent: MSCPAgent, levels: list[LevelStates], pairs: int, rng: 
             "value_manhattan_spearman": spearman(v, -m), "value_wall_spearman": wall_spearman(v, d, m)}
 
 
-def wall_spearman(v: np.ndarray, true_d: np.ndarray, manhattan: np.ndarray, min_group: int = 20) -> float:
-    """How much V sees the walls: Spearman of V and -true distance among pairs of equal Manhattan distance.
+def wall_spearman(v: np.ndarray, true_d: np.ndarray, wall_blind: np.ndarray, min_group: int = 20) -> float:
+    """How much V sees the walls: Spearman of V and -true distance among pairs of equal wall-blind distance.
 
-    Within one Manhattan distance only detours around walls change the true distance, so a
-    wall-blind value (any function of the Manhattan distance) scores 0 and V = -distance scores 1.
-    The mean over the groups of at least ``min_group`` pairs whose true distances differ,
-    weighted by group size.
+    ``wall_blind`` groups the pairs: the Manhattan distance of the true cells on the Procgen maze,
+    the Euclidean distance's bin on the MuJoCo mazes (:func:`evaluate_state_maze`). Within one
+    Manhattan distance only detours around walls change the true distance, so a wall-blind value
+    (any function of the Manhattan distance) scores 0 and V = -distance scores 1. The mean over the
+    groups of at least ``min_group`` pairs whose true distances differ, weighted by group size.
     """
     scores, weights = [], []
-    for m in np.unique(manhattan):
-        sel = manhattan == m
+    for m in np.unique(wall_blind):
+        sel = wall_blind == m
         if sel.sum() >= min_group and np.ptp(true_d[sel]) > 0:
             scores.append(spearman(v[sel], -true_d[sel]))
             weights.append(sel.sum())
@@ -244,10 +250,22 @@ def evaluate_pretraining(
     return out
 
 
+#: width (world units) of the Euclidean-distance bins within which the MuJoCo mazes' wall score ranks pairs
+WALL_BIN_WIDTH = 0.5
+
+
 def evaluate_state_maze(agent: MSCPAgent, dataset, observations: np.ndarray, layout: str, pairs: int = 2000,
                         seed: int = 0) -> dict[str, Any]:
-    """MuJoCo mazes, state observations: Spearman of V(s, g) against minus the geodesic (cell-BFS)
-    distance over random pairs of dataset states, beside the wall-blind Euclidean baseline."""
+    """MuJoCo mazes (state or pixel observations): Spearman of V(s, g) against minus the geodesic
+    (cell-BFS) distance over random pairs of dataset states, beside the wall-blind Euclidean baseline.
+
+    ``value_wall_spearman`` asks whether V sees the walls, as the Procgen maze's score of that name
+    (:func:`wall_spearman`): the same Spearman within bins of equal Euclidean distance
+    (``WALL_BIN_WIDTH`` wide, bins of fewer than 20 pairs skipped), averaged weighted by bin size. A
+    function of the Euclidean distance alone scores about 0 there (``euclidean_wall_spearman``, not
+    exactly 0: within a bin the Euclidean distance still varies a little, and so does the cell
+    geodesic), minus the geodesic distance 1.
+    """
     from vision_mscp.envs.maze_layouts import maze_layout
 
     t0 = time.perf_counter()
@@ -265,19 +283,28 @@ def evaluate_state_maze(agent: MSCPAgent, dataset, observations: np.ndarray, lay
     ok = geo >= 0
     v = _batched(agent.value, np.asarray(observations[i]), np.asarray(observations[j]))
     euclid = np.linalg.norm(xy[i] - xy[j], axis=1)
+    bins = np.floor(euclid[ok] / WALL_BIN_WIDTH)
     return {
         "layout": layout, "pairs": int(ok.sum()),
         "value_spearman_geodesic": spearman(v[ok], -geo[ok]),
         "euclidean_spearman_geodesic": spearman(-euclid[ok], -geo[ok]),
+        "value_wall_spearman": wall_spearman(v[ok], geo[ok], bins),  # 0 wall-blind, 1 exact
+        "euclidean_wall_spearman": wall_spearman(-euclid[ok], geo[ok], bins),  # the wall-blind baseline: about 0
+        "wall_bin_width": WALL_BIN_WIDTH,
         "seconds": round(time.perf_counter() - t0, 2),
     }
 
 
 def format_report(r: dict[str, Any]) -> str:
     if "value_spearman_geodesic" in r:
-        return (f"value Spearman vs -geodesic distance ({r['layout']}, {r['pairs']} dataset pairs): "
-                f"{r['value_spearman_geodesic']:.3f}   (wall-blind Euclidean baseline: "
-                f"{r['euclidean_spearman_geodesic']:.3f}; {r['seconds']:.1f} s)")
+        lines = [f"value Spearman vs -geodesic distance ({r['layout']}, {r['pairs']} dataset pairs): "
+                 f"{r['value_spearman_geodesic']:.3f}   (wall-blind Euclidean baseline: "
+                 f"{r['euclidean_spearman_geodesic']:.3f}; {r['seconds']:.1f} s)"]
+        if "value_wall_spearman" in r:  # absent from reports written before the wall score existed
+            lines.append(f"does V see walls? Spearman vs -geodesic distance among pairs of equal Euclidean distance "
+                         f"({r['wall_bin_width']:g}-unit bins): {r['value_wall_spearman']:.3f} (0 wall-blind, 1 exact; "
+                         f"the Euclidean baseline: {r['euclidean_wall_spearman']:.3f})")
+        return "\n".join(lines)
     lines = [
         f"value Spearman vs -true distance: train {r['value_spearman_train']:.3f}  test {r['value_spearman_test']:.3f}"
         f"   (wall-blind Manhattan baseline: train {r['manhattan_spearman_train']:.3f}  test {r['manhattan_spearman_test']:.3f})",

@@ -1,0 +1,56 @@
+# MSCP pretraining on 64x64 pixel PointMaze-Medium frames that finishes in about 30 minutes on
+# 2 CPU cores (no GPU): the IMPALA value of configs/procgen_maze_cpu.yaml on the MuJoCo maze's
+# frames, with the state PointMaze's goal mixture and horizon (configs/pointmaze_state.yaml).
+# Data: long wandering episodes (1,000 steps each, from one random goal to the next), e.g.
+#   data-tools collect --env vision_mscp/PointMaze-Medium-v0 --episodes 100 --policy navigate \
+#     --format dataset --out data/pointmaze_medium_navigate --workers 2
+# (100,100 frames, 1.2 GB memory-mapped). Score it with
+#   vision-mscp eval-pretrain --run RUN --env vision_mscp/PointMaze-Medium-v0
+# The same dataset serves configs/pointmaze_state.yaml (its "state" sidecar).
+# Keys not given keep the paper-scale defaults of vision_mscp/config.py.
+
+data:
+  observations: frames            # learn from the 64x64 frames (the default), not the state sidecar
+  p_current: 0.2                  # value goal = the current state (docs/algorithm.md)
+  p_future: 0.5                   # value goal = a future state of the same episode, geometric offset
+  p_random: 0.3                   # value goal = a random dataset state
+  future_offset: clipped_geometric  # the references' law: on 1,000-step episodes a geometric offset (gamma 0.99)
+                                  # rarely reaches the episode's end, so clipping it there changes few goals
+
+network:
+  pixel_encoder: impala_small     # IMPALA (16, 32, 32) with 1 residual block a stack: ~2x cheaper
+  frame_crop: 0                   # whole frames: the tracking camera fills the whole view with floor and walls
+  encoder_proj_dim: 256           # dense layer after the CNN flatten (paper-scale: 512)
+  channels_last: true             # NHWC convolutions, ~1.9x faster on these CPUs
+  latent_dim: 10                  # phi in R^10, as the paper
+  value_hidden_dims: [256, 256]   # LayerNorm-MLP value heads (paper: 512 x 3)
+  value_num_heads: 2              # value ensemble; the bootstrap takes the min of the target heads
+  scp_hidden_dims: [256, 256]     # SCP Gaussian-mean MLPs (paper: 512 x 3)
+  policy_hidden_dims: [256, 256]  # low-level policy (online phase)
+
+agent:
+  discount: 0.99                  # gamma (Table 6)
+  expectile: 0.7                  # tau (Table 6)
+  beta: 1.0                       # AWR inverse temperature (Table 6)
+  slow_horizon: 25                # h = 25 as the paper's state-based mazes (Tables 4-5) and configs/pointmaze_state.yaml:
+                                  # the ball crosses a 4-unit cell in ~16 steps, so the Procgen maze's h = 3 is under a cell
+  target_update_rate: 0.005       # Polyak rate (as the references)
+  lr: 1.0e-3                      # configs/procgen_maze_cpu.yaml's: above the paper's 3e-4, for a run ~100x shorter
+  scp_update_every: 2             # the SCPs (Eq. 6) on every 2nd step, the value (Eq. 5) on every step: an SCP update costs more
+  trajectory_value_bound: true    # not in the paper: V(s, g) >= the recorded path's discounted length (docs/algorithm.md);
+                                  # the point's dynamics are deterministic, so a recorded path bounds V from below
+  next_frame_coef: 1.0            # not in the paper: the next-frame contrast on the value's state encoder and phi, as
+                                  # configs/procgen_maze_cpu.yaml (there, without it every frame got the same features)
+  max_grad_norm: 20.0             # clip each network's gradient norm, as configs/procgen_maze_cpu.yaml (its value blew up without)
+  fast_coef: 7.0                  # C_f = 7 for the mazes of Tables 4-5 (online phase)
+
+train:
+  steps: 3000                     # ~30 minutes: 0.6 s a step over 20 steps on one thread of an EPYC with bf16, beside other
+                                  # jobs (not a full run; fp32 CPUs are slower, ~1.6x); a whole 64x64 frame, no crop
+  batch_size: 64                  # as configs/procgen_maze_cpu.yaml
+  seed: 0
+  device: auto                    # cpu here; a GPU if present
+  amp: true                       # bf16 autocast on GPU
+  cpu_bf16: true                  # bf16 autocast on CPUs with native bf16 (~1.6x); no-op elsewhere
+  log_every: 100
+  checkpoint_every: 500
