@@ -46,7 +46,8 @@ from synthetic import smooth_frames, write_video  # noqa: E402
 import data_tools.ingest as ingest_mod  # noqa: E402
 from data_tools.frames import process_frame  # noqa: E402
 from data_tools.ingest import available_cpus, ingest  # noqa: E402
-from data_tools.readers import DecodeOptions, Source, decode_source  # noqa: E402
+from data_tools.readers import decode_source  # noqa: E402
+from data_tools.sources import DecodeOptions, Source  # noqa: E402
 
 
 def decode_only(paths: list[Path]) -> int:
@@ -145,7 +146,8 @@ _DECODE_LOOP = """
 import sys, time
 from pathlib import Path
 import cv2
-from data_tools.readers import DecodeOptions, Source, decode_source
+from data_tools.sources import DecodeOptions, Source
+from data_tools.readers import decode_source
 cv2.setNumThreads(1)
 paths, tmp, seconds = [Path(p) for p in sys.argv[3:]], Path(sys.argv[1]), float(sys.argv[2])
 print("ready", flush=True)

@@ -58,7 +58,7 @@ def _frame_size(text: str) -> int:
 
 def cmd_ingest(args: argparse.Namespace) -> int:
     from data_tools.ingest import ingest
-    from data_tools.readers import DecodeOptions
+    from data_tools.sources import DecodeOptions
 
     if args.stride != 1 and args.fps is not None:
         raise UserError("--stride and --fps both subsample in time; give one of them")
@@ -126,6 +126,32 @@ def cmd_preview(args: argparse.Namespace) -> int:
     return 0
 
 
+INGEST_DESCRIPTION = (
+    "Decode recordings into a passive dataset: frames only, one episode per video file or "
+    "image folder (OGBench .npz files split on 'terminals'; a LeRobot v3.0 or v2.1 dataset, given by "
+    "its root folder, keeps its episodes, frames from one camera). Folders are searched "
+    "recursively; images of one folder are taken in natural order (frame_2 before frame_10). "
+    "Frames are turned upright (a video's rotation metadata), centre-cropped (or padded) to a "
+    "square and resized with area interpolation; videos are decoded with FFmpeg (PyAV). "
+    "Actions or other ground truth in .npz files (LeRobot: numeric columns) go to the sidecar, never into the passive "
+    "frames. The dataset is written atomically: a failure leaves nothing behind and never "
+    "touches an existing dataset."
+)
+
+EXPORT_DESCRIPTION = (
+    "Export to an .npz that ogbench.load_dataset reads: observations uint8 "
+    "(N,H,W,3), terminals float32 (N,) set to 1.0 on each episode's last frame, "
+    "actions from the dataset's actions sidecar, and qpos/qvel where a sidecar holds "
+    "them (a MuJoCo collect's 'state' is split into them). A dataset without an "
+    "actions sidecar gets a PLACEHOLDER: actions = zeros float32 (N,1) and "
+    "actions_placeholder = True; never real actions (ingest drops them again). "
+    "--format lerobot writes a LeRobot v3.0 dataset folder: the frames as an H.264 "
+    "(yuv420p) video feature observation.image, action and observation.state from the "
+    "actions and state sidecars, meta/info.json, stats.json, tasks.parquet and the "
+    "episodes. See docs/interchange.md."
+)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = OneLineErrorParser(
         prog="data-tools",
@@ -135,22 +161,19 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"data-tools (vision-mscp) {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    _add_ingest(sub)
+    _add_check(sub)
+    _add_inspect(sub)
+    _add_export(sub)
+    _add_preview(sub)
+    register_collect(sub)
+    return parser
 
-    p = sub.add_parser(
-        "ingest", help="recordings (videos, image folders, .npy/.npz) -> a passive dataset",
-        description=(
-            "Decode recordings into a passive dataset: frames only, one episode per video file or "
-            "image folder (OGBench .npz files split on 'terminals'; a LeRobot v3.0 or v2.1 dataset, given by "
-            "its root folder, keeps its episodes, frames from one camera). Folders are searched "
-            "recursively; images of one folder are taken in natural order (frame_2 before frame_10). "
-            "Frames are turned upright (a video's rotation metadata), centre-cropped (or padded) to a "
-            "square and resized with area interpolation; videos are decoded with FFmpeg (PyAV). "
-            "Actions or other ground truth in .npz files (LeRobot: numeric columns) go to the sidecar, never into the passive "
-            "frames. The dataset is written atomically: a failure leaves nothing behind and never "
-            "touches an existing dataset."
-        ),
-        formatter_class=DefaultsHelpFormatter,
-    )
+
+def _add_ingest(sub) -> None:
+    """Add ``data-tools ingest``."""
+    p = sub.add_parser("ingest", help="recordings (videos, image folders, .npy/.npz) -> a passive dataset",
+                       description=INGEST_DESCRIPTION, formatter_class=DefaultsHelpFormatter)
     p.add_argument("sources", nargs="+", metavar="SRC",
                    help="video files, image folders, .npy/.npz files, LeRobot dataset roots, or folders of them")
     p.add_argument("--out", required=True, metavar="DIR", help="dataset directory to create")
@@ -179,6 +202,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_ingest)
 
+
+def _add_check(sub) -> None:
+    """Add ``data-tools check``."""
     p = sub.add_parser("check", help="verify a dataset's files, sizes and sha256 checksums",
                        description="Verify every file of a dataset (presence, size, sha256). Exit 1 on any problem.",
                        formatter_class=DefaultsHelpFormatter)
@@ -186,6 +212,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print one JSON object: dir, ok, problems (a list of lines)")
     p.set_defaults(func=cmd_check)
 
+
+def _add_inspect(sub) -> None:
+    """Add ``data-tools inspect``."""
     p = sub.add_parser("inspect", help="counts, frame size, episode lengths and provenance",
                        description="Describe a dataset: counts, frame size, episode-length distribution, provenance.",
                        formatter_class=DefaultsHelpFormatter)
@@ -193,18 +222,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="machine-readable output (keys frames, episodes, height, width, ...)")
     p.set_defaults(func=cmd_inspect)
 
+
+def _add_export(sub) -> None:
+    """Add ``data-tools export``."""
     p = sub.add_parser("export", help="write the dataset in another format (OGBench-style .npz, LeRobot v3.0)",
-                       description="Export to an .npz that ogbench.load_dataset reads: observations uint8 "
-                                   "(N,H,W,3), terminals float32 (N,) set to 1.0 on each episode's last frame, "
-                                   "actions from the dataset's actions sidecar, and qpos/qvel where a sidecar holds "
-                                   "them (a MuJoCo collect's 'state' is split into them). A dataset without an "
-                                   "actions sidecar gets a PLACEHOLDER: actions = zeros float32 (N,1) and "
-                                   "actions_placeholder = True; never real actions (ingest drops them again). "
-                                   "--format lerobot writes a LeRobot v3.0 dataset folder: the frames as an H.264 "
-                                   "(yuv420p) video feature observation.image, action and observation.state from the "
-                                   "actions and state sidecars, meta/info.json, stats.json, tasks.parquet and the "
-                                   "episodes. See docs/interchange.md.",
-                       formatter_class=DefaultsHelpFormatter)
+                       description=EXPORT_DESCRIPTION, formatter_class=DefaultsHelpFormatter)
     p.add_argument("dir", metavar="DIR")
     p.add_argument("--format", choices=["npz", "lerobot"], default="npz", help="output format")
     p.add_argument("--out", required=True, metavar="F|DIR", help="output file (.npz) or LeRobot dataset folder")
@@ -218,6 +240,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--task", default=DEFAULT_TASK, metavar="TEXT", help="lerobot: the one task of meta/tasks.parquet")
     p.set_defaults(func=cmd_export)
 
+
+def _add_preview(sub) -> None:
+    """Add ``data-tools preview``."""
     p = sub.add_parser("preview", help="a contact sheet (.png) or a video (.mp4) of the dataset",
                        description="Write a contact sheet (.png: one row per episode) or a video (.mp4).",
                        formatter_class=DefaultsHelpFormatter)
@@ -227,9 +252,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--per-row", type=_positive_int, default=10, metavar="K", help="frames per episode in the sheet")
     p.add_argument("--max-frames", type=_positive_int, default=2000, metavar="T", help="frames in the video at most")
     p.set_defaults(func=cmd_preview)
-
-    register_collect(sub)
-    return parser
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,4 +1,4 @@
-"""``data-tools export``: leave our format for others (an OGBench-compatible .npz; LeRobot v3.0: data_tools/lerobot.py).
+"""``data-tools export``: leave our format for others (an OGBench-compatible .npz; LeRobot v3.0: data_tools/lerobot/writer.py).
 
 The keys and dtypes follow what ``ogbench.utils.load_dataset`` (ogbench 1.2.2) reads; see
 docs/interchange.md. In short:

@@ -18,7 +18,7 @@ def to_uint8(frame: np.ndarray) -> np.ndarray:
     """Bring an 8-bit, 16-bit (shifted down) or boolean frame to uint8.
 
     Float and other integer frames are refused: their scale is a property of the whole recording,
-    decided once for it (``data_tools.readers.array_pixel_converter``), never frame by frame.
+    decided once for it (``data_tools.array_sources.array_pixel_converter``), never frame by frame.
     """
     if frame.dtype == np.uint8:
         return frame

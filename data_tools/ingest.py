@@ -23,15 +23,8 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from data_tools.readers import (
-    BadSourceError,
-    DecodeOptions,
-    Source,
-    SourceResult,
-    decode_source,
-    discover_sources,
-    frames_per_batch,
-)
+from data_tools.readers import decode_source, discover_sources
+from data_tools.sources import BadSourceError, DecodeOptions, Source, SourceResult, frames_per_batch
 from vision_mscp.atomic import make_temp_dir_beside
 from vision_mscp.data import DatasetWriter, PassiveDataset, open_dataset
 from vision_mscp.data.checks import check_replaceable_dataset

@@ -4,7 +4,8 @@
 episode-producing recording each); :func:`decode_source` decodes one of them, processes every
 frame (:mod:`data_tools.frames`) and streams the result into a part file, so that no reader ever
 holds a whole long video in memory. A folder whose ``meta/info.json`` names a LeRobot
-``codebase_version`` is one source of many episodes, read by :mod:`data_tools.lerobot`.
+``codebase_version`` is one source of many episodes, read by :mod:`data_tools.lerobot`; the
+.npy/.npz arrays are read by :mod:`data_tools.array_sources`.
 """
 
 from __future__ import annotations
@@ -20,10 +21,22 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from data_tools.array_sources import _iter_array
+from data_tools.array_sources import array_pixel_converter as array_pixel_converter  # re-exported
 from data_tools.collect import COLLECTION_MARKER, read_collection_truth
-from data_tools.export import PLACEHOLDER_KEY
 from data_tools.frames import FrameFormatError, TimeSelector, VideoFrameFitter, process_frame
 from data_tools.lerobot import enclosing_lerobot_root, is_lerobot_root
+from data_tools.sources import (
+    BadSourceError,
+    DecodeCancelled,
+    DecodeOptions,
+    Source,
+    SourceMeta,
+    SourceResult,
+    _split_lengths,
+    _write_sidecar,
+    frames_per_batch,
+)
 from vision_mscp.data import sha256_file
 from vision_mscp.data.writer import NpyAppender
 from vision_mscp.errors import UserError
@@ -34,60 +47,6 @@ ARRAY_EXTS = {".npy", ".npz"}
 # Containers whose frame count is stored in the file (for Matroska/WebM: the DURATION tag its muxer
 # writes on closing), so a short decode means truncation.
 _COUNTED_CONTAINERS = {".mp4", ".mov", ".avi", ".mkv", ".webm"}
-# npz keys read as frames, in order of preference, when there is no OGBench 'observations'.
-_FRAME_KEYS = ("observations", "frames", "images", "obs", "pixels")
-# npz keys that never become sidecars.
-_NOT_SIDECAR = {"observations", "next_observations", "terminals", "frames", "images", "obs", "pixels"}
-
-
-class BadSourceError(UserError):
-    """One recording cannot be read; the message names the file and the problem."""
-
-
-class DecodeCancelled(Exception):
-    """Raised inside :func:`decode_source` when its ``cancel`` event is set (another file failed)."""
-
-
-@dataclass(frozen=True)
-class Source:
-    """One recording: a video file, an image folder or an array file."""
-
-    kind: str  # "video", "images", "array" or "lerobot" (a LeRobot dataset root)
-    path: Path
-    files: tuple[Path, ...] = ()  # the frames of an image folder, in natural order
-    truth: Path | None = None  # ground truth of a recording made by data-tools collect
-
-
-@dataclass(frozen=True)
-class DecodeOptions:
-    """How frames are processed (see ``data-tools ingest --help``)."""
-
-    size: int = 64
-    fit: str = "crop"
-    stride: int = 1
-    fps: float | None = None
-    source_fps: float | None = None
-    max_episode_len: int | None = None
-    camera: str | None = None  # LeRobot datasets: the video feature to take frames from (None: the first)
-
-
-@dataclass
-class SourceResult:
-    """What decoding one source produced (frames are in ``part_path``)."""
-
-    source: Source
-    part_path: Path
-    num_frames: int
-    episode_lengths: list[int]
-    sha256: str
-    original_size: tuple[int, int] | None  # (height, width) before processing
-    source_fps: float | None
-    fps: float | None
-    decoded_frames: int
-    sidecar_path: Path | None = None
-    skipped_keys: list[tuple[str, str]] = field(default_factory=list)  # npz keys left out: (key, why)
-    notes: list[str] = field(default_factory=list)  # for the ingest summary
-    provenance: dict = field(default_factory=dict)  # added to the source's provenance entry
 
 
 def natural_key(path: Path | str) -> list:
@@ -216,17 +175,7 @@ def _file_kind(p: Path) -> str | None:
 # Frame iterators: each yields raw frames (any supported layout) and reports metadata.
 
 
-class _Meta:
-    def __init__(self) -> None:
-        self.source_fps: float | None = None
-        self.reported_frames: int | None = None
-        self.terminals: np.ndarray | None = None
-        self.sidecar: dict[str, np.ndarray] = {}
-        self.skipped_keys: list[tuple[str, str]] = []  # npz keys not kept: (key, why)
-        self.bgr = False
-
-
-def _iter_video(path: Path, meta: _Meta, threads: int = 1) -> Iterator:
+def _iter_video(path: Path, meta: SourceMeta, threads: int = 1) -> Iterator:
     """Decoded frames of a video file: ``av.VideoFrame`` s (PIL arrays for a GIF).
 
     FFmpeg (through PyAV) decodes on ``threads`` threads of its own (frame and slice threading)
@@ -285,7 +234,7 @@ def _frames_from_duration_tag(tag: str | None, fps: float) -> int | None:
     return round(seconds * fps) if seconds > 0 else None
 
 
-def _iter_gif(path: Path, meta: _Meta) -> Iterator[np.ndarray]:
+def _iter_gif(path: Path, meta: SourceMeta) -> Iterator[np.ndarray]:
     from PIL import Image, ImageSequence, UnidentifiedImageError
 
     try:
@@ -304,7 +253,7 @@ def _iter_gif(path: Path, meta: _Meta) -> Iterator[np.ndarray]:
         meta.source_fps = 1000.0 / mean_ms if mean_ms > 0 else None
 
 
-def _iter_images(source: Source, meta: _Meta) -> Iterator[np.ndarray]:
+def _iter_images(source: Source, meta: SourceMeta) -> Iterator[np.ndarray]:
     meta.bgr = True
     first_shape: tuple[int, int] | None = None
     first_file: Path | None = None
@@ -323,129 +272,6 @@ def _iter_images(source: Source, meta: _Meta) -> Iterator[np.ndarray]:
         yield frame
 
 
-def _iter_array(path: Path, meta: _Meta) -> Iterator[np.ndarray]:
-    try:
-        if path.suffix.lower() == ".npy":
-            arr = np.load(path, mmap_mode="r", allow_pickle=False)
-        else:
-            with np.load(path, allow_pickle=False) as z:
-                keys = list(z.keys())
-                key = next((k for k in _FRAME_KEYS if k in keys), None)
-                if key is None and len(keys) == 1:
-                    key = keys[0]
-                if key is None:
-                    raise BadSourceError(
-                        f"{path}: no frame array found (keys: {', '.join(keys) or 'none'}); "
-                        f"name it one of {', '.join(_FRAME_KEYS)}"
-                    )
-                arr = z[key]
-                n = len(arr)
-                if "terminals" in keys:
-                    meta.terminals = np.asarray(z["terminals"]).reshape(-1)
-                    if len(meta.terminals) != n:
-                        raise BadSourceError(f"{path}: 'terminals' has {len(meta.terminals)} entries for {n} frames")
-                _read_npz_sidecar(z, keys, key, n, path, meta)
-    except BadSourceError:
-        raise
-    except (ValueError, OSError, EOFError) as exc:
-        raise BadSourceError(f"{path}: cannot read the array file ({exc}); re-save it with numpy") from None
-    except Exception as exc:  # zipfile.BadZipFile and friends
-        raise BadSourceError(f"{path}: cannot read the array file ({type(exc).__name__}: {exc}); re-save it with numpy") from None
-    if arr.ndim not in (3, 4) or (arr.ndim == 4 and arr.shape[3] not in (1, 3, 4)):
-        raise BadSourceError(f"{path}: array shape {arr.shape} is not (N,H,W), (N,H,W,1), (N,H,W,3) or (N,H,W,4)")
-    to_pixels = array_pixel_converter(arr, path)
-    for i in range(len(arr)):
-        yield to_pixels(arr[i])
-
-
-def _placeholder_flag(z) -> bool:
-    """Whether an npz says its ``actions`` are a placeholder (``data-tools export`` of a dataset without actions)."""
-    if PLACEHOLDER_KEY not in z.files:
-        return False
-    flag = z[PLACEHOLDER_KEY]
-    return flag.ndim == 0 and flag.dtype.kind in "biu" and bool(flag)
-
-
-def _read_npz_sidecar(z, keys: list[str], frame_key: str, n: int, path: Path, meta: _Meta) -> None:
-    """Keep each per-step array of an npz (OGBench's actions, qpos, qvel, ...) as ground truth in ``meta.sidecar``.
-
-    A per-step array is numeric, has one row per frame (first dimension ``n``) and at most 256 values
-    a row. Every other key is left out and listed, with the reason, in ``meta.skipped_keys`` (the
-    ingest summary notes them); so are placeholder actions (``actions_placeholder`` set by
-    ``data-tools export``), which were never taken.
-    """
-    placeholder = _placeholder_flag(z)
-    for k in keys:
-        if k == frame_key or k == "terminals":
-            continue
-        if k == PLACEHOLDER_KEY and placeholder:
-            continue
-        if k == "actions" and placeholder:
-            meta.skipped_keys.append((k, f"a placeholder ('{PLACEHOLDER_KEY}' is set), not actions that were taken"))
-            continue
-        if k == "next_observations":
-            meta.skipped_keys.append((k, "derived from the observations (OGBench's loader rebuilds it)"))
-            continue
-        if k in _NOT_SIDECAR:
-            meta.skipped_keys.append((k, f"frames besides {frame_key!r}, which were ingested"))
-            continue
-        v = z[k]
-        if v.ndim == 0:
-            meta.skipped_keys.append((k, "a single value, not one per step"))
-        elif len(v) != n:
-            meta.skipped_keys.append((k, f"first dimension {len(v)}, not the {n} steps of {frame_key!r}"))
-        elif v.dtype.kind not in "biuf":
-            meta.skipped_keys.append((k, f"dtype {v.dtype} is not numeric"))
-        elif int(np.prod(v.shape[1:])) > 256:
-            meta.skipped_keys.append((k, f"{int(np.prod(v.shape[1:]))} values a step, more than the 256 of ground "
-                                         "truth (frames?)"))
-        else:
-            if not re.fullmatch(r"[A-Za-z0-9_]+", k):
-                raise BadSourceError(f"{path}: array {k!r} would become ground truth, but its name is not "
-                                     "plain (letters, digits, underscores); rename it and save the file again")
-            meta.sidecar[k] = np.asarray(v)
-
-
-def array_pixel_converter(arr: np.ndarray, path: Path) -> Callable[[np.ndarray], np.ndarray]:
-    """How every frame of one array source becomes uint8, decided once from the whole array.
-
-    uint8, uint16 (shifted down) and bool frames keep their meaning. Float frames must be finite and lie
-    in [0, 1] (scaled by 255) or, where any value exceeds 1, in [0, 255]; other integers in [0, 255].
-    Anything else is a :class:`BadSourceError` naming the first frame at fault.
-    """
-    kind = arr.dtype.kind
-    if arr.dtype in (np.uint8, np.uint16, np.bool_) or len(arr) == 0:
-        return lambda frame: frame
-    if kind not in "iuf":
-        raise BadSourceError(f"{path}: pixel type {arr.dtype} is not supported; save the frames as uint8")
-    lo, hi = np.inf, -np.inf
-    chunk = max(1, (16 << 20) // max(1, arr[0].nbytes))
-    for start in range(0, len(arr), chunk):
-        block = np.asarray(arr[start : start + chunk])
-        if kind == "f":
-            finite = np.isfinite(block).reshape(len(block), -1).all(axis=1)
-            if not finite.all():
-                i = start + int(np.flatnonzero(~finite)[0])
-                raise BadSourceError(f"{path}: frame {i}: NaN or infinite pixel values; fix or drop that frame "
-                                     "and save the file again")
-        per_frame_min = block.reshape(len(block), -1).min(axis=1)
-        if kind in "iu" and (per_frame_min < 0).any():
-            i = start + int(np.flatnonzero(per_frame_min < 0)[0])
-            raise BadSourceError(f"{path}: frame {i}: negative pixel values ({block[i - start].min()}); integer "
-                                 "frames must lie in 0-255: rescale them and save the file again")
-        lo, hi = min(lo, float(per_frame_min.min())), max(hi, float(block.max()))
-    if kind in "iu":
-        if hi > 255:
-            raise BadSourceError(f"{path}: pixel values reach {hi:g}; {arr.dtype} frames must lie in 0-255 (uint16 "
-                                 "frames are 16-bit): rescale them and save the file again")
-        return lambda frame: frame.astype(np.uint8)
-    if lo < 0 or hi > 255:
-        raise BadSourceError(f"{path}: float pixel values span [{lo:g}, {hi:g}]; float frames must lie in [0, 1] or "
-                             "[0, 255]: rescale them and save the file again")
-    scale = 255.0 if hi <= 1.0 else 1.0  # one scale for the whole recording, never frame by frame
-    return lambda frame: np.clip(frame.astype(np.float64) * scale + 0.5, 0, 255).astype(np.uint8)
-
-
 # ---------------------------------------------------------------------------------------------
 
 
@@ -457,30 +283,6 @@ def source_sha256(source: Source) -> str:
     for f in source.files:
         h.update(f"{f.name}\0{sha256_file(f)}\n".encode())
     return h.hexdigest()
-
-
-def _split_lengths(total: int, boundaries: Sequence[int], max_len: int | None) -> list[int]:
-    """Episode lengths from cut points (stops), each further split into chunks of at most max_len."""
-    lengths: list[int] = []
-    start = 0
-    for stop in [*boundaries, total]:
-        if stop <= start:
-            continue
-        n = stop - start
-        if max_len:
-            lengths.extend([max_len] * (n // max_len) + ([n % max_len] if n % max_len else []))
-        else:
-            lengths.append(n)
-        start = stop
-    return lengths
-
-
-_BATCH_BYTES = 64 << 20
-
-
-def frames_per_batch(size: int) -> int:
-    """Processed frames a decoder holds before writing them out: 256, fewer where that passes 64 MiB."""
-    return max(1, min(256, _BATCH_BYTES // (size * size * 3)))
 
 
 def decode_source(source: Source, options: DecodeOptions, part_path: Path, decoder_threads: int = 1,
@@ -498,7 +300,7 @@ def decode_source(source: Source, options: DecodeOptions, part_path: Path, decod
         from data_tools.lerobot import decode_lerobot
 
         return decode_lerobot(source, options, part_path, decoder_threads, cancel)
-    meta = _Meta()
+    meta = SourceMeta()
     frames, fitter = _open_frames(source, meta, decoder_threads, options)
     seen = _write_part(frames, fitter, meta, options, source.path, part_path, cancel)
     _check_frame_count(source, meta, seen.decoded, part_path)
@@ -523,7 +325,7 @@ def decode_source(source: Source, options: DecodeOptions, part_path: Path, decod
     )
 
 
-def _open_frames(source: Source, meta: _Meta, decoder_threads: int,
+def _open_frames(source: Source, meta: SourceMeta, decoder_threads: int,
                  options: DecodeOptions) -> tuple[Iterator, VideoFrameFitter | None]:
     """The raw frames of a source (read lazily, filling ``meta``), and the fitter of a video's frames (else None)."""
     fitter: VideoFrameFitter | None = None
@@ -548,7 +350,7 @@ class _Decoded:
     original_size: tuple[int, int] | None = None  # (height, width) of the first frame before processing
 
 
-def _write_part(frames: Iterator, fitter: VideoFrameFitter | None, meta: _Meta, options: DecodeOptions,
+def _write_part(frames: Iterator, fitter: VideoFrameFitter | None, meta: SourceMeta, options: DecodeOptions,
                 where: Path, part_path: Path, cancel: threading.Event | None) -> _Decoded:
     """Stream the processed frames into the part file ``part_path``; on any error it is removed."""
     out = NpyAppender(part_path, (options.size, options.size, 3), np.uint8, fsync=False)  # a temporary
@@ -562,7 +364,7 @@ def _write_part(frames: Iterator, fitter: VideoFrameFitter | None, meta: _Meta, 
     return seen
 
 
-def _process_frames(frames: Iterator, fitter: VideoFrameFitter | None, meta: _Meta, options: DecodeOptions,
+def _process_frames(frames: Iterator, fitter: VideoFrameFitter | None, meta: SourceMeta, options: DecodeOptions,
                     where: Path, out: NpyAppender, cancel: threading.Event | None) -> _Decoded:
     """Fit every frame that ``--stride`` / ``--fps`` keeps and append them to ``out`` in batches."""
     seen = _Decoded()
@@ -593,7 +395,7 @@ def _process_frames(frames: Iterator, fitter: VideoFrameFitter | None, meta: _Me
     return seen
 
 
-def _check_frame_count(source: Source, meta: _Meta, decoded: int, part_path: Path) -> None:
+def _check_frame_count(source: Source, meta: SourceMeta, decoded: int, part_path: Path) -> None:
     """Refuse (removing the part file) a recording with no frames, or a video with fewer than its container says."""
     where = source.path
     if decoded == 0:
@@ -631,12 +433,3 @@ def _episode_lengths(kept: np.ndarray, terminals: np.ndarray | None, decoded: in
         ends = np.flatnonzero(terminals[: decoded] > 0)
         cuts = sorted({int(np.searchsorted(kept, e, side="right")) for e in ends})
     return _split_lengths(len(kept), cuts, max_len)
-
-
-def _write_sidecar(part_path: Path, sidecar: dict[str, np.ndarray], kept: np.ndarray) -> Path | None:
-    """Save the kept frames' rows of each sidecar array beside the part file; its path (None: no sidecar)."""
-    if not sidecar:
-        return None
-    sidecar_path = part_path.with_suffix(".sidecar.npz")
-    np.savez(sidecar_path, **{k: v[kept] for k, v in sidecar.items()})
-    return sidecar_path

@@ -24,7 +24,8 @@ from data_tools import ingest as ingest_mod
 from data_tools.cli import main
 from data_tools.frames import VideoFrameFitter, to_rgb
 from data_tools.ingest import ingest
-from data_tools.readers import BadSourceError, DecodeOptions, _iter_video, _Meta, natural_key
+from data_tools.readers import _iter_video, natural_key
+from data_tools.sources import BadSourceError, DecodeOptions, SourceMeta
 from vision_mscp.data import open_dataset
 from vision_mscp.data.writer import NpyAppender
 from vision_mscp.errors import UserError
@@ -36,7 +37,7 @@ def run_cli(*args: str) -> int:
 
 def read_frames_rgb(path) -> np.ndarray:
     """Every frame of one video file, RGB uint8 at native size and upright."""
-    meta, upright = _Meta(), VideoFrameFitter(None)
+    meta, upright = SourceMeta(), VideoFrameFitter(None)
     frames = [to_rgb(f) if isinstance(f, np.ndarray) else upright(f) for f in _iter_video(Path(path), meta)]
     if not frames:
         raise BadSourceError(f"{path}: the recording has zero frames")
@@ -387,7 +388,8 @@ def test_ctrl_c_stops_every_worker_and_leaves_nothing(tmp_path):
 def test_decode_source_stops_when_cancelled_and_removes_its_part(tmp_path):
     import threading
 
-    from data_tools.readers import DecodeCancelled, Source, decode_source
+    from data_tools.readers import decode_source
+    from data_tools.sources import DecodeCancelled, Source
 
     np.save(tmp_path / "a.npy", index_frames(5, size=8))
     cancel = threading.Event()

@@ -560,7 +560,7 @@ def test_export_replaces_only_an_export_of_ours(maze, tmp_path, capsys):
 
 
 def test_a_failed_export_leaves_nothing(maze, tmp_path, monkeypatch):
-    import data_tools.lerobot as lr
+    import data_tools.lerobot.writer as lr
 
     def boom(*args, **kwargs):
         raise RuntimeError("encoder died")

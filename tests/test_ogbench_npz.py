@@ -16,7 +16,7 @@ from synthetic import index_frames
 from data_tools.cli import main
 from data_tools.export import MUJOCO_QPOS_QVEL, PLACEHOLDER_KEY, export_npz
 from data_tools.ingest import ingest
-from data_tools.readers import DecodeOptions
+from data_tools.sources import DecodeOptions
 from vision_mscp.data import DatasetWriter, open_dataset
 
 MAZE = "vision_mscp/ProcgenMaze-v0"
