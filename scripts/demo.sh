@@ -4,7 +4,7 @@
 #   pretrain MSCP (value + fast and slow SCPs) -> score it with ground truth -> online
 #   fine-tuning (Eq. 12) -> evaluate on training and held-out levels -> pictures -> theory.
 # Everything lands in demo_out/. Pass --quick for a smoke run of about a minute (default: about 15 minutes
-# after the set-up on 2 CPU cores). The demo is small: 10 maze levels, 1,500 pretraining steps of the CPU
+# after the set-up on 2 CPU cores). The demo is small: 10 maze levels, 3,000 pretraining steps of the CPU
 # recipe (configs/procgen_maze_cpu.yaml) and 8,000 online env steps of the latent update
 # (configs/online_procgen_maze_cpu.yaml); docs/benchmarks.md has what it reached and the results of the
 # 50-level experiment.
@@ -14,7 +14,7 @@ bash scripts/setup.sh
 export MUJOCO_GL="${MUJOCO_GL:-egl}"
 PY=.venv/bin
 OUT=demo_out
-STEPS=1500; LEVELS=10; EPISODES=100; ONLINE_STEPS=8000; EVAL=50
+STEPS=3000; LEVELS=10; EPISODES=100; ONLINE_STEPS=8000; EVAL=50
 if [ "${1:-}" = "--quick" ]; then STEPS=150; LEVELS=5; EPISODES=10; ONLINE_STEPS=1600; EVAL=10; fi
 rm -rf "$OUT"; mkdir -p "$OUT"
 t0=$(date +%s)
@@ -37,13 +37,13 @@ echo; echo "== 4. score pretraining with maze ground truth the training never sa
 $PY/vision-mscp eval-pretrain --run "$OUT/pretrain" --test-levels 10 --pairs 1000 --scp-pairs 100 --episodes 20
 
 echo; echo "== 5. online phase (Eq. 11-12): $ONLINE_STEPS env steps in 8 workers, the policy on the frozen pretrained trunk"
-$PY/vision-mscp online --config configs/online_procgen_maze_cpu.yaml --pretrained "$OUT/pretrain" \
+$PY/vision-mscp online --config configs/online_procgen_maze_cpu.yaml --run "$OUT/pretrain" \
   --out "$OUT/online" --set online.num_levels="$LEVELS" --set online.env_steps="$ONLINE_STEPS" \
   --set online.warmup_steps=100 --set online.eval_every=0 --set online.eval_episodes="$EVAL" \
   --set online.log_every=2000 --set online.checkpoint_every=4000 -q
 
 echo; echo "== 6. evaluate the policy: $EVAL dead-end goals on training levels and $EVAL on held-out ones"
-$PY/vision-mscp evaluate --run "$OUT/online" --episodes "$EVAL" --output "$OUT/online/evaluation.json"
+$PY/vision-mscp evaluate --run "$OUT/online" --episodes "$EVAL" --out "$OUT/online/evaluation.json"
 
 echo; echo "== 7. look at what was learned: the slow/fast SCP chain on a held-out level, and V over the maze"
 $PY/vision-mscp viz --run "$OUT/pretrain" --env vision_mscp/ProcgenMaze-v0 --level 1000000 \

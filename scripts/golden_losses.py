@@ -68,7 +68,7 @@ def record(work: Path) -> dict[str, list[dict[str, str]]]:
     for name, extra in ONLINE_RUNS.items():
         sets = [f"--set={s}" for s in [*TINY_ONLINE, *extra]]
         _run(["vision_mscp", "online", "--config", str(ROOT / "configs/online_procgen_maze_cpu.yaml"),
-              "--pretrained", str(pre), "--out", str(work / name), "-q", *sets], env)
+              "--run", str(pre), "--out", str(work / name), "-q", *sets], env)
         for log in ("metrics.csv", "eval.csv"):
             logs[f"{name}/{log}"] = _table(work / name / log)
     return logs

@@ -249,5 +249,5 @@ def test_a_preset_that_forces_the_full_update_may_train_phi_through_the_policy()
 def test_the_latent_mode_needs_a_pretrained_run(pretrained, tmp_path):
     cfg = build_online_config(ROOT / "configs/online_procgen_maze_cpu.yaml", None,
                               [*MAZE_ONLINE, f"data.path={pretrained.parent / 'ds'}"])
-    with pytest.raises(UserError, match="--pretrained"):
+    with pytest.raises(UserError, match="give --run RUN"):
         online(cfg, tmp_path / "run", progress=False)

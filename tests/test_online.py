@@ -403,7 +403,7 @@ def test_a_second_run_in_the_same_dir_needs_resume_and_the_network_is_the_pretra
         online(maze_cfg(pre, "online.env_steps=4"), tmp_path / "r", pretrained=pre, progress=False)
     with pytest.raises(UserError, match="network.value_hidden_dims"):
         maze_cfg(pre, "network.value_hidden_dims=[32]")
-    with pytest.raises(UserError, match="--pretrained"):
+    with pytest.raises(UserError, match="give --run RUN"):
         online(maze_cfg(None, "online.method=mscp"), tmp_path / "r2", progress=False)
 
 

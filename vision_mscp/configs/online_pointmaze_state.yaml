@@ -1,6 +1,6 @@
 # MSCP online phase on the state-based PointMaze (x, y, vx, vy): the fast check of the algorithm,
 # on top of a configs/pointmaze_state.yaml pretraining:
-#   vision-mscp online --config configs/online_pointmaze_state.yaml --pretrained RUN --out RUN2
+#   vision-mscp online --config configs/online_pointmaze_state.yaml --run RUN --out RUN2
 # The network, the dataset and the other agent keys come from the pretrained run.
 
 agent:

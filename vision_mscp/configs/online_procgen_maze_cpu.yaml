@@ -1,5 +1,5 @@
 # MSCP online phase at CPU scale, on top of a configs/procgen_maze_cpu.yaml pretraining:
-#   vision-mscp online --config configs/online_procgen_maze_cpu.yaml --pretrained RUN --out RUN2
+#   vision-mscp online --config configs/online_procgen_maze_cpu.yaml --run RUN --out RUN2
 #   vision-mscp online ... --set online.method=hiql        (any preset of vision_mscp/agents/presets.py)
 # The network, the dataset (data.path) and the other agent keys come from the pretrained run; this file
 # only adds the online settings. online_only (no pretraining) needs --set online.update=full.

@@ -6,12 +6,12 @@
 and :func:`vision_mscp.training.loop.run_loop` (shared with pretraining) logs, evaluates and
 checkpoints on the schedule, and stops on a signal or at online.max_seconds.
 
-``vision-mscp online --config configs/NAME.yaml --pretrained RUN --out RUN2 [--resume] [--set k=v]``
+``vision-mscp online --config configs/NAME.yaml --run RUN --out RUN2 [--resume] [--set k=v]``
 
 The run's config is the pretrained run's (network, data, agent), with the online YAML and ``--set``
 on top; the network must stay the pretrained one. ``online.method`` picks the method preset
 (``vision_mscp.agents.presets``): every method runs this same loop. ``online_only`` needs no
-``--pretrained`` (given one, it only borrows its config); ``oracle_hiql`` reads the dataset's true
+``--run`` (given one, it only borrows its config); ``oracle_hiql`` reads the dataset's true
 actions and never steps the env (its clock of env steps only paces updates and evaluations).
 
 The run directory holds ``config.yaml``, ``online_run.json`` (the pretrained run used),
@@ -120,7 +120,7 @@ def build_online_config(
     if diff:
         raise UserError(
             f"{source}: network.{diff[0]} ({got[diff[0]]}) differs from the pretrained model's ({want[diff[0]]}); "
-            "the network is fixed by --pretrained: remove the key or match it"
+            "the network is fixed by --run (the pretrained run): remove the key or match it"
         )
     if cfg.data.observations != base_cfg.data.observations:
         raise UserError(f"{source}: data.observations must stay {base_cfg.data.observations!r} (the pretrained model's)")
@@ -471,7 +471,7 @@ def online(
     if resume and pretrained is None and info_path.exists():
         pretrained = json.loads(info_path.read_text()).get("pretrained")
     if pretrained is None and spec.use_pretrained and spec.policy_data == "online":
-        raise UserError(f"online.method={o.method} fine-tunes a pretrained agent: give --pretrained RUN "
+        raise UserError(f"online.method={o.method} fine-tunes a pretrained agent: give --run RUN "
                         "(only online_only and oracle_hiql start without one)")
 
     run = build_online_run(cfg, run_dir, pretrained)  # agent, data, env, replay; every input checked
@@ -519,7 +519,7 @@ def build_online_run(cfg: RunConfig, run_dir: Path, pretrained: str | os.PathLik
     action_shape = () if hasattr(action_space, "n") else tuple(action_space.shape)
     if latent_mode and (blob is None or not spec.use_pretrained or not spec.collect_online):
         raise UserError(f"online.update=latent trains on a frozen pretrained trunk: online.method={o.method} "
-                        "needs online.update=full" + ("" if blob is not None else " (or give --pretrained RUN)"))
+                        "needs online.update=full" + ("" if blob is not None else " (or give --run RUN)"))
     latent = LatentReplay(o.replay_capacity, seed=seed * 1000 + 31) if latent_mode else None
     replay = ReplayBuffer(
         (o.max_episode_steps + 1 if latent_mode and o.max_episode_steps else o.replay_capacity), obs_shape,
