@@ -45,8 +45,8 @@ agent:
   fast_coef: 7.0                  # C_f = 7 for the mazes of Tables 4-5 (online phase)
 
 train:
-  steps: 3000                     # ~30 minutes: 0.6 s a step over 20 steps on one thread of an EPYC with bf16, beside other
-                                  # jobs (not a full run; fp32 CPUs are slower, ~1.6x); a whole 64x64 frame, no crop
+  steps: 3000                     # 23 minutes on 2 cores of an EPYC with bf16 (2.2 steps/s; fp32 CPUs ~1.6x slower);
+                                  # a whole 64x64 frame, no crop. Its value is weak (docs/benchmarks.md, PointMaze)
   batch_size: 64                  # as configs/procgen_maze_cpu.yaml
   seed: 0
   device: auto                    # cpu here; a GPU if present
