@@ -17,14 +17,14 @@ _ACTIONS = {"finished": "finished, skip", "resumable": "resume", "partial": "res
 
 def cmd_experiment(args) -> int:
     """Run, resume, dry-run or only report the experiment of ``args``; the exit code."""
-    from vision_mscp.experiments import load_experiment, parse_seeds, plan_jobs, read_manifest, write_report
-    from vision_mscp.experiments.runner import _legacy_experiment
+    from vision_mscp.experiments import load_experiment, parse_seeds, plan_jobs, write_report
+    from vision_mscp.experiments.runner import is_experiment_folder
     from vision_mscp.experiments.spec import MANIFEST_FILE, _load_records
 
     exp = load_experiment(args.experiment)
     out = Path(args.out).resolve()
     if args.report_only:
-        if not out.is_dir() or (read_manifest(out) is None and not _legacy_experiment(out)):
+        if not is_experiment_folder(out):
             raise UserError(f"{out}: not a vision-mscp experiment folder (no {MANIFEST_FILE}); --report-only rewrites "
                             "the report of a folder an experiment ran in (nothing was written)")
         seeds = parse_seeds(args.seeds) if args.seeds else _load_records(out).get("seeds", [])

@@ -25,7 +25,7 @@ shaded std over seeds).
 
 ``DIR/manifest.json`` records the output folders the runner started jobs in: the only folders it
 ever deletes. A ``DIR`` that is neither new, nor empty, nor an experiment (its manifest, or the
-``experiment.yaml`` and ``jobs.json`` of an earlier runner) is refused before anything is written.
+``experiment.yaml`` and ``jobs.json``) is refused before anything is written.
 
 Resume: running the same command again skips finished jobs, continues a job that left a checkpoint
 (``--resume``) and restarts one that left only a partial folder of its own; a partial folder the

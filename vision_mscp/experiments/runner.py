@@ -151,10 +151,15 @@ def read_manifest(out: Path) -> dict[str, Any] | None:
     return data
 
 
-def _legacy_experiment(out: Path) -> bool:
-    """An experiment folder of a runner that kept no manifest: its ``experiment.yaml`` and ``jobs.json``."""
+def _manifestless_experiment(out: Path) -> bool:
+    """An experiment folder without ``manifest.json``: its ``experiment.yaml`` and ``jobs.json`` say it is one."""
     records = _read_json(out / JOBS_FILE)
     return (out / EXPERIMENT_FILE).is_file() and records is not None and isinstance(records.get("jobs"), dict)
+
+
+def is_experiment_folder(out: Path) -> bool:
+    """Whether ``out`` is a folder an experiment ran in (its manifest, or its experiment.yaml and jobs.json)."""
+    return Path(out).is_dir() and (read_manifest(out) is not None or _manifestless_experiment(out))
 
 
 def check_experiment_dir(out: Path) -> None:
@@ -164,7 +169,7 @@ def check_experiment_dir(out: Path) -> None:
         return
     if not out.is_dir():
         raise UserError(f"{out}: is a file, not an experiment folder; choose another --out (nothing was touched)")
-    if read_manifest(out) is not None or _legacy_experiment(out) or not [e for e in out.iterdir() if e.name != LOCK_FILE]:
+    if is_experiment_folder(out) or not [e for e in out.iterdir() if e.name != LOCK_FILE]:
         return
     raise UserError(f"{out}: not empty and not a vision-mscp experiment folder (no {MANIFEST_FILE}); choose a new "
                     "or empty --out, or the folder of the experiment to resume (nothing was touched)")
@@ -178,13 +183,13 @@ def _relative(out: Path, path: Path) -> str | None:
 
 
 def prepare_manifest(out: Path, plan: Sequence[Job]) -> dict[str, Any]:
-    """Read ``DIR/manifest.json``, or start it: empty in a new folder; in an experiment folder of a
-    runner without a manifest, the output folders of the jobs its ``jobs.json`` says it started."""
+    """Read ``DIR/manifest.json``, or start it: empty in a new folder; in an experiment folder without
+    a manifest, the output folders of the jobs its ``jobs.json`` says were started."""
     manifest = read_manifest(out)
     if manifest is not None:
         return manifest
     wrote: list[str] = []
-    if _legacy_experiment(out):
+    if _manifestless_experiment(out):
         started = {name for name, rec in _load_records(out)["jobs"].items()
                    if isinstance(rec, dict) and int(rec.get("attempts", 0) or 0) > 0}
         wrote = sorted({rel for j in plan if j.name in started and j.kind != "eval_pretrain"
