@@ -65,9 +65,12 @@ def _online_policy(run: Path, agent: Any, device: str) -> ActFn | None:
 POLICY_LOADERS.append(_online_policy)
 
 
-def _load_agent(run: str, device: str) -> tuple[Any, Any]:
+def _load_agent(run: str, device: str) -> tuple[Any, Any, str]:
+    """(agent, config, the torch device it was loaded on) of a run; ``device`` "auto": cuda if present, else cpu."""
+    from vision_mscp.runtime import resolve_device
     from vision_mscp.training.pretrain import load_pretrained
 
+    device = str(resolve_device(device))
     if not Path(run).is_dir():
         raise UserError(f"--run {run}: no such run directory; give the --out directory of 'vision-mscp pretrain' or 'online'")
     loaded = _load_online(run, device)
@@ -77,7 +80,7 @@ def _load_agent(run: str, device: str) -> tuple[Any, Any]:
         agent, cfg = load_pretrained(run, device=device)
     if len(agent.obs_shape) != 3:
         raise UserError(f"--run {run}: the agent takes state vectors {agent.obs_shape}, not frames; viz needs a pixel run")
-    return agent, cfg
+    return agent, cfg, device
 
 
 def _run_dataset(cfg: Any) -> tuple[Any | None, str]:
@@ -129,10 +132,7 @@ def cmd_viz(args: argparse.Namespace) -> int:
     if args.num_neighbours < 1 or args.max_steps < 0:
         raise UserError("viz: --num-neighbours must be >= 1 and --max-steps >= 0")
     _inference_setup(args.seed)
-    from vision_mscp.runtime import resolve_device
-
-    args.device = str(resolve_device(args.device))  # "auto": cuda if present, else cpu
-    agent, cfg = _load_agent(args.run, args.device)
+    agent, cfg, device = _load_agent(args.run, args.device)
     world = _world(args, int(agent.obs_shape[0]), cfg)
     if tuple(world.frame_shape) != tuple(agent.obs_shape):
         raise UserError(f"--env {args.env}: renders {world.frame_shape} frames, the run was trained on {agent.obs_shape}")
@@ -143,7 +143,7 @@ def cmd_viz(args: argparse.Namespace) -> int:
         source = dataset_candidates(dataset, world, args.max_candidates, args.seed)
     else:
         source = world.candidates
-    transition = _transition(Path(args.run), agent, world, args.device, args.temperature)
+    transition = _transition(Path(args.run), agent, world, device, args.temperature)
     ro = rollout(agent, world, transition, source=source, k=args.num_neighbours, max_steps=args.max_steps,
                  temperature=args.temperature, horizon=cfg.agent.slow_horizon)
     d = ro.series("true_distance")
@@ -240,10 +240,7 @@ def cmd_value_map(args: argparse.Namespace) -> int:
 
     _check_suffix(args.png, ".png", "--png")
     _inference_setup(0)
-    from vision_mscp.runtime import resolve_device
-
-    args.device = str(resolve_device(args.device))  # "auto": cuda if present, else cpu
-    agent, cfg = _load_agent(args.run, args.device)
+    agent, cfg, _ = _load_agent(args.run, args.device)
     world = _world(args, int(agent.obs_shape[0]), cfg)
     vmap = figures.value_map_figure(world, figures.value_map(world, figures.agent_value_fn(agent)), args.png)
     if args.json:
