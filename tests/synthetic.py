@@ -1,4 +1,5 @@
-"""Synthetic recordings for tests: smooth frames (so video codecs keep them) and index-coded frames."""
+"""Shared test helpers: synthetic recordings (smooth frames, so video codecs keep them, and index-coded frames),
+and running the data-tools command line in-process."""
 
 from __future__ import annotations
 
@@ -71,3 +72,21 @@ def write_image_folder(folder: Path, frames_rgb: np.ndarray, ext: str = "png", p
 def tree_bytes(root: Path) -> dict[str, bytes]:
     """Every file under root with its bytes (to prove a folder was left byte-identical)."""
     return {str(p.relative_to(root)): p.read_bytes() for p in sorted(Path(root).rglob("*")) if p.is_file()}
+
+
+def run_data_tools(*args) -> int:
+    """``data-tools ARGS`` in this process (paths may be Path objects); its exit status."""
+    from data_tools.cli import main
+
+    return main([str(a) for a in args])
+
+
+def expect_data_tools_error(capsys, args, *needles) -> str:
+    """Run ``data-tools ARGS``: it must fail with exactly one ``error:`` line on stderr holding every needle."""
+    rc = run_data_tools(*args)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc != 0
+    assert len(err) == 1 and err[0].startswith("error: "), err
+    for n in needles:
+        assert n in err[0], err[0]
+    return err[0]

@@ -10,6 +10,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from synthetic import expect_data_tools_error as expect_cli_error
 from synthetic import (
     frame_index,
     index_frames,
@@ -19,9 +20,9 @@ from synthetic import (
     write_image_folder,
     write_video,
 )
+from synthetic import run_data_tools as run_cli
 
 from data_tools import ingest as ingest_mod
-from data_tools.cli import main
 from data_tools.frames import VideoFrameFitter, to_rgb
 from data_tools.ingest import ingest
 from data_tools.readers import _iter_video, natural_key
@@ -29,10 +30,6 @@ from data_tools.sources import BadSourceError, DecodeOptions, SourceMeta
 from vision_mscp.data import open_dataset
 from vision_mscp.data.writer import NpyAppender
 from vision_mscp.errors import UserError
-
-
-def run_cli(*args: str) -> int:
-    return main([str(a) for a in args])
 
 
 def read_frames_rgb(path) -> np.ndarray:
@@ -415,14 +412,6 @@ def test_ingest_restores_opencv_threads(tmp_path):
 # ---------------------------------------------------------------- bad input: one line, non-zero exit, nothing written
 
 
-def expect_cli_error(capsys, args, *needles):
-    rc = run_cli(*args)
-    err = capsys.readouterr().err.strip().splitlines()
-    assert rc != 0
-    assert len(err) == 1 and err[0].startswith("error: "), err
-    for n in needles:
-        assert n in err[0], err[0]
-    return err[0]
 
 
 def test_bad_inputs_each_give_one_line(tmp_path, capsys):

@@ -19,9 +19,10 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+from synthetic import expect_data_tools_error as expect_cli_error
 from synthetic import psnr, tree_bytes
+from synthetic import run_data_tools as run_cli
 
-from data_tools.cli import main
 from data_tools.frames import fit_square
 from data_tools.lerobot import column_to_numpy, sidecar_name
 from vision_mscp.data import open_dataset
@@ -47,18 +48,8 @@ DATA_FILES = [0, 0, 1]  # the data parquet file of each episode (v3.0)
 MIN_PSNR = {TOP: 39.0, WRIST: 30.0}
 
 
-def run_cli(*args) -> int:
-    return main([str(a) for a in args])
 
 
-def expect_cli_error(capsys, args, *needles) -> str:
-    rc = run_cli(*args)
-    err = capsys.readouterr().err.strip().splitlines()
-    assert rc != 0
-    assert len(err) == 1 and err[0].startswith("error: "), err
-    for n in needles:
-        assert n in err[0], err[0]
-    return err[0]
 
 
 # ---------------------------------------------------------------- fixtures in LeRobot's layouts

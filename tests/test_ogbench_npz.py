@@ -12,8 +12,8 @@ import json
 import numpy as np
 import pytest
 from synthetic import index_frames
+from synthetic import run_data_tools as run_cli
 
-from data_tools.cli import main
 from data_tools.export import MUJOCO_QPOS_QVEL, PLACEHOLDER_KEY, export_npz
 from data_tools.ingest import ingest
 from data_tools.sources import DecodeOptions
@@ -22,8 +22,6 @@ from vision_mscp.data import DatasetWriter, open_dataset
 MAZE = "vision_mscp/ProcgenMaze-v0"
 
 
-def run_cli(*args) -> int:
-    return main([str(a) for a in args])
 
 
 def need_ogbench():
