@@ -63,6 +63,20 @@ def test_every_shipped_config_loads():
     assert state.data.observations == "state" and state.agent.slow_horizon == 25
 
 
+def test_every_shipped_experiment_loads_with_its_overrides():
+    from vision_mscp.experiments import load_experiment
+
+    names = {}
+    for path in sorted((CONFIGS / "experiments").glob("*.yaml")):
+        exp = load_experiment(path)
+        load_config(exp.pretrain_config, list(exp.pretrain_set)).validate()
+        online = load_config(exp.online_config, list(exp.online_set))
+        online.validate()
+        names[exp.name] = online.online.env_id
+    assert names["pointmaze_state"] == "vision_mscp/PointMaze-Medium-v0"
+    assert names["pointmaze_state_large"] == "vision_mscp/PointMaze-Large-v0"
+
+
 def test_shipped_configs_load_and_have_expected_values():
     tiny = load_config(CONFIGS / "tiny_cpu.yaml")
     assert tiny.network.pixel_encoder == "impala_small" and tiny.train.batch_size <= 32

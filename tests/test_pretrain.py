@@ -155,7 +155,8 @@ def test_state_observations_from_the_sidecar(tmp_path):
     cfg = load_config(ROOT / "configs/pointmaze_state.yaml",
                       [f"data.path={tmp_path / 'pm'}", "train.steps=30", "train.batch_size=16", "train.log_every=10",
                        "network.goal_rep_mlp_dims=[32]", "network.value_hidden_dims=[32]",
-                       "network.scp_hidden_dims=[32]", "agent.slow_horizon=5", "agent.lr=1e-3"])
+                       "network.scp_hidden_dims=[32]", "agent.slow_horizon=5", "agent.lr=1e-3",
+                       "agent.value_init=0"])  # from -100 the loss needs more than 30 steps to fall
     s = pretrain(cfg, tmp_path / "run", progress=False)
     assert s["finished"]
     agent, _ = load_pretrained(tmp_path / "run")

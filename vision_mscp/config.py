@@ -81,6 +81,12 @@ class NetworkConfig:
     """Run the CNNs in torch.channels_last memory layout (same numbers, ~1.9x faster on CPU)."""
     mlp_encoder_dims: tuple[int, ...] = ()
     """State vectors only: hidden sizes of the value-state and planner encoders (empty = raw input)."""
+    value_state_dims: int = 0
+    """State vectors only, not in the paper: the value, phi and the SCPs see the first N entries of each state
+    (its positions: 2 on the point maze, 15 on the ant's), the policy the whole state. 0: all of it. The
+    recordings' velocities tell where the recorded path goes next, and an expectile value (tau < 1) reads
+    that as distance: on the point maze, V ranked pairs by geodesic distance at 0.65 with velocities and
+    0.86 without them (docs/benchmarks.md)."""
     goal_rep_mlp_dims: tuple[int, ...] = (512, 512, 512)
     """State vectors only: hidden sizes of the goal representation's MLP before Linear(latent_dim)."""
     latent_dim: int = 10
@@ -107,6 +113,8 @@ class NetworkConfig:
             raise ValueError(f"network.frame_crop must be >= 0, got {self.frame_crop}")
         if self.frame_pool < 1:
             raise ValueError(f"network.frame_pool must be >= 1, got {self.frame_pool}")
+        if self.value_state_dims < 0:
+            raise ValueError(f"network.value_state_dims must be >= 0, got {self.value_state_dims}")
         if self.value_num_heads < 1:
             raise ValueError(f"network.value_num_heads must be >= 1, got {self.value_num_heads}")
         for name in ("mlp_encoder_dims", "goal_rep_mlp_dims", "value_hidden_dims", "scp_hidden_dims",
@@ -150,6 +158,11 @@ class AgentConfig:
     the goal lies k >= 0 frames ahead in the same episode. The recorded path reached g in k steps, so under
     deterministic dynamics V(s, g) can be no lower (optimality tightening, He et al. 2017); the bound carries
     distances along an episode at once instead of one Polyak-delayed bootstrap at a time."""
+    value_init: float = 0.0
+    """Not in the paper: the output bias of every value head at initialisation, so V(s, g) starts near this
+    value. 0 is the references' (every goal looks one step away, and Eq. 5's bootstrap must lower far pairs one
+    Polyak-delayed step at a time); -1 / (1 - gamma) starts every goal unreachable, so that the recorded path's
+    bound (``trajectory_value_bound``) and the bootstrap raise V where the data shows a way."""
     next_frame_coef: float = 0.0
     """Not in the paper: weight of a self-supervised loss, added to the value's, in which a head over
     [enc_v(s_t) ; phi([s_{t+h} ; s_t])] must pick s_{t+1} (through enc_v) out of the batch's next frames and

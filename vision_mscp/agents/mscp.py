@@ -149,6 +149,11 @@ class MSCPAgent(GuardedOptimizers, nn.Module):
         if len(self.obs_shape) not in (1, 3):
             raise UserError(f"observations: shape {self.obs_shape} is neither (H, W, C) frames nor (D,) vectors")
         self.pixels = len(self.obs_shape) == 3
+        keep = self.net_cfg.value_state_dims
+        if keep and (self.pixels or keep > self.obs_shape[0]):
+            what = "frames" if self.pixels else f"states of {self.obs_shape[0]} entries"
+            raise UserError(f"network.value_state_dims {keep}: the observations are {what}; it keeps the first N "
+                            "entries of a state vector, so give N at most the state's size, or 0")
         self.device = torch.device(device)
         self.use_amp = bool(amp) and self.device.type == "cuda"
         self.use_cpu_bf16 = bool(cpu_bf16) and self.device.type == "cpu" and cpu_has_native_bf16()
@@ -201,13 +206,15 @@ class MSCPAgent(GuardedOptimizers, nn.Module):
 
     # ------------------------------------------------------------------ construction
 
-    def role_encoder(self, num_inputs: int, proj_dim: int, mlp_dims: Sequence[int]) -> nn.Module:
+    def role_encoder(self, num_inputs: int, proj_dim: int, mlp_dims: Sequence[int], full_state: bool = False) -> nn.Module:
         """A fresh encoder of ``num_inputs`` observations concatenated, as this agent's roles have (the network
-        config's CNN or MLP, crop and pool)."""
+        config's CNN or MLP, crop and pool). On state vectors the value's, phi's and the planners' encoders
+        see the first ``network.value_state_dims`` entries of each state; ``full_state`` (the policy's) all of them."""
         n = self.net_cfg
         return make_encoder(
             self.obs_shape, num_inputs=num_inputs, pixel_encoder=n.pixel_encoder, proj_dim=proj_dim,
             mlp_dims=mlp_dims, input_pool=n.frame_pool, input_crop=n.frame_crop,
+            state_keep_dims=0 if full_state else n.value_state_dims,
         )
 
     def _build_value(self) -> GoalConditionedValue:
@@ -217,6 +224,9 @@ class MSCPAgent(GuardedOptimizers, nn.Module):
         goal_enc = self.role_encoder(2, 0, n.goal_rep_mlp_dims)
         goal_rep = GoalRepresentation(goal_enc, n.latent_dim)
         ensemble = ValueEnsemble(state_enc.out_dim + n.latent_dim, n.value_hidden_dims, n.value_num_heads)
+        if self.cfg.value_init != 0.0:  # not in the paper: V starts at this value instead of about 0
+            for head in ensemble.heads:
+                nn.init.constant_(head.net[-1].bias, self.cfg.value_init)
         return GoalConditionedValue(state_enc, goal_rep, ensemble)
 
     def _build_planner(self) -> Planner:

@@ -151,7 +151,7 @@ class OnlineMSCP(GuardedOptimizers, nn.Module):
                 torch.manual_seed(seed)
             # online.policy_encoder: a fresh encoder of pi_l's own, or none (the value's, stop-gradient)
             self.policy_encoder: nn.Module | None = (
-                base.role_encoder(1, net.encoder_proj_dim, net.mlp_encoder_dims)
+                base.role_encoder(1, net.encoder_proj_dim, net.mlp_encoder_dims, full_state=True)
                 if self.online_cfg.policy_encoder == "own" else None
             )
             in_dim = (self.policy_encoder.out_dim if self.policy_encoder is not None else state_dim) + net.latent_dim

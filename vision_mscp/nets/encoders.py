@@ -142,22 +142,43 @@ def mlp_layers(in_dim: int, hidden_dims: Sequence[int], layer_norm: bool) -> tup
     return layers, d
 
 
-class MLPEncoder(nn.Module):
-    """An encoder for state vectors: Linear -> GELU -> LayerNorm per hidden size.
+class StateFeatures(nn.Module):
+    """The input of ``num_inputs`` state vectors concatenated (``num_inputs * obs_dim`` wide), keeping the
+    first ``keep_dims`` entries of each (its positions, dropping the velocities; 0 keeps all of it, the
+    identity). Not in the paper, which has no state inputs to choose from."""
 
-    With no hidden sizes it is the identity (``out_dim`` = ``in_dim``), which is what the
-    state-based references do for the value's state input and the planners.
-    """
-
-    def __init__(self, in_dim: int, hidden_dims: Sequence[int] = (512, 512), layer_norm: bool = True):
+    def __init__(self, obs_dim: int, num_inputs: int = 1, keep_dims: int = 0):
         super().__init__()
-        layers, self.out_dim = mlp_layers(in_dim, hidden_dims, layer_norm)
-        self.net = nn.Sequential(*layers)
-        self.in_dim = in_dim
-        init_weights(self)
+        if not 0 <= keep_dims <= obs_dim:
+            raise ValueError(f"keep_dims must be in 0..{obs_dim} (the state's size), got {keep_dims}")
+        self.obs_dim, self.num_inputs = obs_dim, num_inputs
+        self.keep_dims = keep_dims or obs_dim
+        self.out_dim = num_inputs * self.keep_dims
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.net(x)
+        if self.keep_dims == self.obs_dim:
+            return x
+        return x.unflatten(-1, (self.num_inputs, self.obs_dim))[..., : self.keep_dims].flatten(-2)
+
+
+class MLPEncoder(nn.Module):
+    """An encoder for state vectors: :class:`StateFeatures`, then Linear -> GELU -> LayerNorm per hidden size.
+
+    With no hidden sizes and every entry kept it is the identity (``out_dim`` = ``in_dim``), which is what
+    the state-based references do for the value's state input and the planners.
+    """
+
+    def __init__(self, in_dim: int, hidden_dims: Sequence[int] = (512, 512), layer_norm: bool = True,
+                 features: StateFeatures | None = None):
+        super().__init__()
+        self.features = features if features is not None else StateFeatures(in_dim)
+        layers, self.out_dim = mlp_layers(self.features.out_dim, hidden_dims, layer_norm)
+        self.net = nn.Sequential(*layers)
+        self.in_dim = in_dim
+        init_weights(self.net)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.net(self.features(x))
 
 
 class ProjectedEncoder(nn.Module):
@@ -187,6 +208,7 @@ def make_encoder(
     mlp_dims: Sequence[int] = (),
     input_pool: int = 1,
     input_crop: int = 0,
+    state_keep_dims: int = 0,
 ) -> nn.Module:
     """Build one role's encoder for ``num_inputs`` observations concatenated on the last axis.
 
@@ -198,6 +220,7 @@ def make_encoder(
         mlp_dims: hidden sizes of the MLP encoder (state vectors only; empty = identity).
         input_pool: average-pool frames by this factor before the CNN (frames only; 1 = none).
         input_crop: keep the central c x c pixels before the CNN (frames only; 0 = whole frame).
+        state_keep_dims: state vectors only, the entries of each kept (:class:`StateFeatures`; 0 = all).
 
     The result has an ``out_dim`` attribute.
     """
@@ -209,5 +232,6 @@ def make_encoder(
                          input_crop=input_crop)
         return ProjectedEncoder(trunk, proj_dim) if proj_dim > 0 else trunk
     if len(obs_shape) == 1:
-        return MLPEncoder(obs_shape[0] * num_inputs, mlp_dims)
+        features = StateFeatures(obs_shape[0], num_inputs, state_keep_dims)
+        return MLPEncoder(obs_shape[0] * num_inputs, mlp_dims, features=features)
     raise ValueError(f"observations must be (H, W, C) frames or (D,) vectors, got shape {tuple(obs_shape)}")

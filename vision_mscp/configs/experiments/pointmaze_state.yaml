@@ -1,6 +1,6 @@
-# The Table 2 comparison on the state-based PointMaze (x, y, vx, vy; no pixels): the fast check of
-# the algorithm on the CPU. Same four methods as configs/experiments/table2_cpu.yaml.
-#   vision-mscp experiment configs/experiments/pointmaze_state.yaml --seeds 3 --out runs/pointmaze_state
+# The Table 2 comparison on the state-based PointMaze-Medium (x, y, vx, vy; no pixels): the fast check
+# of the algorithm on the CPU. pointmaze_state_large.yaml is the same on PointMaze-Large.
+#   vision-mscp experiment configs/experiments/pointmaze_state.yaml --seeds 3 --jobs 2 --out runs/pointmaze_state
 # Rerun the same command to resume. Relative paths here resolve against this file's folder.
 # The evaluation split is the five fixed tasks (online.eval_goals: tasks), so the tables have one row.
 
@@ -9,18 +9,17 @@ name: pointmaze_state             # the experiment's name: the tables' rows read
 dataset:                          # collected once and shared by every seed
   # arguments of `data-tools collect` (the runner adds --format dataset --out DIR/data); the command of
   # configs/pointmaze_state.yaml's header. Or `path: DIR` for an existing dataset.
-  collect: [--env, vision_mscp/PointMaze-Medium-v0, --episodes, "300", --max-steps, "400",
-            --policy, noisy-oracle]
+  collect: [--env, vision_mscp/PointMaze-Medium-v0, --episodes, "100", --policy, navigate]
 
 pretrain:                         # Algorithm 3, once a seed, shared by the methods of that seed
   config: ../pointmaze_state.yaml # pretraining YAML (relative to this file)
-  set: [train.steps=10000]        # half of the config's 20,000: a fast check (train.seed and data.path are the runner's)
+  set: []                         # the config's 20,000 steps (train.seed and data.path are the runner's)
 
 online:                           # Algorithm 2, once a method and seed
   config: ../online_pointmaze_state.yaml  # online YAML (relative to this file)
   # a fast check: 48K env steps (6K rounds of 8 workers, 6K gradient steps of batch 256 at update ratio 1)
   set: [online.env_steps=48000, online.eval_every=16000, online.checkpoint_every=16000]
 
-methods: [mscp, hiql, mscp_no_slow, online_only]   # presets of vision_mscp/agents/presets.py
+methods: [mscp, hiql, online_only]   # presets of vision_mscp/agents/presets.py
 
 method_set: {}                    # per-method overrides, e.g. {online_only: [online.update_ratio=2.0]}

@@ -1,0 +1,25 @@
+# pointmaze_state.yaml on PointMaze-Large: the same methods, budgets and settings, the larger layout.
+#   vision-mscp experiment configs/experiments/pointmaze_state_large.yaml --seeds 3 --jobs 2 --out runs/pointmaze_state_large
+# Rerun the same command to resume. Relative paths here resolve against this file's folder.
+# The evaluation split is the five fixed tasks (online.eval_goals: tasks), so the tables have one row.
+
+name: pointmaze_state_large       # the experiment's name: the tables' rows read pointmaze_state_large-TASKS
+
+dataset:                          # collected once and shared by every seed
+  # arguments of `data-tools collect` (the runner adds --format dataset --out DIR/data); the command of
+  # configs/pointmaze_state.yaml's header. Or `path: DIR` for an existing dataset.
+  collect: [--env, vision_mscp/PointMaze-Large-v0, --episodes, "100", --policy, navigate]
+
+pretrain:                         # Algorithm 3, once a seed, shared by the methods of that seed
+  config: ../pointmaze_state.yaml # pretraining YAML (relative to this file)
+  set: []                         # the config's 20,000 steps (train.seed and data.path are the runner's)
+
+online:                           # Algorithm 2, once a method and seed
+  config: ../online_pointmaze_state.yaml  # online YAML (relative to this file)
+  # a fast check: 48K env steps (6K rounds of 8 workers, 6K gradient steps of batch 256 at update ratio 1)
+  set: [online.env_steps=48000, online.eval_every=16000, online.checkpoint_every=16000,
+        online.env_id=vision_mscp/PointMaze-Large-v0]
+
+methods: [mscp, hiql, online_only]   # presets of vision_mscp/agents/presets.py
+
+method_set: {}                    # per-method overrides, e.g. {online_only: [online.update_ratio=2.0]}
