@@ -167,9 +167,11 @@ def test_state_observations_from_the_sidecar(tmp_path):
     from vision_mscp.cli import main
 
     assert main(["eval-pretrain", "--run", str(tmp_path / "run"), "--env", "vision_mscp/PointMaze-UMaze-v0",
-                 "--pairs", "300"]) == 0
+                 "--pairs", "300", "--episodes", "5"]) == 0
     report = json.loads((tmp_path / "run" / "eval_pretrain.json").read_text())
     assert report["pairs"] > 250
+    assert report["exact_greedy_success"] == 1.0 and 0.0 <= report["value_greedy_success"] <= 1.0
+    assert len(report["value_greedy_task_success"]) == 5 and report["ceiling_protocol"]["episodes"] == 5
     assert report["euclidean_spearman_geodesic"] > 0.5  # the UMaze geodesic is mostly Euclidean-ordered
     # the command scored the run's agent on the dataset's states: the same figure, computed here
     ds = open_dataset(tmp_path / "pm")

@@ -68,3 +68,16 @@ def test_every_method_preset_has_a_label_and_a_place_in_the_tables():
 
     assert set(METHOD_LABELS) == set(PRESETS)  # a new preset without a label would sort last, unnamed
     assert METHOD_ORDER == tuple(METHOD_LABELS) and METHOD_ORDER[:4] == ("oracle_hiql", "online_only", "hiql", "mscp")
+
+
+def test_the_pretraining_table_shows_the_mujoco_mazes_scores_and_only_columns_with_figures(tmp_path):
+    d = tmp_path / "pretrain" / "seed_0"
+    d.mkdir(parents=True)
+    (d / "summary.json").write_text(json.dumps({"finished": True, "steps": 20000, "seconds": 600.0}))
+    (d / "eval_pretrain.json").write_text(json.dumps({
+        "value_spearman_geodesic": 0.967, "value_wall_spearman": 0.474, "value_greedy_success": 0.76}))
+    table = _pretrain_table(tmp_path)
+    header = table.splitlines()[0]
+    assert "wall-aware Spearman" in header and "V-greedy tasks (%)" in header
+    assert "value Spearman train" not in header and "V-greedy train (%)" not in header  # the Procgen maze's
+    assert "| 0 | yes | 20000 | 10.0 | 0.967 | 0.474 | 76 |" in table

@@ -85,8 +85,8 @@ class NetworkConfig:
     """State vectors only, not in the paper: the value, phi and the SCPs see the first N entries of each state
     (its positions: 2 on the point maze, 15 on the ant's), the policy the whole state. 0: all of it. The
     recordings' velocities tell where the recorded path goes next, and an expectile value (tau < 1) reads
-    that as distance: on the point maze, V ranked pairs by geodesic distance at 0.65 with velocities and
-    0.86 without them (docs/benchmarks.md)."""
+    that as distance: on the point maze, V ranked pairs by geodesic distance at 0.64 with velocities and
+    0.96 without them (docs/benchmarks.md). With ``online.policy_encoder=value`` the policy sees only these too."""
     goal_rep_mlp_dims: tuple[int, ...] = (512, 512, 512)
     """State vectors only: hidden sizes of the goal representation's MLP before Linear(latent_dim)."""
     latent_dim: int = 10

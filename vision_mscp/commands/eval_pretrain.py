@@ -41,7 +41,7 @@ def _cmd_eval_pretrain(args) -> int:
     baseline = MSCPAgent(agent.obs_shape, cfg.network, cfg.agent, seed=cfg.train.seed + 12345)
     baseline.eval()
     try:
-        protocol = protocol_config(cfg, seeds, distribution, args.max_steps, args.random_prob)
+        protocol = protocol_config(cfg, seeds, distribution, args.max_steps or 100, args.random_prob)
     except ValueError as e:
         raise UserError(f"{cfg.data.path}: {e}; say which levels it covers with --train-levels N") from None
     report = evaluate_pretraining(agent, cfg.agent.slow_horizon, seeds, distribution, test_levels=args.test_levels,
@@ -72,6 +72,15 @@ def _cmd_eval_state_maze(args, agent: Any, cfg: Any) -> int:
     layout = args.env.split("-")[1].lower()
     report = evaluate_state_maze(agent, dataset, training_observations(dataset, cfg.data.observations), layout,
                                  pairs=args.pairs, seed=args.seed)
+    if args.episodes > 0:
+        from vision_mscp.training.maze_ceilings import exact_scorer, lookahead_success, value_scorer
+
+        obs_type = "state" if cfg.data.observations == "state" else "pixels"
+        for name, scorer in (("value_greedy", value_scorer(agent)), ("exact_greedy", exact_scorer)):
+            r = lookahead_success(scorer, args.env, obs_type, args.episodes, seed=args.seed, max_steps=args.max_steps)
+            report[f"{name}_success"] = r["success_rate"]
+            report[f"{name}_task_success"] = r["task_success_rates"]
+        report["ceiling_protocol"] = {"episodes": args.episodes, "tasks": "1-5", "max_steps": args.max_steps or "the id's"}
     report["run"] = str(args.run)
     atomic_write_json(Path(args.run) / "eval_pretrain.json", report)
     print(json.dumps(report, indent=2) if args.json else format_report(report))
@@ -103,9 +112,11 @@ def register(subparsers) -> None:
     p.add_argument("--pairs", type=int, default=2000, help="(s, g) pairs per split for the value")
     p.add_argument("--scp-pairs", type=int, default=200, help="(s, g) pairs for the SCP metrics")
     p.add_argument("--episodes", type=int, default=50, metavar="N",
-                   help="episodes a split for the ceilings (the lookahead agents' success), 0 to skip them")
-    p.add_argument("--max-steps", type=int, default=100, metavar="T",
-                   help="time limit of a ceiling episode, as in configs/online_procgen_maze_cpu.yaml")
+                   help="episodes a split for the ceilings (the lookahead agents' success; on the MuJoCo mazes "
+                        "in all, over the fixed tasks 1-5), 0 to skip them")
+    p.add_argument("--max-steps", type=int, default=None, metavar="T",
+                   help="time limit of a ceiling episode (default: 100 on the Procgen maze, as "
+                        "configs/online_procgen_maze_cpu.yaml; the id's on the MuJoCo mazes)")
     p.add_argument("--random-prob", type=float, default=0.05, metavar="P",
                    help="probability of a random move in a ceiling episode, the references'")
     p.add_argument("--table-goals", type=int, default=8, metavar="N",

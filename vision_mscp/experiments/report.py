@@ -329,26 +329,27 @@ CEILING_COLUMNS = (("value_greedy_success", "V-greedy"), ("slow_greedy_success",
 
 
 def _pretrain_table(out: Path) -> str:
-    """One row a seed: the pretraining run, its value Spearman and the ceilings of eval-pretrain (in %)."""
-    body, ceilings = [], False
+    """One row a seed: the pretraining run, its value Spearman and the ceilings of eval-pretrain (in %).
+
+    Columns no seed has a figure for are left out: the Procgen maze's have train and test splits, the
+    MuJoCo mazes' the geodesic scores and one ceiling on the fixed tasks."""
+    scores = ("value_spearman_train", "value_spearman_test", "value_spearman_geodesic", "value_wall_spearman")
+    percents = [(f"{k}_{split}", f"{label} {split} (%)") for k, label in CEILING_COLUMNS for split in ("train", "test")]
+    percents.append(("value_greedy_success", "V-greedy tasks (%)"))
+    header = ["seed", "finished", "steps", "minutes", "value Spearman train", "value Spearman test",
+              "value Spearman geodesic", "wall-aware Spearman", *(label for _, label in percents)]
+    body = []
     for seed, d in _seed_dirs(Path(out) / "pretrain"):
         s = _read_json(d / SUMMARY_FILE) or {}
         ev = _read_json(d / PRETRAIN_EVAL_FILE) or {}
-        sp = [ev.get(k) for k in ("value_spearman_train", "value_spearman_test", "value_spearman_geodesic")]
-        ceil = [ev.get(f"{k}_{split}") for k, _ in CEILING_COLUMNS for split in ("train", "test")]
-        ceilings |= any(isinstance(v, (int, float)) for v in ceil)
         body.append([str(seed), "yes" if s.get("finished") else "no", str(s.get("steps", "–")),
                      f"{s['seconds'] / 60:.1f}" if isinstance(s.get("seconds"), (int, float)) else "–",
-                     *[f"{v:.3f}" if isinstance(v, (int, float)) else "–" for v in sp],
-                     *[f"{100 * v:.0f}" if isinstance(v, (int, float)) else "–" for v in ceil]])
+                     *[f"{ev[k]:.3f}" if isinstance(ev.get(k), (int, float)) else "–" for k in scores],
+                     *[f"{100 * ev[k]:.0f}" if isinstance(ev.get(k), (int, float)) else "–" for k, _ in percents]])
     if not body:
         return ""
-    header = ["seed", "finished", "steps", "minutes", "value Spearman train", "value Spearman test",
-              "value Spearman geodesic", *(f"{label} {split} (%)" for _, label in CEILING_COLUMNS
-                                           for split in ("train", "test"))]
-    if not ceilings:
-        header, body = header[:7], [row[:7] for row in body]
-    return _table(header, body)
+    keep = [c for c in range(len(header)) if c < 4 or any(row[c] != "–" for row in body)]
+    return _table([header[c] for c in keep], [[row[c] for c in keep] for row in body])
 
 
 #: Method pairs whose success difference the report gives with a 95% interval (the paper's ordering).

@@ -304,6 +304,12 @@ def format_report(r: dict[str, Any]) -> str:
             lines.append(f"does V see walls? Spearman vs -geodesic distance among pairs of equal Euclidean distance "
                          f"({r['wall_bin_width']:g}-unit bins): {r['value_wall_spearman']:.3f} (0 wall-blind, 1 exact; "
                          f"the Euclidean baseline: {r['euclidean_wall_spearman']:.3f})")
+        if "value_greedy_success" in r:
+            tasks = lambda key: " ".join("-" if x is None else f"{100 * x:.0f}" for x in r[key])  # noqa: E731
+            lines.append(f"ceiling, walking cell by cell to the neighbour of highest V ({r['ceiling_protocol']['episodes']} "
+                         f"episodes on tasks 1-5): {100 * r['value_greedy_success']:.0f}% (per task: "
+                         f"{tasks('value_greedy_task_success')}); by the exact distance: "
+                         f"{100 * r['exact_greedy_success']:.0f}%")
         return "\n".join(lines)
     lines = [
         f"value Spearman vs -true distance: train {r['value_spearman_train']:.3f}  test {r['value_spearman_test']:.3f}"

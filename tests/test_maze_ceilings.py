@@ -1,0 +1,53 @@
+"""The MuJoCo mazes' value ceiling: the cell-by-cell walker reaches the fixed tasks by the exact distance."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from vision_mscp.envs.maze_layouts import maze_layout
+from vision_mscp.training.maze_ceilings import exact_scorer, free_neighbours, lookahead_success, value_scorer
+
+
+def test_free_neighbours_are_the_free_cells_one_step_away():
+    maze = maze_layout("umaze")
+    for cell in maze.free_cells():
+        got = free_neighbours(maze, cell)
+        assert all(maze.is_free(c) and abs(c[0] - cell[0]) + abs(c[1] - cell[1]) == 1 for c in got)
+        assert len(got) == sum(maze.is_free((cell[0] + di, cell[1] + dj))
+                               for di, dj in ((1, 0), (-1, 0), (0, 1), (0, -1)))
+
+
+@pytest.mark.parametrize("layout", ["Medium", "Large"])
+def test_the_exact_distance_reaches_every_fixed_task(layout):
+    r = lookahead_success(exact_scorer, f"vision_mscp/PointMaze-{layout}-v0", "state", episodes=5)
+    assert r["success_rate"] == 1.0 and r["task_success_rates"] == [1.0] * 5
+    assert r["mean_steps"] > 50  # it walked there: the tasks' goals are several cells away
+
+
+def test_a_value_that_points_away_never_arrives_and_a_time_limit_holds():
+    away = lambda env, cells, goal: -exact_scorer(env, cells, goal)  # noqa: E731
+    r = lookahead_success(away, "vision_mscp/PointMaze-Medium-v0", "state", episodes=5, max_steps=300)
+    assert r["success_rate"] == 0.0 and r["mean_steps"] is None
+
+
+class _GeodesicAgent:
+    """V(x, g) = minus the geodesic distance between the states' positions, as an agent's ``value``."""
+
+    def __init__(self, layout: str):
+        self.maze = maze_layout(layout)
+        self.calls: list[tuple[np.ndarray, np.ndarray]] = []
+
+    def value(self, obs, goals):
+        self.calls.append((np.asarray(obs), np.asarray(goals)))
+        return torch.tensor([-self.maze.geodesic_distance(s[:2], g[:2]) for s, g in zip(obs, goals, strict=True)])
+
+
+def test_the_value_scorer_asks_v_of_the_neighbours_at_rest_against_the_envs_goal():
+    agent = _GeodesicAgent("medium")
+    r = lookahead_success(value_scorer(agent), "vision_mscp/PointMaze-Medium-v0", "state", episodes=5)
+    assert r["success_rate"] == 1.0
+    obs, goals = agent.calls[0]
+    assert obs.shape[1] == 4 and np.all(obs[:, 2:] == 0)  # candidate states: cell centres, at rest
+    assert np.all(goals == goals[0]) and np.all(goals[:, 2:] == 0)  # the env's goal, the same for each

@@ -1,0 +1,118 @@
+"""The MuJoCo mazes' value ceiling: walk up V from cell to cell with the scripted waypoint controller.
+
+The Procgen maze's ceilings (:mod:`vision_mscp.training.ceilings`) move one grid step at a time. In the
+MuJoCo mazes a move is a walk, so the agent here decides per cell: in cell c it scores each free
+neighbouring cell n by V(x_n, g), where x_n is the observation with the robot at rest at n's centre
+(the canonical state, or the frame rendered there) and g the env's goal observation; the waypoint
+controller (:class:`~vision_mscp.envs.waypoints.WaypointController`) then walks to the best one's
+centre, and the agent decides again once there (or after ``leg_steps``). In the goal's cell the
+controller walks to the goal itself. Success is the env's, within its time limit, on the fixed tasks.
+
+The agent knows the maze's cells and how to walk between neighbouring ones, and nothing else of the
+truth: a value with local maxima traps it, as greedy descent on the pixel maze. Scored with minus the
+BFS distance (``exact_greedy``) it reaches every task, the yardstick beside ``value_greedy``.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from vision_mscp.envs.maze_layouts import Cell
+
+#: scores the candidate cells for the env's current goal: (env, cells, goal observation) -> (N,) scores
+CellScorer = Callable[[Any, list[Cell], np.ndarray], np.ndarray]
+
+
+def free_neighbours(maze: Any, cell: Cell) -> list[Cell]:
+    """The free cells one grid step from ``cell``."""
+    i, j = cell
+    return [c for c in ((i - 1, j), (i + 1, j), (i, j - 1), (i, j + 1)) if maze.is_free(c)]
+
+
+def value_scorer(agent: Any) -> CellScorer:
+    """V(x_n, g) of ``agent`` (an :class:`~vision_mscp.agents.mscp.MSCPAgent`) for each candidate cell n."""
+
+    def score(env: Any, cells: list[Cell], goal_obs: np.ndarray) -> np.ndarray:
+        centres = [env.maze.cell_to_xy(c) for c in cells]
+        if env.obs_type == "state":
+            obs = np.stack([env.canonical_state(xy) for xy in centres])
+        else:
+            obs = np.stack([env.render_at(xy) for xy in centres])
+        goals = np.repeat(np.asarray(goal_obs)[None], len(cells), axis=0)
+        return agent.value(obs, goals).float().cpu().numpy()
+
+    return score
+
+
+def exact_scorer(env: Any, cells: list[Cell], goal_obs: np.ndarray) -> np.ndarray:
+    """Minus the BFS distance of each candidate cell to the goal's cell: the exact value's order."""
+    dist = env.goal_bfs_distances
+    return np.array([-dist[c] if dist[c] >= 0 else -np.inf for c in cells], dtype=np.float64)
+
+
+def lookahead_success(
+    scorer: CellScorer,
+    env_id: str,
+    obs_type: str,
+    episodes: int = 50,
+    seed: int = 0,
+    max_steps: int | None = None,
+    leg_steps: int = 100,
+) -> dict[str, Any]:
+    """Success of the cell-by-cell walker that follows ``scorer`` on the fixed tasks 1..5 (in turn).
+
+    ``max_steps``: the episode's time limit (None: the id's). ``leg_steps``: steps of walking toward one
+    chosen cell before the walker decides again, so a controller that cannot reach it does not stall.
+    Returns ``success_rate``, ``episodes``, ``mean_steps`` of the successful episodes,
+    ``task_success_rates`` (tasks 1..5) and ``seconds``.
+    """
+    import gymnasium as gym
+
+    import vision_mscp.envs  # noqa: F401  (registers the ids)
+    from vision_mscp.envs.waypoints import WaypointController
+
+    t0 = time.perf_counter()
+    kwargs: dict[str, Any] = {"obs_type": obs_type}
+    if max_steps:
+        kwargs["max_episode_steps"] = max_steps
+    env = gym.make(env_id, **kwargs)
+    base = env.unwrapped
+    walker = WaypointController(base)
+    successes, steps_to_goal, per_task = 0, [], np.zeros((2, 5), dtype=np.int64)
+    try:
+        for e in range(episodes):
+            obs, _ = env.reset(seed=seed + e, options={"task_id": 1 + e % 5})
+            walker.reset()
+            target: Cell | None = None
+            leg, t, done, success = 0, 0, False, False
+            while not done:
+                cell = base.maze.xy_to_cell(base.agent_xy)
+                if cell == base.goal_cell:
+                    walker.reset()  # the env's goal itself
+                    target = None
+                elif base.maze.is_free(cell) and (target is None or cell == target or leg >= leg_steps):
+                    cells = free_neighbours(base.maze, cell)
+                    target = cells[int(np.argmax(scorer(base, cells, obs["goal"])))]
+                    walker.set_goal(base.maze.cell_to_xy(target))
+                    leg = 0
+                obs, _, terminated, truncated, info = env.step(walker())
+                leg, t = leg + 1, t + 1
+                success = bool(info["success"])
+                done = terminated or truncated or success
+            successes += success
+            per_task[:, e % 5] += (success, 1)
+            if success:
+                steps_to_goal.append(t)
+    finally:
+        env.close()
+    return {
+        "success_rate": successes / max(episodes, 1),
+        "episodes": episodes,
+        "mean_steps": float(np.mean(steps_to_goal)) if steps_to_goal else None,
+        "task_success_rates": [float(k / n) if n else None for k, n in per_task.T],
+        "seconds": round(time.perf_counter() - t0, 2),
+    }
