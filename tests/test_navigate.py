@@ -148,7 +148,9 @@ def test_pointmaze_configs_pretrain_on_navigate_data(navigate_dataset, tmp_path,
     assert agent.obs_shape == obs_shape
     from vision_mscp.cli import main
 
-    assert main(["eval-pretrain", "--run", str(tmp_path / "run"), "--env", MEDIUM, "--pairs", "200", "--json"]) == 0
+    assert main(["eval-pretrain", "--run", str(tmp_path / "run"), "--env", MEDIUM, "--pairs", "200", "--episodes", "2",
+                 "--json"]) == 0
     report = json.loads((tmp_path / "run" / "eval_pretrain.json").read_text())
     assert report["layout"] == "medium" and report["pairs"] == 200
-    assert {"value_spearman_geodesic", "value_wall_spearman", "euclidean_wall_spearman"} <= report.keys()
+    assert {"value_spearman_geodesic", "value_wall_spearman", "euclidean_wall_spearman", "value_greedy_success",
+            "exact_greedy_success"} <= report.keys()

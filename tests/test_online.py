@@ -536,3 +536,27 @@ def test_resume_of_a_finished_run_says_so_and_keeps_its_summary(maze, tmp_path, 
     out = capsys.readouterr().out.strip().splitlines()
     assert len(out) == 1 and "already finished at 4 env steps; nothing to do" in out[0], out
     assert digests() == before
+
+
+def test_state_antmaze_configs_pretrain_and_fine_tune_on_navigate_data(tmp_path):
+    ds = tmp_path / "am"
+    collect(CollectConfig(env="vision_mscp/AntMaze-UMaze-v0", episodes=2, max_steps=20, frame_size=16,
+                          policy="navigate"), ds, fmt="dataset", progress=False)
+    assert open_dataset(ds).sidecar("state").shape[1] == 29
+    pre = tmp_path / "pre"
+    cfg = load_config(ROOT / "configs/antmaze_state.yaml",
+                      [f"data.path={ds}", "train.steps=2", "train.batch_size=8", "train.device=cpu",
+                       "network.goal_rep_mlp_dims=[16]", "network.value_hidden_dims=[16]",
+                       "network.scp_hidden_dims=[16]", "network.policy_hidden_dims=[16]", "agent.slow_horizon=3"])
+    assert cfg.network.value_state_dims == 2 and cfg.agent.value_init == -100.0
+    pretrain(cfg, pre, progress=False)
+    cfg = build_online_config(ROOT / "configs/online_antmaze_state.yaml", pre, [
+        "online.num_envs=2", "online.env_steps=24", "online.max_episode_steps=8", "online.warmup_steps=2",
+        "online.batch_size=8", "online.replay_capacity=100", "online.eval_every=0", "online.eval_episodes=2",
+        "train.device=cpu"])
+    assert cfg.online.env_id == "vision_mscp/AntMaze-UMaze-v0" and cfg.online.max_seconds == 5400
+    s = online(cfg, tmp_path / "run", pretrained=pre, progress=False)
+    assert s["finished"] and s["grad_steps"] > 0 and set(s["final_eval"]) == {"tasks"}
+    agent, _ = load_online(tmp_path / "run")
+    a = agent.act(np.zeros((2, 29), np.float32), np.ones((2, 29), np.float32), temperature=1.0)
+    assert a.shape == (2, 8) and (np.abs(a) <= 1).all()

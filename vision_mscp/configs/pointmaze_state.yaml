@@ -34,7 +34,7 @@ agent:
   value_init: -100.0            # not in the paper: V starts at -1 / (1 - gamma), every goal unreachable (the references: 0)
 
 train:
-  steps: 20000                  # a few minutes on 2 CPU cores
+  steps: 20000                  # about 10 minutes on one or two CPU cores
   batch_size: 256
   device: auto
   log_every: 500
