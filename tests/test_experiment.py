@@ -195,7 +195,7 @@ def test_report_from_fabricated_run_dirs(tmp_path):
     assert "| tiny-TRAIN | HIQL" not in md
     assert "| tiny-TRAIN | 40.0 | 60.0 ± 14.1 |" in md and "| seeds (n) | 1 | 2 |" in md
     assert "Table 3" not in md and "w/o Ã^l" not in md
-    assert "| 0 | yes | 4 | 1.0 | 0.812 | 0.654 | – |" in md
+    assert "| 0 | yes | 4 | 1.0 | 0.812 | 0.654 |\n" in md  # no geodesic column: no seed has one
     assert "`online/hiql/seed_1`" in md and "`online/online_only/seed_0`" in md  # not finished
     rows = list(csv.DictReader((out / "results.csv").open()))
     assert [(r["method"], r["seed"], r["test_success_rate"]) for r in rows] == [
