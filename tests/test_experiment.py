@@ -564,3 +564,13 @@ def test_an_experiment_of_a_runner_without_a_manifest_is_resumed(tmp_path):
     assert run_experiment(load_experiment(path), out, [0], runner=fake, cores=2, progress=False) == 0
     assert fake.names() == ["online/mscp/seed_0"] and fake.existed["online/mscp/seed_0"] is False
     assert "online/mscp/seed_0" in json.loads((out / "manifest.json").read_text())["wrote"]
+
+
+def test_the_pretraining_is_scored_in_the_env_the_online_set_names():
+    from vision_mscp.experiments import load_experiment, plan_jobs
+
+    for name, env_id in (("pointmaze_state", "vision_mscp/PointMaze-Medium-v0"),
+                         ("pointmaze_state_large", "vision_mscp/PointMaze-Large-v0")):
+        exp = load_experiment(ROOT / f"configs/experiments/{name}.yaml")
+        (job,) = [j for j in plan_jobs(exp, Path("/nonexistent"), [0]) if j.kind == "eval_pretrain"]
+        assert job.command[job.command.index("--env") + 1] == env_id

@@ -440,7 +440,9 @@ def write_report(exp: Experiment, out: Path, expected: Sequence[Job] = ()) -> li
                f"Value Spearman and ceilings from `{PRETRAIN_EVAL_FILE}` (`vision-mscp eval-pretrain`). The ceilings "
                "are success rates of agents that know the maze's one-step dynamics and walk up V, toward the slow "
                "SCP's decoded subgoal, or along the fast SCP's prediction, under the evaluation protocol: what the "
-               "pretrained parts allow before any policy is learned.", "", pre, ""]
+               "pretrained parts allow before any policy is learned. On the MuJoCo mazes the Spearman scores are "
+               "against the geodesic distance (wall-aware: within bins of equal Euclidean distance), and V-greedy "
+               "walks cell by cell to the neighbour of highest V on the fixed tasks.", "", pre, ""]
     if missing:
         rec = _load_records(out)["jobs"]
         md += ["## Not finished", ""]

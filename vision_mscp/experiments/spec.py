@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from vision_mscp.agents.presets import PRESETS, method_spec
-from vision_mscp.config import OnlineConfig
+from vision_mscp.config import OnlineConfig, parse_override
 from vision_mscp.config_files import read_yaml, resolve_config_path
 from vision_mscp.errors import UserError
 
@@ -261,7 +261,11 @@ def plan_jobs(exp: Experiment, out: Path, seeds: Sequence[int], python: str = sy
 
 
 def _online_env_id(exp: Experiment) -> str:
-    """The env the experiment's methods run in (its online YAML's ``online.env_id``)."""
+    """The env the experiment's methods run in: ``online.env_id`` of its online ``set``, else of its online YAML."""
+    for item in reversed(exp.online_set):
+        key, value = parse_override(item)
+        if key == "online.env_id":
+            return str(value)
     online = (read_yaml(exp.online_config) or {}).get("online") or {}
     return str(online.get("env_id", OnlineConfig().env_id))
 
