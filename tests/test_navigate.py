@@ -154,3 +154,16 @@ def test_pointmaze_configs_pretrain_on_navigate_data(navigate_dataset, tmp_path,
     assert report["layout"] == "medium" and report["pairs"] == 200
     assert {"value_spearman_geodesic", "value_wall_spearman", "euclidean_wall_spearman", "value_greedy_success",
             "exact_greedy_success"} <= report.keys()
+
+
+def test_eval_pretrain_in_another_layout_than_the_datasets_is_a_one_line_error(navigate_dataset, tmp_path, capsys):
+    cfg = load_config(ROOT / "configs/pointmaze_state.yaml", [f"data.path={navigate_dataset}", "train.steps=1",
+                                                               "train.batch_size=8", "train.checkpoint_every=1000"])
+    pretrain(cfg, tmp_path / "run", progress=False)
+    from vision_mscp.cli import main
+
+    code = main(["eval-pretrain", "--run", str(tmp_path / "run"), "--env", "vision_mscp/PointMaze-UMaze-v0"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code != 0 and len(err) == 1
+    assert "agent_xy positions fall outside the free cells of the umaze maze" in err[0] and "--env" in err[0]
+    assert not (tmp_path / "run" / "eval_pretrain.json").exists()

@@ -271,6 +271,10 @@ def evaluate_state_maze(agent: MSCPAgent, dataset, observations: np.ndarray, lay
     t0 = time.perf_counter()
     maze = maze_layout(layout)
     xy = np.asarray(dataset.sidecar("agent_xy"))
+    outside = sum(not maze.is_free(maze.xy_to_cell(p)) for p in xy[:: max(1, len(xy) // 2000)])
+    if outside > 0.05 * min(len(xy), 2000):
+        raise UserError(f"{dataset.root}: its agent_xy positions fall outside the free cells of the {layout} maze; "
+                        "pass the --env of the layout the dataset was recorded in")
     rng = np.random.default_rng(seed)
     i, j = rng.integers(len(xy), size=pairs), rng.integers(len(xy), size=pairs)
     cells = {}
