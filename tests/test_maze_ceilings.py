@@ -7,13 +7,13 @@ import pytest
 import torch
 
 from vision_mscp.envs.maze_layouts import maze_layout
-from vision_mscp.training.maze_ceilings import exact_scorer, free_neighbours, lookahead_success, value_scorer
+from vision_mscp.training.maze_ceilings import exact_scorer, lookahead_success, value_scorer
 
 
 def test_free_neighbours_are_the_free_cells_one_step_away():
     maze = maze_layout("umaze")
     for cell in maze.free_cells():
-        got = free_neighbours(maze, cell)
+        got = maze.free_neighbours(cell)
         assert all(maze.is_free(c) and abs(c[0] - cell[0]) + abs(c[1] - cell[1]) == 1 for c in got)
         assert len(got) == sum(maze.is_free((cell[0] + di, cell[1] + dj))
                                for di, dj in ((1, 0), (-1, 0), (0, 1), (0, -1)))

@@ -97,6 +97,11 @@ class MazeLayout:
         i, j = cell
         return 0 <= i < self.grid.shape[0] and 0 <= j < self.grid.shape[1] and self.grid[i, j] == 0
 
+    def free_neighbours(self, cell: Cell) -> list[Cell]:
+        """The free cells one grid step from ``cell`` (up, left, down, right)."""
+        i, j = cell
+        return [c for c in ((i - 1, j), (i, j - 1), (i + 1, j), (i, j + 1)) if self.is_free(c)]
+
     def free_cells(self) -> list[Cell]:
         """All free cells, in row-major order."""
         return [(int(i), int(j)) for i, j in zip(*np.nonzero(self.grid == 0), strict=True)]
@@ -128,11 +133,11 @@ class MazeLayout:
         dist[source] = 0
         queue: deque[Cell] = deque([source])
         while queue:
-            i, j = queue.popleft()
-            for ni, nj in ((i - 1, j), (i, j - 1), (i + 1, j), (i, j + 1)):
-                if self.is_free((ni, nj)) and dist[ni, nj] < 0:
-                    dist[ni, nj] = dist[i, j] + 1
-                    queue.append((ni, nj))
+            cell = queue.popleft()
+            for nxt in self.free_neighbours(cell):
+                if dist[nxt] < 0:
+                    dist[nxt] = dist[cell] + 1
+                    queue.append(nxt)
         return dist
 
     def shortest_path(self, start: Cell, goal: Cell) -> list[Cell]:
@@ -147,11 +152,10 @@ class MazeLayout:
 
     def next_cell_towards(self, cell: Cell, dist_to_goal: np.ndarray) -> Cell:
         """The neighbour of ``cell`` one BFS step closer to the goal whose distance map is given."""
-        i, j = cell
         best = cell
-        for ni, nj in ((i - 1, j), (i, j - 1), (i + 1, j), (i, j + 1)):
-            if self.is_free((ni, nj)) and 0 <= dist_to_goal[ni, nj] < dist_to_goal[best]:
-                best = (ni, nj)
+        for nxt in self.free_neighbours(cell):
+            if 0 <= dist_to_goal[nxt] < dist_to_goal[best]:
+                best = nxt
         return best
 
     def waypoints_xy(self, start_xy: np.ndarray, goal_xy: np.ndarray) -> np.ndarray:

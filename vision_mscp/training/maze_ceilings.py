@@ -27,12 +27,6 @@ from vision_mscp.envs.maze_layouts import Cell
 CellScorer = Callable[[Any, list[Cell], np.ndarray], np.ndarray]
 
 
-def free_neighbours(maze: Any, cell: Cell) -> list[Cell]:
-    """The free cells one grid step from ``cell``."""
-    i, j = cell
-    return [c for c in ((i - 1, j), (i + 1, j), (i, j - 1), (i, j + 1)) if maze.is_free(c)]
-
-
 def value_scorer(agent: Any) -> CellScorer:
     """V(x_n, g) of ``agent`` (an :class:`~vision_mscp.agents.mscp.MSCPAgent`) for each candidate cell n."""
 
@@ -82,7 +76,7 @@ def lookahead_success(
     env = gym.make(env_id, **kwargs)
     base = env.unwrapped
     walker = WaypointController(base)
-    successes, steps_to_goal, per_task = 0, [], np.zeros((2, 5), dtype=np.int64)
+    steps_to_goal, per_task = [], np.zeros((2, 5), dtype=np.int64)  # per task: successes, episodes
     try:
         for e in range(episodes):
             obs, _ = env.reset(seed=seed + e, options={"task_id": 1 + e % 5})
@@ -95,7 +89,7 @@ def lookahead_success(
                     walker.reset()  # the env's goal itself
                     target = None
                 elif base.maze.is_free(cell) and (target is None or cell == target or leg >= leg_steps):
-                    cells = free_neighbours(base.maze, cell)
+                    cells = base.maze.free_neighbours(cell)
                     target = cells[int(np.argmax(scorer(base, cells, obs["goal"])))]
                     walker.set_goal(base.maze.cell_to_xy(target))
                     leg = 0
@@ -103,14 +97,13 @@ def lookahead_success(
                 leg, t = leg + 1, t + 1
                 success = bool(info["success"])
                 done = terminated or truncated or success
-            successes += success
             per_task[:, e % 5] += (success, 1)
             if success:
                 steps_to_goal.append(t)
     finally:
         env.close()
     return {
-        "success_rate": successes / max(episodes, 1),
+        "success_rate": int(per_task[0].sum()) / max(episodes, 1),
         "episodes": episodes,
         "mean_steps": float(np.mean(steps_to_goal)) if steps_to_goal else None,
         "task_success_rates": [float(k / n) if n else None for k, n in per_task.T],
