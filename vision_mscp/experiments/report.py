@@ -408,7 +408,7 @@ def _timing_text(out: Path) -> str:
     for j in jobs.values():
         states[j.get("state", "?")] = states.get(j.get("state", "?"), 0) + 1
     counts = ", ".join(f"{v} {k}" for k, v in sorted(states.items()))
-    return (f"Jobs: {counts}. Runner wall time {wall_s / 3600:.2f} h over {len(rec['sessions'])} session(s) "
+    return (f"Jobs: {counts}. Runner wall time {wall_s / 3600:.2f} h over {len(rec['sessions'])} run(s) of the command "
             f"(jobs parallel: {', '.join(str(s.get('jobs')) for s in rec['sessions'])}); "
             f"sum of job times {job_s / 3600:.2f} h (see {JOBS_FILE}).")
 

@@ -327,9 +327,10 @@ class _Schedule:
         self.max_parallel, self.echo, self.on_finished = max_parallel, echo, on_finished
         self.by_name = {j.name: j for j in jobs}
         self.records = _load_records(out)
-        self.session: dict[str, Any] = {"started": _now(), "ended": None, "seconds": 0.0, "jobs": max_parallel}
-        self.records["sessions"].append(self.session)
-        self.t_session = time.perf_counter()
+        # jobs.json keeps one entry a run_jobs call under "sessions": its times and --jobs
+        self.call: dict[str, Any] = {"started": _now(), "ended": None, "seconds": 0.0, "jobs": max_parallel}
+        self.records["sessions"].append(self.call)
+        self.t_call = time.perf_counter()
         self.state: dict[str, str] = {}
         for j in jobs:
             self.state[j.name] = "finished" if job_status(j) == "finished" else "pending"
@@ -340,9 +341,9 @@ class _Schedule:
         self.running: dict[Future, tuple[Job, float]] = {}
 
     def save(self) -> None:
-        """Write ``jobs.json`` with this session's times."""
-        self.session["seconds"] = round(time.perf_counter() - self.t_session, 1)
-        self.session["ended"] = _now()
+        """Write ``jobs.json`` with this call's times."""
+        self.call["seconds"] = round(time.perf_counter() - self.t_call, 1)
+        self.call["ended"] = _now()
         self.records["updated"] = _now()
         atomic_write_json(self.out / JOBS_FILE, self.records)
 
