@@ -412,8 +412,6 @@ def test_ingest_restores_opencv_threads(tmp_path):
 # ---------------------------------------------------------------- bad input: one line, non-zero exit, nothing written
 
 
-
-
 def test_bad_inputs_each_give_one_line(tmp_path, capsys):
     out = tmp_path / "ds"
     corrupt = tmp_path / "corrupt.mp4"

@@ -223,10 +223,9 @@ class MSCPAgent(GuardedOptimizers, nn.Module):
         # phi: the CNN flatten goes straight to Linear(d) (no 512 layer), as in the references
         goal_enc = self.role_encoder(2, 0, n.goal_rep_mlp_dims)
         goal_rep = GoalRepresentation(goal_enc, n.latent_dim)
-        ensemble = ValueEnsemble(state_enc.out_dim + n.latent_dim, n.value_hidden_dims, n.value_num_heads)
-        if self.cfg.value_init != 0.0:  # not in the paper: V starts at this value instead of about 0
-            for head in ensemble.heads:
-                nn.init.constant_(head.net[-1].bias, self.cfg.value_init)
+        # agent.value_init, not in the paper: V starts at this value instead of about 0
+        ensemble = ValueEnsemble(state_enc.out_dim + n.latent_dim, n.value_hidden_dims, n.value_num_heads,
+                                 output_bias=self.cfg.value_init)
         return GoalConditionedValue(state_enc, goal_rep, ensemble)
 
     def _build_planner(self) -> Planner:

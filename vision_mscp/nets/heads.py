@@ -74,9 +74,14 @@ class ValueEnsemble(nn.Module):
         hidden_dims: Sequence[int] = (512, 512, 512),
         num_heads: int = 2,
         layer_norm: bool = True,
+        output_bias: float = 0.0,
     ):
+        """``output_bias``: each head's last bias at the start, so V starts near it (``agent.value_init``)."""
         super().__init__()
         self.heads = nn.ModuleList([MLP(in_dim, hidden_dims, 1, layer_norm) for _ in range(num_heads)])
+        if output_bias != 0.0:
+            for head in self.heads:
+                nn.init.constant_(head.net[-1].bias, output_bias)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return torch.stack([head(x).squeeze(-1) for head in self.heads])
