@@ -26,6 +26,13 @@ def test_the_exact_distance_reaches_every_fixed_task(layout):
     assert r["mean_steps"] > 50  # it walked there: the tasks' goals are several cells away
 
 
+def test_the_exact_distance_walks_the_ant_to_every_umaze_task():
+    # in the goal's cell the walker hands over to the env's goal without restarting the ant's gait: a restart at
+    # every step there froze the legs, and the ant stood still beside its goal (0% of the tasks)
+    r = lookahead_success(exact_scorer, "vision_mscp/AntMaze-UMaze-v0", "state", episodes=5)
+    assert r["success_rate"] == 1.0 and r["task_success_rates"] == [1.0] * 5
+
+
 def test_a_value_that_points_away_never_arrives_and_a_time_limit_holds():
     away = lambda env, cells, goal: -exact_scorer(env, cells, goal)  # noqa: E731
     r = lookahead_success(away, "vision_mscp/PointMaze-Medium-v0", "state", episodes=5, max_steps=300)

@@ -63,8 +63,12 @@ class WaypointController:
         self._goal: tuple[np.ndarray, Cell, np.ndarray] | None = None  # own goal (xy, cell, BFS map); None: the env's
 
     def reset(self) -> None:
-        """Call after each ``env.reset``: back to the env's goal."""
+        """Call after each ``env.reset``: back to the env's goal, the ant's gait from its first phase."""
         self._t = 0
+        self._goal = None
+
+    def follow_env_goal(self) -> None:
+        """Walk to the env's goal from now on, keeping the gait's phase (:meth:`reset` restarts it)."""
         self._goal = None
 
     def set_goal(self, goal_xy: np.ndarray) -> None:

@@ -86,7 +86,7 @@ def lookahead_success(
             while not done:
                 cell = base.maze.xy_to_cell(base.agent_xy)
                 if cell == base.goal_cell:
-                    walker.reset()  # the env's goal itself
+                    walker.follow_env_goal()  # the env's goal itself (a reset would freeze the ant's gait)
                     target = None
                 elif base.maze.is_free(cell) and (target is None or cell == target or leg >= leg_steps):
                     cells = base.maze.free_neighbours(cell)
