@@ -1,7 +1,9 @@
 # The paper's Table 1 comparison on the state-based AntMaze-UMaze at CPU scale (MSCP, HIQL and the online-only
 # learner; the paper's online baseline is SAC):
-# one seed, each online run capped at 1.5 hours (online.max_seconds in ../online_antmaze_state.yaml).
-#   vision-mscp experiment configs/experiments/antmaze_state.yaml --seeds 1 --jobs 1 --out runs/antmaze_state
+# one seed, each online run capped at 1.5 hours (online.max_seconds in ../online_antmaze_state.yaml; its
+# learning-curve evaluations are not counted). With --jobs 3 the three online runs share the cores side by side,
+# the same wall-clock budget each (about 1.8 hours in all on 2 cores, docs/benchmarks.md):
+#   vision-mscp experiment configs/experiments/antmaze_state.yaml --seeds 1 --jobs 3 --out runs/antmaze_state
 # For AntMaze-Medium, point the collect and online.env_id below at vision_mscp/AntMaze-Medium-v0.
 # Rerun the same command to resume. Relative paths here resolve against this file's folder.
 # The evaluation split is the five fixed tasks (online.eval_goals: tasks), so the tables have one row.
