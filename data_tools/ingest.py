@@ -366,9 +366,14 @@ def _run_jobs(jobs: list[_Job], parallel: int, decode: Callable[[_Job], SourceRe
         return
     with cf.ThreadPoolExecutor(max_workers=parallel, thread_name_prefix="ingest") as pool:
         futures = {pool.submit(decode, job): i for i, job in enumerate(jobs)}
+        pending = set(futures)
         try:
-            for fut in cf.as_completed(futures):
-                take(futures[fut], fut.result)
+            while pending:
+                # A timed wait: the kernel may hand Ctrl-C to a worker thread, and an untimed wait in this (the main)
+                # thread would then not wake to raise KeyboardInterrupt until a whole file was decoded.
+                done, pending = cf.wait(pending, timeout=0.2, return_when=cf.FIRST_COMPLETED)
+                for fut in sorted(done, key=futures.__getitem__):
+                    take(futures[fut], fut.result)
         except BaseException:
             cancel.set()
             for f in futures:
