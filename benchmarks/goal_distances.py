@@ -21,6 +21,7 @@ from value_probe import TrueDistance  # this folder's ground-truth distances
 from vision_mscp.config import load_config
 from vision_mscp.data import open_dataset
 from vision_mscp.data.sampler import GoalSampler
+from vision_mscp.training.eval_pretrain import collected_distribution
 
 BINS = (0, 4, 8, 12, 16, 20, 24, 28, 10_000)
 
@@ -58,7 +59,7 @@ def main() -> None:
 
     cfg = load_config(args.config)
     ds = open_dataset(args.data)
-    distribution = args.distribution or ((ds.info.get("extra") or {}).get("collect") or {}).get("distribution", "easy")
+    distribution = args.distribution or collected_distribution(ds) or "easy"
     report = {"data": args.data, "episodes": ds.num_episodes, "frames": ds.num_frames,
               **goal_distance_shares(ds, cfg, distribution, args.samples, args.seed)}
     print(json.dumps(report))

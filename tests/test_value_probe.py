@@ -2,28 +2,18 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from conftest import load_benchmark
 
 from data_tools.collect import CollectConfig, collect
 from vision_mscp.data import open_dataset
 from vision_mscp.envs.maze_core import generate_level, level_seeds
 from vision_mscp.training.eval_pretrain import LevelStates
-
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def load_probe():
-    spec = importlib.util.spec_from_file_location("value_probe", ROOT / "benchmarks" / "value_probe.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 @pytest.fixture(scope="module")
@@ -35,7 +25,7 @@ def maze_data(tmp_path_factory):
 
 
 def test_true_distance_is_the_maze_distance_between_the_agent_cells(maze_data):
-    probe = load_probe()
+    probe = load_benchmark("value_probe")
     ds = open_dataset(maze_data)
     truth = probe.TrueDistance(ds, "small")
     level_id, cell = np.asarray(ds.sidecar("level_id")), np.asarray(ds.sidecar("agent_cell"))
@@ -62,7 +52,7 @@ def test_a_short_run_prints_the_value_metrics(maze_data, mode, oracle, monkeypat
     Manhattan distances (hand-derived values the probe can only print if it scores V on the right pairs)."""
     from vision_mscp.agents import MSCPAgent
 
-    probe = load_probe()
+    probe = load_benchmark("value_probe")
     ds = open_dataset(maze_data)
     size, dist = ds.frame_shape[0], "small"
     seeds = [*np.unique(np.asarray(ds.sidecar("level_id")))[:10].tolist(), *level_seeds("test", 20).tolist()]

@@ -171,6 +171,11 @@ def scp_metrics(agent: MSCPAgent, levels: list[LevelStates], pairs: int, rng: np
     }
 
 
+def collected_distribution(ds: Any) -> str | None:
+    """The maze distribution that an opened dataset's ``data-tools collect`` record names, if it has one."""
+    return ((ds.info.get("extra") or {}).get("collect") or {}).get("distribution")
+
+
 def training_levels(cfg_data_path: str) -> tuple[np.ndarray | None, str | None]:
     """Level seeds and maze distribution the dataset was collected on, when it says."""
     from vision_mscp.data import open_dataset
@@ -180,8 +185,7 @@ def training_levels(cfg_data_path: str) -> tuple[np.ndarray | None, str | None]:
     except UserError:
         return None, None
     seeds = np.unique(np.asarray(ds.sidecar("level_id"))) if "level_id" in ds.sidecar_names else None
-    dist = ds.info.get("extra", {}).get("collect", {}).get("distribution")
-    return seeds, dist
+    return seeds, collected_distribution(ds)
 
 
 def evaluate_pretraining(
