@@ -38,7 +38,7 @@ import torch
 from vision_mscp.agents import MSCPAgent
 from vision_mscp.config import load_config
 from vision_mscp.data import open_dataset
-from vision_mscp.data.sampler import GoalSampler
+from vision_mscp.data.sampler import passive_goal_sampler
 from vision_mscp.envs.maze_core import WORLD_DIM, generate_level, level_seeds
 from vision_mscp.training.ceilings import ceiling_success, protocol_config, value_table_metrics
 from vision_mscp.training.eval_pretrain import LevelStates, value_metrics
@@ -105,8 +105,8 @@ def main() -> None:
     cfg = load_config(args.config, [*args.set, "agent.scp_update_every=1000000000"])
     ds = open_dataset(args.data)
     distribution = ds.info.get("extra", {}).get("collect", {}).get("distribution", "easy")
-    sampler = GoalSampler.from_dataset(ds, **cfg.goal_sampler_kwargs(), seed=cfg.train.seed,
-                                       with_previous=cfg.agent.next_frame_coef > 0)
+    sampler = passive_goal_sampler(ds.frames, ds.episodes, cfg, seed=cfg.train.seed,
+                                   with_previous=cfg.agent.next_frame_coef > 0)
     agent = MSCPAgent.from_config(cfg, obs_shape=ds.frame_shape)
     train_seeds = np.unique(np.asarray(ds.sidecar("level_id")))[:10]
     splits = {

@@ -48,6 +48,19 @@ class DataConfig:
     clipped to the episode's last frame; "truncated_geometric" (not the references'): the same law conditioned on
     landing inside the episode. With gamma 0.99 on 101-frame episodes the clipped law puts 63% of future goals on
     the last frame."""
+    frame_graph: bool = False
+    """Not in the paper: join the episodes at identical frames into one state graph (vision_mscp/data/frame_graph.py).
+    The value's recorded-path bound (``agent.trajectory_value_bound``) then uses the shortest recorded path across
+    episodes, and a goal whose frame equals the state's counts as reached. Sound where a state always renders the same
+    frame (deterministic rendered worlds); a no-op where no frame repeats. Built once at start (~3 s for 50,000 frames)."""
+    frame_graph_tolerance: float = 8.0
+    """With ``data.frame_graph``: frames whose 4x4-average-pooled pixels differ by at most this much (0-255) each are
+    one state, so lossy video (which decodes a state to slightly different bytes each time) still joins; 0: identical
+    bytes only. On the maze's H.264 recordings one state's frames differ by at most 2.5, two states' by at least 31."""
+    random_goals: Literal["dataset", "component"] = "dataset"
+    """Value goals: where the random ones come from. "dataset" (the references'): any frame; "component" (not the
+    references', needs ``data.frame_graph``): a frame joined to the state's by recorded paths, so far pairs of one scene
+    are trained as often as the scene holds them."""
     observations: str = "frames"
     """What the agent sees: "frames" (the passive pixels), or the name of a per-frame sidecar array
     such as "state" (position and velocity, recorded by data-tools collect in the MuJoCo mazes) for
@@ -60,6 +73,10 @@ class DataConfig:
         total = self.p_current + self.p_future + self.p_random
         if not np.isclose(total, 1.0):
             raise ValueError(f"data.p_current + data.p_future + data.p_random must be 1, got {total:g}")
+        if not 0.0 <= self.frame_graph_tolerance <= 255.0:
+            raise ValueError(f"data.frame_graph_tolerance must be in [0, 255], got {self.frame_graph_tolerance}")
+        if self.random_goals == "component" and not self.frame_graph:
+            raise ValueError("data.random_goals=component draws goals from the frame graph: set data.frame_graph=true")
 
 
 @dataclass

@@ -18,6 +18,10 @@ The scheme (docs/algorithm.md, "Goal relabelling"; paper Sec. 4 and Appendix C):
 * ``value_bounds``: where the value goal lies k >= 0 frames ahead in the same episode, the recorded
   path reached it in k steps, so V(s_t, g) >= -(1 - gamma^k) / (1 - gamma) under deterministic
   dynamics; elsewhere the trivial bound -1 / (1 - gamma). Used by ``agent.trajectory_value_bound``.
+  With a :class:`~vision_mscp.data.frame_graph.FrameGraph` (``data.frame_graph``, not the paper's) k is
+  the shortest recorded path across episodes through identical frames, a goal whose frame equals s_t's
+  is reached (reward 0, mask 0), and ``random_goals="component"`` draws the random value goals from the
+  frames joined to s_t's.
 
 Everything is vectorised over the batch (no Python loop per sample), reproducible from a seed,
 and never crosses an episode boundary (except the random value goals, by design).
@@ -32,6 +36,7 @@ import numpy as np
 
 from vision_mscp.config import AgentConfig, DataConfig
 from vision_mscp.data.dataset import EpisodeIndex, PassiveDataset
+from vision_mscp.data.frame_graph import FrameGraph
 
 
 @dataclass
@@ -67,6 +72,7 @@ class GoalBatch:
 
 
 FUTURE_OFFSETS = ("clipped_geometric", "truncated_geometric")
+RANDOM_GOALS = ("dataset", "component")
 
 
 def truncated_geometric(rng: np.random.Generator, p: float, limit: np.ndarray) -> np.ndarray:
@@ -97,6 +103,10 @@ class GoalSampler:
             inside the episode).
         with_previous: also gather s_{t-1} (s_t at an episode's first frame), for
             ``agent.next_frame_coef``'s contrast.
+        frame_graph: the frames' state graph (``data.frame_graph``): value bounds from the shortest
+            recorded path, and success where the goal's frame equals the state's.
+        random_goals: "dataset" (the references': any frame) or "component" (a frame of s_t's component
+            of ``frame_graph``).
     """
 
     def __init__(
@@ -111,7 +121,15 @@ class GoalSampler:
         value_n_step: int = AgentConfig.value_n_step,
         future_offset: str = DataConfig.future_offset,
         with_previous: bool = False,
+        frame_graph: FrameGraph | None = None,
+        random_goals: str = "dataset",
     ):
+        if random_goals not in RANDOM_GOALS:
+            raise ValueError(f"random_goals must be one of {RANDOM_GOALS}, got {random_goals!r}")
+        if random_goals == "component" and frame_graph is None:
+            raise ValueError("random_goals='component' needs a frame_graph")
+        if frame_graph is not None and len(frame_graph.state_of) != len(frames):
+            raise ValueError(f"the frame graph covers {len(frame_graph.state_of)} frames, the sampler has {len(frames)}")
         if future_offset not in FUTURE_OFFSETS:
             raise ValueError(f"future_offset must be one of {FUTURE_OFFSETS}, got {future_offset!r}")
         if not np.isclose(p_current + p_future + p_random, 1.0):
@@ -121,6 +139,7 @@ class GoalSampler:
         if value_n_step < 1:
             raise ValueError(f"value_n_step must be >= 1, got {value_n_step}")
         self.frames = frames
+        self.frame_graph, self.random_goals = frame_graph, random_goals
         self.value_n_step = int(value_n_step)
         self.future_offset = future_offset
         self.with_previous = bool(with_previous)
@@ -136,6 +155,8 @@ class GoalSampler:
 
     def set_episodes(self, episodes: EpisodeIndex, num_frames: int) -> None:
         """(Re)index the episodes, e.g. after a replay buffer has grown."""
+        if self.frame_graph is not None and num_frames != len(self.frame_graph.state_of):
+            raise ValueError("a sampler with a frame graph covers a fixed set of frames; build a new graph")
         self.num_frames = int(num_frames)
         self.episodes = episodes
         episode_of, self.last_of = episodes.per_frame(self.num_frames)
@@ -161,11 +182,17 @@ class GoalSampler:
         else:
             offset = np.ones(batch_size, np.int64)
         future_goal = np.minimum(idx + offset, last)
-        random_goal = rng.integers(0, self.num_frames, size=batch_size)
+        if self.random_goals == "component":
+            random_goal = self.frame_graph.same_component_frames(rng, idx)
+        else:
+            random_goal = rng.integers(0, self.num_frames, size=batch_size)
         value_goal = np.where(
             u < self.p_current, idx, np.where(u < self.p_current + self.p_future, future_goal, random_goal)
         )
+        graph_distance = None if self.frame_graph is None else self.frame_graph.distance(idx, value_goal)
         success = value_goal == idx  # index equality, not pixel equality
+        if graph_distance is not None:
+            success |= graph_distance == 0  # the goal's frame is s_t's: the same state
         masks = 1.0 - success.astype(np.float32)  # no bootstrap at the goal
         if self.value_n_step == 1:
             rewards = success.astype(np.float32) - 1.0  # 0 at the goal, else -1 (Eq. 5)
@@ -184,7 +211,10 @@ class GoalSampler:
         # The recorded path's lower bound on V(s_t, g): the goal k >= 0 frames ahead in the episode.
         ahead = value_goal - idx
         in_reach = (ahead >= 0) & (value_goal <= last)
-        value_bounds = np.where(in_reach, -(1.0 - self.gamma ** np.maximum(ahead, 0)) / (1.0 - self.gamma),
+        steps = np.where(in_reach, ahead, -1)
+        if graph_distance is not None:  # a shorter recorded path through other episodes, or one between episodes
+            steps = np.where((graph_distance >= 0) & ((steps < 0) | (graph_distance < steps)), graph_distance, steps)
+        value_bounds = np.where(steps >= 0, -(1.0 - self.gamma ** np.maximum(steps, 0)) / (1.0 - self.gamma),
                                 -1.0 / (1.0 - self.gamma)).astype(np.float32)
 
         # Planner goals: uniform over the future (t, last].
@@ -231,3 +261,12 @@ class GoalSampler:
             b.previous_idx = np.maximum(b.idx - 1, self.first_of[b.idx])
             b.previous_observations = self.gather(b.previous_idx)
         return b
+
+
+def passive_goal_sampler(frames, episodes: EpisodeIndex, cfg, seed: int | None,
+                         with_previous: bool = False) -> GoalSampler:
+    """The sampler of a run's passive data: ``cfg``'s (a RunConfig's) goal mixture, plus the frame graph and
+    its random goals when ``data.frame_graph`` is on (built here, once)."""
+    graph = FrameGraph.build(frames, episodes, cfg.data.frame_graph_tolerance) if cfg.data.frame_graph else None
+    return GoalSampler(frames, episodes, **cfg.goal_sampler_kwargs(), seed=seed, with_previous=with_previous,
+                       frame_graph=graph, random_goals=cfg.data.random_goals if graph is not None else "dataset")

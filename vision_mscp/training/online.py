@@ -51,6 +51,7 @@ from vision_mscp.config_files import read_yaml
 from vision_mscp.data import GoalSampler, open_dataset
 from vision_mscp.data.latent_replay import LatentReplay
 from vision_mscp.data.replay import ReplayBuffer
+from vision_mscp.data.sampler import passive_goal_sampler
 from vision_mscp.errors import UserError
 from vision_mscp.runtime import resolve_device, seed_everything
 from vision_mscp.training.checkpoint import (
@@ -510,8 +511,7 @@ def build_online_run(cfg: RunConfig, run_dir: Path, pretrained: str | os.PathLik
         observations = training_observations(dataset, cfg.data.observations)
         if tuple(observations.shape[1:]) != obs_shape:
             raise UserError(f"{dataset.root}: observations {observations.shape[1:]} differ from the agent's {obs_shape}")
-        offline_sampler = GoalSampler(observations, dataset.episodes, **cfg.goal_sampler_kwargs(),
-                                      seed=seed * 1000 + 17)
+        offline_sampler = passive_goal_sampler(observations, dataset.episodes, cfg, seed=seed * 1000 + 17)
         if spec.policy_data == "offline":  # the oracle: the ONLY reader of ground-truth actions
             offline_actions = np.asarray(dataset.sidecar("actions"))
 

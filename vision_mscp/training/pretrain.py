@@ -22,6 +22,7 @@ from __future__ import annotations
 import math
 import os
 import signal
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -33,6 +34,7 @@ from vision_mscp.agents.mscp import MSCPAgent
 from vision_mscp.atomic import atomic_write_json
 from vision_mscp.config import RunConfig, config_from_dict, config_to_dict, save_config
 from vision_mscp.data import GoalSampler, open_dataset
+from vision_mscp.data.sampler import passive_goal_sampler
 from vision_mscp.errors import UserError
 from vision_mscp.runtime import resolve_device, seed_everything
 from vision_mscp.training.checkpoint import (
@@ -154,12 +156,14 @@ def pretrain(
     # ---- data, agent, optimisers (all of them built before RUN is written: a failure leaves nothing)
     seed_everything(cfg.train.seed + dinfo.rank)
     try:
-        sampler = GoalSampler(
-            observations, dataset.episodes, **cfg.goal_sampler_kwargs(), seed=cfg.train.seed * 1000 + dinfo.rank,
-            with_previous=cfg.agent.next_frame_coef > 0,
-        )
+        sampler = passive_goal_sampler(observations, dataset.episodes, cfg, seed=cfg.train.seed * 1000 + dinfo.rank,
+                                       with_previous=cfg.agent.next_frame_coef > 0)
     except ValueError as exc:
         raise UserError(f"{dataset.root}: {exc}; pretraining needs episodes of two frames or more") from None
+    if sampler.frame_graph is not None and progress and dinfo.is_main:
+        g = sampler.frame_graph.summary()
+        print(f"frame graph: {g['frames']:,} frames are {g['states']:,} states in {g['components']:,} components "
+              f"(the largest {g['largest_component_states']:,} states; {g['seconds']:.1f} s)", file=sys.stderr)
     try:
         agent = MSCPAgent.from_config(cfg, observations.shape[1:], device=device)
     except ValueError as exc:
@@ -191,6 +195,8 @@ def pretrain(
     step, elapsed = run.step_count, result.elapsed
     summary = {"steps": step, "finished": step >= steps, "seconds": round(elapsed, 2),
                "last_metrics": run.metrics, "dataset": str(dataset.root), "world_size": dinfo.world_size}
+    if sampler.frame_graph is not None:
+        summary["frame_graph"] = sampler.frame_graph.summary()
     if result.stop_signal:
         summary["stopped_by"] = signal.Signals(result.stop_signal).name
     if dinfo.world_size > 1:
