@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from data_tools.collect import CollectConfig, collect
 from vision_mscp.config import load_config
@@ -164,10 +165,24 @@ def test_pretraining_trains_on_the_graphs_bounds_and_goals(maze_data, tmp_path, 
         seen.append((self.frame_graph, b))
         return b
 
+    import vision_mscp.agents.mscp as mscp_module
+
+    targets_given = []
+    original_loss = mscp_module.value_loss
+
+    def loss_spy(*args):
+        targets_given.append(args[8] if len(args) > 8 else None)
+        return original_loss(*args)
+
     monkeypatch.setattr(GoalSampler, "sample_indices", spy)
+    monkeypatch.setattr(mscp_module, "value_loss", loss_spy)
     cfg = load_config(ROOT / "configs/tiny_cpu.yaml", [*TINY, f"data.path={maze_data.root}", "train.steps=3",
-                                                        "data.frame_graph=true", "data.random_goals=component"])
+                                                        "data.frame_graph=true", "data.random_goals=component",
+                                                        "agent.trajectory_value_bound=true",
+                                                        "agent.graph_value_target=true"])
     summary = pretrain(cfg, tmp_path / "run", progress=False)
+    assert len(targets_given) >= 3 and all(t is not None and t.dtype == torch.bool for t in targets_given)
+    np.testing.assert_array_equal(targets_given[-1].cpu().numpy(), seen[-1][1].graph_known)
     assert summary["frame_graph"]["components"] == len(np.unique(np.asarray(maze_data.sidecar("level_id"))))
     graph, batch = seen[-1]
     assert graph is not None and graph.summary()["frames"] == maze_data.num_frames
@@ -176,3 +191,31 @@ def test_pretraining_trains_on_the_graphs_bounds_and_goals(maze_data, tmp_path, 
     d = graph.distance(batch.idx, batch.value_goal_idx)
     gamma = cfg.agent.discount
     np.testing.assert_allclose(batch.value_bounds[d >= 0], -(1 - gamma ** d[d >= 0]) / (1 - gamma), rtol=1e-5)
+
+
+def test_the_graph_target_replaces_an_optimistic_bootstrap_where_the_graph_knows_the_distance():
+    from vision_mscp.agents.losses import value_loss
+
+    heads, b = 2, 4
+    v = torch.full((heads, b), -1.0, requires_grad=True)
+    zeros = torch.zeros(heads, b)  # an optimistic target network: every goal looks one step away
+    rewards, masks = torch.full((b,), -1.0), torch.ones(b)
+    bounds = torch.tensor([-5.0, -5.0, -0.5, -100.0])
+    known = torch.tensor([True, False, True, False])
+    loss, _ = value_loss(v, zeros, zeros, rewards, masks, 0.99, 0.7, bounds, known)
+    loss.backward()
+    # targets: the bound where known (-5 pulls V down, -0.5 up), else max(-1 + 0.99 * 0, bound) = -1 (no gradient)
+    assert torch.all(v.grad[:, 0] > 0) and torch.all(v.grad[:, 2] < 0)
+    assert torch.all(v.grad[:, [1, 3]] == 0)
+    v.grad = None
+    loss, _ = value_loss(v, zeros, zeros, rewards, masks, 0.99, 0.7, bounds)  # the bound alone
+    loss.backward()
+    assert torch.all(v.grad[:, 0] == 0) and torch.all(v.grad[:, 2] < 0)  # a lower bound never pulls V down
+
+
+def test_the_graph_target_needs_the_graph_and_the_bound():
+    with pytest.raises(UserError, match="agent.graph_value_target .* data.frame_graph=true"):
+        load_config(None, ["agent.graph_value_target=true", "agent.trajectory_value_bound=true"])
+    cfg = load_config(None, ["agent.graph_value_target=true", "agent.trajectory_value_bound=true",
+                             "data.frame_graph=true"])
+    assert cfg.agent.graph_value_target

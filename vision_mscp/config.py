@@ -170,6 +170,11 @@ class AgentConfig:
     """The same clip for the slow and fast SCPs only (0: no clipping; negative: ``max_grad_norm``).
     The SCPs' gradients (norms of 20-150 on the CPU maze config) are larger than the value's; leaving
     them unclipped there changed the SCPs' metrics little (docs/benchmarks.md, "Pretraining quality on the CPU")."""
+    graph_value_target: bool = False
+    """Not in the paper (needs ``data.frame_graph`` and ``agent.trajectory_value_bound``): where the frame graph knows
+    the shortest recorded path d(s, g), V(s, g) regresses onto -(1 - gamma^d) / (1 - gamma) instead of Eq. 5's
+    bootstrapped target. On deterministic data that is the in-sample value Eq. 5's expectile tends to as tau -> 1,
+    reached without waiting for the Polyak-delayed bootstrap to carry it across the maze."""
     trajectory_value_bound: bool = False
     """Not in the paper: Eq. 5's target becomes max(r + gamma * mask * V'(s', g), -(1 - gamma^k) / (1 - gamma)) where
     the goal lies k >= 0 frames ahead in the same episode. The recorded path reached g in k steps, so under
@@ -405,6 +410,9 @@ class RunConfig:
         """Raise ValueError naming the dotted key of the first invalid setting."""
         for f in dataclasses.fields(self):
             getattr(self, f.name).validate()
+        if self.agent.graph_value_target and not (self.data.frame_graph and self.agent.trajectory_value_bound):
+            raise ValueError("agent.graph_value_target regresses V onto the frame graph's distances: "
+                             "set data.frame_graph=true and agent.trajectory_value_bound=true")
 
     def goal_sampler_kwargs(self) -> dict[str, Any]:
         """The goal-relabelling settings of ``GoalSampler`` and ``ReplayBuffer`` (all but the seed)."""

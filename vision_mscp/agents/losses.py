@@ -39,6 +39,7 @@ def value_loss(
     discount: float | torch.Tensor = 0.99,
     expectile: float = 0.7,
     lower_bounds: torch.Tensor | None = None,
+    bound_is_target: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """GCAF-IQL value loss (Eq. 5) for an ensemble, in the form of the HIQL reference.
 
@@ -52,6 +53,8 @@ def value_loss(
             ``rewards`` then holds the m steps' discounted sum).
         lower_bounds: optional (B,) lower bounds of V(s, g) from the recorded path (not in the paper;
             ``agent.trajectory_value_bound``): every target q becomes max(q, bound).
+        bound_is_target: optional (B,) bool (not in the paper; ``agent.graph_value_target``): where True
+            the target is the bound itself, the frame graph's shortest recorded path, instead of max(q, bound).
 
     Head i regresses to its own target q_i = r + gamma * mask * V_target_i(s'); the expectile
     weight's sign comes from adv = r + gamma * mask * min_i V_target_i(s') - mean_i V_target_i(s).
@@ -64,6 +67,9 @@ def value_loss(
     if lower_bounds is not None:  # the recorded path's bound, a deviation from Eq. 5
         bounds = lower_bounds.detach()
         q_heads, q = torch.maximum(q_heads, bounds), torch.maximum(q, bounds)
+        if bound_is_target is not None:  # the graph's distance as the target: what Eq. 5 tends to as tau -> 1
+            known = bound_is_target.detach().bool()
+            q_heads, q = torch.where(known, bounds, q_heads), torch.where(known, bounds, q)
     adv = q - v_target.mean(dim=0)
     loss = expectile_loss(q_heads - v, expectile, sign_of=adv.expand_as(v)).mean(dim=1).sum()
     v_mean = v.detach().mean(dim=0)

@@ -88,6 +88,8 @@ class TorchBatch:
     """The value target's bootstrap state (None: ``next_observations``, the one-step target's)."""
     value_bounds: torch.Tensor | None = None
     """(B,) the recorded path's lower bounds of V(s_t, g) (the sampler's ``value_bounds``), or None."""
+    graph_known: torch.Tensor | None = None
+    """(B,) bool: where ``value_bounds`` is the frame graph's shortest recorded path (the sampler's), or None."""
     previous_observations: torch.Tensor | None = None
     """s_{t-1} (s_t at an episode's start), for ``agent.next_frame_coef``; None when not sampled."""
 
@@ -282,6 +284,7 @@ class MSCPAgent(GuardedOptimizers, nn.Module):
         if discounts is None:  # a one-step batch built by hand (tests, benchmarks)
             discounts = np.full(len(batch.rewards), self.cfg.discount, np.float32)
         bounds = getattr(batch, "value_bounds", None)
+        known = getattr(batch, "graph_known", None)
         previous = getattr(batch, "previous_observations", None)
         return TorchBatch(
             observations=self.as_tensor(batch.observations, "batch.observations"),
@@ -290,6 +293,7 @@ class MSCPAgent(GuardedOptimizers, nn.Module):
                                      else self.as_tensor(value_next, "batch.value_next_observations")),
             value_discounts=vec(discounts),
             value_bounds=vec(bounds) if bounds is not None else None,
+            graph_known=torch.as_tensor(np.asarray(known, bool)).to(self.device) if known is not None else None,
             previous_observations=(self.as_tensor(previous, "batch.previous_observations")
                                    if previous is not None else None),
             value_goals=self.as_tensor(batch.value_goals, "batch.value_goals"),
@@ -399,6 +403,12 @@ class MSCPAgent(GuardedOptimizers, nn.Module):
             raise UserError("agent.trajectory_value_bound needs batches with value_bounds (GoalSampler's)")
         return tb.value_bounds
 
+    def value_graph_targets(self, tb: TorchBatch) -> torch.Tensor | None:
+        """Where ``agent.graph_value_target`` replaces Eq. 5's target by the frame graph's value (a mask), else None."""
+        if not self.cfg.graph_value_target or tb.graph_known is None:
+            return None
+        return tb.graph_known
+
     def pretrain_losses(
         self, tb: TorchBatch, with_scps: bool = True
     ) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
@@ -416,6 +426,7 @@ class MSCPAgent(GuardedOptimizers, nn.Module):
             v = v.float()
             v_loss, v_info = value_loss(
                 v, next_vt, vt, tb.rewards, tb.masks, tb.value_discounts, cfg.expectile, self.value_lower_bounds(tb),
+                self.value_graph_targets(tb),
             )
             losses = {"value_loss": v_loss}
             metrics = dict(v_info)

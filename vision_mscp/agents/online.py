@@ -102,6 +102,8 @@ def _cat(a: TorchBatch | None, b: TorchBatch | None) -> TorchBatch:
         value_discounts=torch.cat([x.value_discounts, y.value_discounts]),
         value_bounds=(torch.cat([x.value_bounds, y.value_bounds])
                       if x.value_bounds is not None and y.value_bounds is not None else None),
+        graph_known=(torch.cat([x.graph_known, y.graph_known])
+                     if x.graph_known is not None and y.graph_known is not None else None),
     )
 
 
@@ -245,7 +247,7 @@ class OnlineMSCP(GuardedOptimizers, nn.Module):
         tb = _cat(*(p[1] for p in parts)) if len(parts) == 2 else parts[0][1]
         next_vt, vt = base.value_targets(tb)  # Eq. 5's targets, as in pretraining
         v = base.value_heads(tb.observations, tb.value_goals)  # under the caller's autocast, as every online loss
-        bounds = base.value_lower_bounds(tb)
+        bounds, graph = base.value_lower_bounds(tb), base.value_graph_targets(tb)
         losses, info, start = [], {}, 0
         for name, part, expectile in parts:
             rows = slice(start, start + len(part))
@@ -253,6 +255,7 @@ class OnlineMSCP(GuardedOptimizers, nn.Module):
             loss, part_info = value_loss(
                 v[:, rows], next_vt[:, rows], vt[:, rows], tb.rewards[rows], tb.masks[rows],
                 tb.value_discounts[rows], expectile, None if bounds is None else bounds[rows],
+                None if graph is None else graph[rows],
             )
             losses.append(loss)
             info[f"value_loss_{name}"] = loss.detach()

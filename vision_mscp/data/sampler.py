@@ -59,6 +59,9 @@ class GoalBatch:
     value_bounds: np.ndarray | None = None
     """Lower bound of V(s_t, g) from the recorded path: -(1 - gamma^k) / (1 - gamma) for a goal k frames
     ahead in the same episode, else -1 / (1 - gamma)."""
+    graph_known: np.ndarray | None = None
+    """(B,) bool: where the frame graph gave the shortest recorded path to g (the bound is then its value);
+    None without a frame graph."""
     observations: np.ndarray | None = None
     next_observations: np.ndarray | None = None
     value_next_observations: np.ndarray | None = None
@@ -235,6 +238,7 @@ class GoalSampler:
             value_next_idx=value_next_idx,
             value_discounts=value_discounts,
             value_bounds=value_bounds,
+            graph_known=None if graph_distance is None else graph_distance >= 0,
         )
 
     def gather(self, idx: np.ndarray) -> np.ndarray:
