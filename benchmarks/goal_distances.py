@@ -7,7 +7,8 @@ ground-truth sidecars (``agent_cell``, ``level_id``; never used in training), an
 batch in each distance bin beside the share among uniformly random pairs of free cells of the same levels
 (each level weighted alike, as ``eval-pretrain`` draws its pairs).
 
-    .venv/bin/python benchmarks/goal_distances.py --data DATA [--config configs/procgen_maze_cpu.yaml]
+    .venv/bin/python benchmarks/goal_distances.py --data DATA [--config configs/procgen_maze_cpu.yaml] \
+        [--set data.frame_graph=true --set data.random_goals=component]
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ from value_probe import TrueDistance  # this folder's ground-truth distances
 
 from vision_mscp.config import load_config
 from vision_mscp.data import open_dataset
-from vision_mscp.data.sampler import GoalSampler
+from vision_mscp.data.sampler import passive_goal_sampler
 from vision_mscp.training.eval_pretrain import collected_distribution
 
 BINS = (0, 4, 8, 12, 16, 20, 24, 28, 10_000)
@@ -34,10 +35,7 @@ def goal_distance_shares(ds, cfg, distribution: str, samples: int = 50_000, seed
     """The shares of a batch of ``samples`` value goals per true-distance bin (same-level pairs only, so the
     shares sum to ``same_level_share``), and of uniform pairs of free cells, each level weighted alike."""
     truth = TrueDistance(ds, distribution)
-    sampler = GoalSampler.from_dataset(
-        ds, gamma=cfg.agent.discount, p_current=cfg.data.p_current, p_future=cfg.data.p_future,
-        p_random=cfg.data.p_random, future_offset=cfg.data.future_offset, seed=seed,
-    )
+    sampler = passive_goal_sampler(ds.frames, ds.episodes, cfg, seed=seed)  # the frame graph too, if set
     b = sampler.sample_indices(samples)
     d = truth(b.idx, b.value_goal_idx)
     uniform = np.mean([np.histogram(D.ravel(), bins=BINS)[0] / D.size for D in truth.dist.values()], axis=0)
@@ -52,12 +50,14 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", required=True, help="a Procgen-maze dataset with agent_cell and level_id sidecars")
     ap.add_argument("--config", default="configs/procgen_maze_cpu.yaml", help="pretraining YAML: the goal mixture")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="config override, e.g. data.frame_graph=true (repeatable)")
     ap.add_argument("--samples", type=int, default=50_000, help="value goals drawn")
     ap.add_argument("--distribution", default=None, help="maze distribution (default: the dataset's collect record)")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
 
-    cfg = load_config(args.config)
+    cfg = load_config(args.config, args.set)
     ds = open_dataset(args.data)
     distribution = args.distribution or collected_distribution(ds) or "easy"
     report = {"data": args.data, "episodes": ds.num_episodes, "frames": ds.num_frames,

@@ -219,3 +219,18 @@ def test_the_graph_target_needs_the_graph_and_the_bound():
     cfg = load_config(None, ["agent.graph_value_target=true", "agent.trajectory_value_bound=true",
                              "data.frame_graph=true"])
     assert cfg.agent.graph_value_target
+
+
+def test_the_benchmark_checks_the_graph_against_the_mazes_truth(maze_data):
+    from conftest import load_benchmark
+
+    script = load_benchmark("frame_graph")
+    graph = FrameGraph.build(maze_data.frames, maze_data.episodes, tolerance=8)
+    r = script.check_graph(maze_data, graph, TrueDistance(maze_data, "small"), pairs=3000)
+    assert r["impure_states"] == 0 and r["bound_above_truth"] == 0
+    assert r["states"] == r["true_states"] and r["components"] == r["levels"]
+    assert r["bound_equals_truth"] > 0.9
+    broken = FrameGraph.build(maze_data.frames, maze_data.episodes, tolerance=100)  # merges neighbouring cells
+    assert script.check_graph(maze_data, broken, TrueDistance(maze_data, "small"), pairs=3000)["impure_states"] > 0
+    n = script.noise_and_signal(maze_data, pairs=500)
+    assert n["same_state_max_diff"] == 0.0 and n["other_state_min_diff"] > 8  # lossless frames: no noise

@@ -56,7 +56,8 @@ class DataConfig:
     frame_graph_tolerance: float = 8.0
     """With ``data.frame_graph``: frames whose 4x4-average-pooled pixels differ by at most this much (0-255) each are
     one state, so lossy video (which decodes a state to slightly different bytes each time) still joins; 0: identical
-    bytes only. On the maze's H.264 recordings one state's frames differ by at most 2.5, two states' by at least 31."""
+    bytes only. On the maze's H.264 recordings one state's frames differ by at most 3.25, two states' by at least 31
+    (benchmarks/frame_graph.py)."""
     random_goals: Literal["dataset", "component"] = "dataset"
     """Value goals: where the random ones come from. "dataset" (the references'): any frame; "component" (not the
     references', needs ``data.frame_graph``): a frame joined to the state's by recorded paths, so far pairs of one scene
