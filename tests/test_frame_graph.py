@@ -60,6 +60,9 @@ def test_a_component_over_the_size_limit_falls_back_to_unknown():
     g = FrameGraph.build(frames_of(CROSSING), CROSSING_EPISODES, max_component_states=3)
     assert g.summary()["components_left_out"] == 1  # the joined A + B (5 states); C (2) keeps its table
     np.testing.assert_array_equal(g.distance(np.array([0, 6]), np.array([5, 7])), [UNKNOWN, 1])
+    g = FrameGraph.build(frames_of(CROSSING), CROSSING_EPISODES, max_table_entries=25)  # A + B's 5 x 5 fits, C's not
+    assert g.summary()["components_left_out"] == 1
+    np.testing.assert_array_equal(g.distance(np.array([0, 6]), np.array([5, 7])), [2, UNKNOWN])
 
 
 def test_the_sampler_bounds_cross_episode_pairs_and_counts_identical_frames_as_reached():

@@ -14,8 +14,8 @@ one directed graph, whose shortest paths are paths the recordings prove:
 
 Only frames are read: no actions, no level ids. Where no frame repeats (camera noise, continuous states)
 every episode is its own component and the graph's distance is the episode's offset, so the bound adds
-nothing there. A component whose dense distance table would exceed ``max_component_states`` states is
-left out (its pairs fall back to the episode bound).
+nothing there. A component of more than ``max_component_states`` states, or one past the tables' memory
+budget, is left out (its pairs fall back to the episode bound).
 """
 
 from __future__ import annotations
@@ -128,9 +128,11 @@ class FrameGraph:
 
     @classmethod
     def build(cls, frames, episodes: EpisodeIndex, tolerance: float = 0.0,
-              max_component_states: int = 4096) -> FrameGraph:
+              max_component_states: int = 4096, max_table_entries: int = 1 << 26) -> FrameGraph:
         """Hash ``frames`` (merging frames within ``tolerance``, see :func:`frame_state_ids`), join consecutive
-        frames of each episode, and tabulate each component's distances."""
+        frames of each episode, and tabulate each component's distances. Components over
+        ``max_component_states`` states, and those past ``max_table_entries`` table entries in all (256 MB of
+        int32), are left out: their pairs keep the episode bound."""
         t0 = time.perf_counter()
         n = len(frames)
         state_of, num_states = frame_state_ids(frames, tolerance)
@@ -149,7 +151,7 @@ class FrameGraph:
         tables, used = [], 0
         for c in range(num_components):
             k = int(counts[c])
-            if k > max_component_states:
+            if k > max_component_states or used + k * k > max_table_entries:
                 continue
             members = order[starts[c]:starts[c] + k]
             dist = shortest_path(edges[members][:, members], unweighted=True, directed=True)
