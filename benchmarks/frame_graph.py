@@ -28,19 +28,25 @@ from vision_mscp.data.frame_graph import FrameGraph, pooled_frames
 from vision_mscp.training.eval_pretrain import collected_distribution
 
 
-def noise_and_signal(ds, pairs: int = 2000, seed: int = 0) -> dict:
+def true_states(truth: TrueDistance) -> np.ndarray:
+    """(N,) one id per (level, agent cell) of each frame, from the ground truth's sidecars."""
+    return (truth.level_id.astype(np.int64) * 1000 + truth.cell[:, 0]) * 1000 + truth.cell[:, 1]
+
+
+def partners(keys: np.ndarray, a: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """For each frame in ``a``, a uniformly random frame with the same key (possibly itself)."""
+    order = np.argsort(keys, kind="stable")
+    lo, hi = np.searchsorted(keys[order], keys[a]), np.searchsorted(keys[order], keys[a], side="right")
+    return order[lo + (rng.random(len(a)) * (hi - lo)).astype(np.int64)]
+
+
+def noise_and_signal(ds, truth: TrueDistance, pairs: int = 2000, seed: int = 0) -> dict:
     """The largest pooled difference within a true state and the smallest between two states of a level."""
     rng = np.random.default_rng(seed)
-    level = np.asarray(ds.sidecar("level_id")).astype(np.int64)
-    cell = np.asarray(ds.sidecar("agent_cell")).astype(np.int64)
-    state = (level * 1000 + cell[:, 0]) * 1000 + cell[:, 1]
+    state = true_states(truth)
     a = rng.integers(0, ds.num_frames, pairs)
-    order = np.argsort(state, kind="stable")
-    lo, hi = np.searchsorted(state[order], state[a]), np.searchsorted(state[order], state[a], side="right")
-    same = order[lo + (rng.random(pairs) * (hi - lo)).astype(np.int64)]  # another frame of a's state
-    by_level = np.argsort(level, kind="stable")
-    llo, lhi = np.searchsorted(level[by_level], level[a]), np.searchsorted(level[by_level], level[a], side="right")
-    other = by_level[llo + (rng.random(pairs) * (lhi - llo)).astype(np.int64)]  # a frame of a's level
+    same = partners(state, a, rng)  # another frame of a's state
+    other = partners(truth.level_id, a, rng)  # a frame of a's level
     other_ok = state[other] != state[a]
     same_ok = same != a
 
@@ -55,21 +61,18 @@ def noise_and_signal(ds, pairs: int = 2000, seed: int = 0) -> dict:
 
 def check_graph(ds, graph: FrameGraph, truth: TrueDistance, pairs: int = 20_000, seed: int = 0) -> dict:
     """The graph's states, components and distances against the ground truth."""
-    level = np.asarray(ds.sidecar("level_id")).astype(np.int64)
-    cell = np.asarray(ds.sidecar("agent_cell")).astype(np.int64)
-    true_state = (level * 1000 + cell[:, 0]) * 1000 + cell[:, 1]
+    true_state = true_states(truth)
     per_state = {}
     for s, t in zip(graph.state_of.tolist(), true_state.tolist(), strict=True):
         per_state.setdefault(s, set()).add(t)
     rng = np.random.default_rng(seed)
     i = rng.integers(0, ds.num_frames, pairs)
-    by_level = np.argsort(level, kind="stable")
-    lo, hi = np.searchsorted(level[by_level], level[i]), np.searchsorted(level[by_level], level[i], side="right")
-    j = by_level[lo + (rng.random(pairs) * (hi - lo)).astype(np.int64)]  # a frame of the same level
+    j = partners(truth.level_id, i, rng)  # a frame of the same level
     d_true, d_graph = truth(i, j), graph.distance(i, j)
     known = d_graph >= 0
     return {
-        **graph.summary(), "true_states": int(len(np.unique(true_state))), "levels": int(len(np.unique(level))),
+        **graph.summary(), "true_states": int(len(np.unique(true_state))),
+        "levels": int(len(np.unique(truth.level_id))),
         "impure_states": int(sum(len(v) > 1 for v in per_state.values())),
         "same_level_pairs_known": round(float(known.mean()), 4),
         "bound_equals_truth": round(float((d_graph == d_true).mean()), 4),
@@ -87,7 +90,7 @@ def main() -> None:
 
     ds = open_dataset(args.data)
     truth = TrueDistance(ds, args.distribution or collected_distribution(ds) or "easy")
-    print(json.dumps({"data": args.data, "frames": ds.num_frames, **noise_and_signal(ds, min(args.pairs, 2000))}))
+    print(json.dumps({"data": args.data, "frames": ds.num_frames, **noise_and_signal(ds, truth, min(args.pairs, 2000))}))
     for tol in args.tolerance:
         graph = FrameGraph.build(ds.frames, ds.episodes, tolerance=tol)
         print(json.dumps({"tolerance": tol, **check_graph(ds, graph, truth, args.pairs)}))

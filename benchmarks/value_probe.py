@@ -41,7 +41,7 @@ from vision_mscp.data import open_dataset
 from vision_mscp.data.sampler import passive_goal_sampler
 from vision_mscp.envs.maze_core import WORLD_DIM, generate_level, level_seeds
 from vision_mscp.training.ceilings import ceiling_success, protocol_config, value_table_metrics
-from vision_mscp.training.eval_pretrain import LevelStates, value_metrics
+from vision_mscp.training.eval_pretrain import LevelStates, collected_distribution, value_metrics
 
 
 class TrueDistance:
@@ -104,7 +104,7 @@ def main() -> None:
     # value only: the SCPs would take every 10^9-th step, i.e. the first one alone
     cfg = load_config(args.config, [*args.set, "agent.scp_update_every=1000000000"])
     ds = open_dataset(args.data)
-    distribution = ds.info.get("extra", {}).get("collect", {}).get("distribution", "easy")
+    distribution = collected_distribution(ds) or "easy"
     sampler = passive_goal_sampler(ds.frames, ds.episodes, cfg, seed=cfg.train.seed,
                                    with_previous=cfg.agent.next_frame_coef > 0)
     agent = MSCPAgent.from_config(cfg, obs_shape=ds.frame_shape)

@@ -235,5 +235,5 @@ def test_the_benchmark_checks_the_graph_against_the_mazes_truth(maze_data):
     assert r["bound_equals_truth"] > 0.9
     broken = FrameGraph.build(maze_data.frames, maze_data.episodes, tolerance=100)  # merges neighbouring cells
     assert script.check_graph(maze_data, broken, TrueDistance(maze_data, "small"), pairs=3000)["impure_states"] > 0
-    n = script.noise_and_signal(maze_data, pairs=500)
+    n = script.noise_and_signal(maze_data, TrueDistance(maze_data, "small"), pairs=500)
     assert n["same_state_max_diff"] == 0.0 and n["other_state_min_diff"] > 8  # lossless frames: no noise

@@ -131,8 +131,6 @@ class GoalSampler:
             raise ValueError(f"random_goals must be one of {RANDOM_GOALS}, got {random_goals!r}")
         if random_goals == "component" and frame_graph is None:
             raise ValueError("random_goals='component' needs a frame_graph")
-        if frame_graph is not None and len(frame_graph.state_of) != len(frames):
-            raise ValueError(f"the frame graph covers {len(frame_graph.state_of)} frames, the sampler has {len(frames)}")
         if future_offset not in FUTURE_OFFSETS:
             raise ValueError(f"future_offset must be one of {FUTURE_OFFSETS}, got {future_offset!r}")
         if not np.isclose(p_current + p_future + p_random, 1.0):
@@ -159,7 +157,8 @@ class GoalSampler:
     def set_episodes(self, episodes: EpisodeIndex, num_frames: int) -> None:
         """(Re)index the episodes, e.g. after a replay buffer has grown."""
         if self.frame_graph is not None and num_frames != len(self.frame_graph.state_of):
-            raise ValueError("a sampler with a frame graph covers a fixed set of frames; build a new graph")
+            raise ValueError(f"the frame graph covers {len(self.frame_graph.state_of)} frames, the sampler has "
+                             f"{num_frames}; build the graph on the sampler's frames")
         self.num_frames = int(num_frames)
         self.episodes = episodes
         episode_of, self.last_of = episodes.per_frame(self.num_frames)
