@@ -367,8 +367,10 @@ def test_cmd_evaluate_prints_and_writes_the_results(tmp_path, monkeypatch, capsy
     assert args.func(args) == 0
     assert loaded == [(str(tmp_path / "run"), "cpu")] and evaluated == [(agent, cfg, episodes, 0.25)]
     written = json.loads(out_file.read_text())
-    assert set(written) == {"run", "method", "env_id", "temperature", "episodes_per_split", "splits", "seconds"}
+    assert set(written) == {"run", "method", "env_id", "temperature", "revisit_temperature", "episodes_per_split",
+                            "splits", "seconds"}
     assert written["run"] == str(tmp_path / "run") and written["method"] == "mscp"
+    assert written["revisit_temperature"] == 0.0  # the run's online.greedy_revisit_temperature
     assert written["env_id"] == "vision_mscp/ProcgenMaze-v0" and written["temperature"] == 0.25
     assert written["episodes_per_split"] == (episodes or 3) and written["splits"] == results  # else online.eval_episodes
     assert isinstance(written["seconds"], float) and 0 <= written["seconds"] < 5

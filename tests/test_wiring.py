@@ -443,8 +443,8 @@ class RecordingAgent:
         self.base = SimpleNamespace(obs_shape=(16, 16, 3))
         self.temperatures = []
 
-    def act(self, obs, goal, temperature=0.0):
-        self.temperatures.append(temperature)
+    def act(self, obs, goal, temperature=0.0, sample_rows=None, row_temperature=1.0):
+        self.temperatures.append(temperature)  # (the CPU config's greedy acting also names rows to sample)
         return np.full(len(obs), 4, np.int64)
 
 

@@ -350,6 +350,11 @@ class OnlineConfig:
     """Maze only: what the warm-up's random actions and evaluation's random moves are drawn from. "moving": the four
     directions, each w.p. 1/4 (the references' evaluation); "all": uniform over the action space, where 7 of
     Procgen's 15 actions do nothing and left and right have 3 each."""
+    greedy_revisit_temperature: float = 0.0
+    """Greedy acting (evaluation): where the episode comes back to a frame it already stood on, pi_l's action is
+    sampled at this temperature instead of taken as its mode (the slow SCP keeps its mean). 0: always the mode, as the
+    paper. Under deterministic dynamics a deterministic policy that returns to a state repeats that loop until a
+    random move breaks it. Frames are compared byte for byte (vision_mscp/training/evaluate.py: RevisitGreedy)."""
     eval_num_envs: int = 50
     """Evaluation episodes run side by side (a batch of the policy's forward pass)."""
     eval_goals: Literal["tasks", "random"] = "tasks"
@@ -383,6 +388,8 @@ class OnlineConfig:
             raise ValueError("online.update=latent trains pi_l on the value's frozen features: set online.policy_encoder=value")
         if latent and self.policy_goal_rep_grad:
             raise ValueError("online.update=latent keeps phi frozen: set online.policy_goal_rep_grad=false")
+        if self.greedy_revisit_temperature < 0.0:
+            raise ValueError(f"online.greedy_revisit_temperature must be >= 0, got {self.greedy_revisit_temperature}")
         if not 0.0 <= self.eval_random_action_prob <= 1.0:
             raise ValueError(f"online.eval_random_action_prob must be in [0, 1], got {self.eval_random_action_prob}")
         if self.max_episode_steps and self.replay_capacity < self.max_episode_steps + 1:

@@ -215,17 +215,25 @@ class OnlineMSCP(GuardedOptimizers, nn.Module):
         return self.base.plan(s, g, "slow", temperature)
 
     @torch.no_grad()
-    def act(self, obs: Any, goal: Any, temperature: float = 0.0) -> np.ndarray:
+    def act(self, obs: Any, goal: Any, temperature: float = 0.0, sample_rows: np.ndarray | None = None,
+            row_temperature: float = 1.0) -> np.ndarray:
         """Actions for a batch of envs: (B,) int64 or (B, A) float32 in [-1, 1].
 
         The slow SCP is re-queried at every call; ``temperature`` 0 takes the SCP's mean and the
         policy's mode (greedy evaluation), otherwise both are sampled with scaled std / logits.
+        ``sample_rows``, a (B,) bool mask: those rows' actions are drawn from pi_l at ``row_temperature``
+        instead (their subgoal as ``temperature`` says); :class:`~vision_mscp.training.evaluate.RevisitGreedy`.
         """
         self.eval()
         s, g = self.base.as_tensor(obs, "obs"), self.base.as_tensor(goal, "goal")
         w = self.acting_goal(s, g, temperature)
         with self.base.autocast():
-            a = self.policy_head.act(self._policy_features(s, w), temperature)
+            features = self._policy_features(s, w)
+            a = self.policy_head.act(features, temperature)
+            if sample_rows is not None and np.any(sample_rows):
+                rows = torch.as_tensor(np.asarray(sample_rows, bool), device=a.device)
+                drawn = self.policy_head.act(features, row_temperature)
+                a = torch.where(rows.reshape(-1, *[1] * (a.ndim - 1)), drawn, a)
         a = a.cpu().numpy()
         return a.astype(np.int64) if self.action_spec.kind == "discrete" else a.astype(np.float32)
 

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from pathlib import Path
 from typing import Any
 
 from vision_mscp.commands import DefaultsHelpFormatter
+from vision_mscp.errors import UserError
 
 # The library's functions, imported when called (building the parser imports no torch); module-level names,
 # so a test can replace them.
@@ -39,10 +41,15 @@ def cmd_evaluate(args) -> int:
     from vision_mscp.runtime import resolve_device
 
     agent, cfg = load_online(args.run, device=str(resolve_device(args.device)))  # "auto": cuda if present, else cpu
+    if args.revisit_temperature is not None:
+        if args.revisit_temperature < 0:
+            raise UserError(f"--revisit-temperature must be >= 0, got {args.revisit_temperature}")
+        cfg = dataclasses.replace(cfg, online=dataclasses.replace(
+            cfg.online, greedy_revisit_temperature=args.revisit_temperature))
     t0 = time.perf_counter()
     results = evaluate_agent(agent, cfg, args.episodes, temperature=args.temperature)
     out = {"run": str(Path(args.run)), "method": cfg.online.method, "env_id": cfg.online.env_id,
-           "temperature": args.temperature,
+           "temperature": args.temperature, "revisit_temperature": cfg.online.greedy_revisit_temperature,
            "episodes_per_split": args.episodes or cfg.online.eval_episodes, "splits": results,
            "seconds": round(time.perf_counter() - t0, 2)}
     if args.output:
@@ -70,6 +77,10 @@ def register(subparsers) -> None:
     p.add_argument("--temperature", type=float, default=0.0,
                    help="0 (default): greedy actions, the protocol's; > 0: sample the slow SCP and the policy with "
                         "their std / logits scaled by it, as when exploring (1.0)")
+    p.add_argument("--revisit-temperature", type=float, default=None, metavar="T",
+                   help="greedy actions only: sample the policy at T where an episode comes back to a frame it "
+                        "stood on (0: always the greedy action, the paper's); default: the run's "
+                        "online.greedy_revisit_temperature")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--out", "--output", dest="output", metavar="FILE",
                    help="also write the JSON to FILE (atomically); --output: the old spelling, kept for one release")

@@ -10,6 +10,8 @@
 #   every transition is replayed hundreds of times instead of about once. The paper fine-tunes V and the SCPs
 #   on half online, half offline batches at every step (online.update: full).
 # - pi_l sees the value's frozen state features (policy_encoder: value); the paper gives it an encoder of its own.
+# - online.greedy_revisit_temperature: 1.0. Evaluation's greedy policy samples pi_l (the slow SCP's subgoal still its
+#   mean) at a frame the episode already stood on; the paper always takes the policy's mode.
 # - the hindsight subgoal of a transition is s_{min(t+h, T)} and r_f's goal the episode's last frame T (the paper
 #   draws the goal uniformly from the future of t at every step).
 
@@ -46,6 +48,8 @@ online:
   eval_every: 8000                # a learning-curve point every N env steps (eval.csv)
   eval_episodes: 100              # per split: training levels and held-out levels
   eval_random_action_prob: 0.05   # the references' 5% random moves
+  greedy_revisit_temperature: 1.0 # not in the paper: greedy acting samples pi_l where the episode returns to a frame it
+                                  # stood on (a deterministic policy would repeat that loop); the paper: always the mode
   eval_num_envs: 50               # evaluation episodes side by side
   eval_seed: 0                    # the same evaluation tasks for every method and seed
   log_every: 2000                 # metrics.csv row every N env steps

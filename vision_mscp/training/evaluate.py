@@ -7,8 +7,9 @@ Procgen maze (docs/algorithm.md, "Evaluation protocol"):
   1,000,000, never seen in the dataset or online);
 * the goal is a dead end far from the start (``goal_mode="dead_end_far"``, whatever the training
   goals were), the agent starts at the level's start cell;
-* greedy actions (the slow SCP's mean subgoal and the policy's mode) with a uniformly random
-  action instead w.p. ``online.eval_random_action_prob`` (5%);
+* greedy actions (the slow SCP's mean subgoal and the policy's mode; with
+  ``online.greedy_revisit_temperature`` > 0 a sampled action at a frame the episode already stood on,
+  :class:`RevisitGreedy`) with a uniformly random action instead w.p. ``online.eval_random_action_prob`` (5%);
 * success = reaching the goal cell within the time limit (``online.max_episode_steps``).
 
 MuJoCo mazes: the fixed tasks 1..5 round-robin (split ``tasks``) or random start/goal cells (split
@@ -21,6 +22,7 @@ The tasks depend only on ``online.eval_seed``, so every evaluation, method and s
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -44,6 +46,7 @@ from vision_mscp.training.rollout import (
 #: ``training/ceilings.py``). The maze env carries ``evaluation_active``, a (B,) bool array of the episodes
 #: still running: an ended one has been reset to another level and its action is ignored.
 ActFn = Callable[[np.ndarray, np.ndarray, Any], np.ndarray]
+# An ActFn with a ``start_episodes(n)`` method is told when n new episodes begin (one a worker).
 
 _SPLIT_SALT = {"train": 1, "test": 2, "tasks": 3, "random": 4}
 
@@ -99,6 +102,40 @@ def _mix_random(actions: np.ndarray, space: Any, rng: np.random.Generator, prob:
     return actions
 
 
+def _start_episodes(act: ActFn, n: int) -> None:
+    start = getattr(act, "start_episodes", None)
+    if start is not None:
+        start(n)
+
+
+class RevisitGreedy:
+    """The greedy act function of an online agent that samples pi_l where an episode returns to a frame.
+
+    At a frame the episode has not stood on, the action is the protocol's greedy one (the slow SCP's mean
+    subgoal, pi_l's mode). At a frame it has, pi_l's action is drawn at ``temperature``, the subgoal still the
+    SCP's mean: under deterministic dynamics a deterministic policy that returns to a state would repeat the
+    same loop until a random move broke it (``online.greedy_revisit_temperature``). Frames are compared by a
+    hash of their bytes, so continuous states, which do not repeat, always get the greedy action.
+    """
+
+    def __init__(self, agent: Any, temperature: float):
+        self.agent, self.temperature = agent, float(temperature)
+        self.seen: list[set[bytes]] = []
+
+    def start_episodes(self, n: int) -> None:
+        """Forget every frame: ``n`` new episodes begin, one a worker."""
+        self.seen = [set() for _ in range(n)]
+
+    def __call__(self, obs: np.ndarray, goal: np.ndarray, env: Any) -> np.ndarray:
+        keys = [hashlib.blake2b(np.ascontiguousarray(o).tobytes(), digest_size=16).digest() for o in obs]
+        if len(self.seen) != len(keys):
+            self.start_episodes(len(keys))
+        revisit = np.array([k in seen for k, seen in zip(keys, self.seen, strict=True)])
+        for k, seen in zip(keys, self.seen, strict=True):
+            seen.add(k)
+        return self.agent.act(obs, goal, 0.0, sample_rows=revisit, row_temperature=self.temperature)
+
+
 def _run_maze_chunk(act: ActFn, cfg: RunConfig, obs_shape: tuple[int, ...], seeds: np.ndarray,
                     reset_seed: int, rng: np.random.Generator, prob: float) -> tuple[np.ndarray, np.ndarray]:
     from vision_mscp.envs.procgen_vector import ProcgenMazeVectorEnv
@@ -114,6 +151,7 @@ def _run_maze_chunk(act: ActFn, cfg: RunConfig, obs_shape: tuple[int, ...], seed
     def draw(k: int) -> np.ndarray:
         return random_moves(cfg, space, rng, k)
 
+    _start_episodes(act, n)
     for t in range(limit):
         env.evaluation_active = active
         a = _mix_random(act(obs["image"], obs["goal"], env), space, rng, prob, draw)
@@ -138,6 +176,7 @@ def _run_mujoco_chunk(act: ActFn, cfg: RunConfig, obs_shape: tuple[int, ...], ta
         goal = np.stack([o["goal"] for o in first])
         n = len(envs)
         active, success, lengths = np.ones(n, bool), np.zeros(n, bool), np.zeros(n, np.int64)
+        _start_episodes(act, n)
         t = 0
         while active.any():
             a = _mix_random(act(obs, goal, envs), envs[0].action_space, rng, prob)
@@ -192,8 +231,11 @@ def evaluate_policy(
     return results
 
 
-def agent_act_fn(agent: Any, temperature: float = 0.0) -> ActFn:
-    """The action function of an online agent: greedy at temperature 0 (SCP mean, policy mode), else sampled."""
+def agent_act_fn(agent: Any, temperature: float = 0.0, revisit_temperature: float = 0.0) -> ActFn:
+    """The action function of an online agent: greedy at temperature 0 (SCP mean, policy mode; with
+    ``revisit_temperature`` > 0 a :class:`RevisitGreedy`), else sampled."""
+    if temperature <= 0 and revisit_temperature > 0:
+        return RevisitGreedy(agent, revisit_temperature)
     return lambda obs, goal, env: agent.act(obs, goal, temperature=temperature)
 
 
@@ -201,12 +243,14 @@ def evaluate_agent(agent: Any, cfg: RunConfig, episodes: int | None = None,
                    temperature: float = 0.0) -> dict[str, dict[str, Any]]:
     """:func:`evaluate_policy` of an :class:`~vision_mscp.agents.online.OnlineMSCP`, leaving every RNG as it was.
 
-    ``temperature`` 0 is the protocol's greedy policy; > 0 samples the SCP and the policy as when exploring.
+    ``temperature`` 0 is the protocol's greedy policy (``online.greedy_revisit_temperature`` says what it does
+    at a frame it comes back to); > 0 samples the SCP and the policy as when exploring.
     """
+    revisit = cfg.online.greedy_revisit_temperature
     with torch.random.fork_rng(devices=[]):
-        if temperature > 0:
+        if temperature > 0 or revisit > 0:
             torch.manual_seed(cfg.online.eval_seed)
-        return evaluate_policy(agent_act_fn(agent, temperature), cfg, agent.base.obs_shape, episodes)
+        return evaluate_policy(agent_act_fn(agent, temperature, revisit), cfg, agent.base.obs_shape, episodes)
 
 
 def format_results(results: dict[str, dict[str, Any]]) -> str:
