@@ -143,3 +143,15 @@ def test_the_benchmarks_greedy_over_aliases_sums_a_moves_names():
     probs = torch.tensor([[0.17, 0.17, 0.16, 0.0, 0.2, 0.3] + [0.0] * 9])  # left 0.5 over 3 names, up 0.3
     logits = torch.log(probs + 1e-9)
     assert logits.argmax(-1).item() == 5 and class_mode(logits, labels).item() in (0, 1)
+
+
+def test_viz_rolls_an_online_run_out_as_evaluate_acts(monkeypatch):
+    import vision_mscp.commands.viz as viz_command
+
+    agent = StandStillAgent()
+    monkeypatch.setattr(viz_command, "_load_online", lambda run, device: (agent, _maze_cfg(1.0)))
+    act = viz_command._online_policy(Path("run"), None, "cpu")
+    frame = np.zeros((16, 16, 3), np.uint8)
+    assert act(frame, frame, None) == 4  # a new frame: the greedy action
+    act(frame, frame, None)  # the same frame again: pi_l sampled
+    assert [rows.tolist() for _, rows, _ in agent.calls] == [[False], [True]]

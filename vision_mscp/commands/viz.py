@@ -50,14 +50,21 @@ def _load_online(run: str | Path, device: str) -> tuple[Any, Any] | None:
 
 
 def _online_policy(run: Path, agent: Any, device: str) -> ActFn | None:
-    """The low-level policy of an online run, acting greedily on the slow SCP's subgoal (as evaluate)."""
+    """The low-level policy of an online run, acting greedily on the slow SCP's subgoal as evaluate does (with the
+    run's ``online.greedy_revisit_temperature``: sampled where the rollout comes back to a frame)."""
+    import torch
+
+    from vision_mscp.training.evaluate import agent_act_fn
+
     loaded = _load_online(run, device)
     if loaded is None:
         return None
-    online = loaded[0]
+    online, cfg = loaded
+    greedy = agent_act_fn(online, 0.0, cfg.online.greedy_revisit_temperature)
+    torch.manual_seed(cfg.online.eval_seed)  # the revisits' draws: the same rollout every time
 
     def act(frame: Any, goal_frame: Any, record: Any) -> Any:
-        return online.act(frame[None], goal_frame[None], temperature=0.0)[0]
+        return greedy(frame[None], goal_frame[None], None)[0]
 
     return act
 
