@@ -66,12 +66,11 @@ def main() -> None:
     p.add_argument("--episodes", type=int, default=100, help="evaluation episodes a split")
     args = p.parse_args()
     agent, cfg = load_online(args.run)
-    everywhere = np.ones(cfg.online.eval_num_envs, bool)
     modes = {
         "greedy": lambda obs, goal, env: agent.act(obs, goal),
         "greedy_over_aliases": aliases_mode_fn(agent, move_classes(cfg.online.action_space_kind)),
         "greedy_revisit_sampled": RevisitGreedy(agent, 1.0),
-        "scp_mean_policy_sampled": lambda obs, goal, env: agent.act(obs, goal, sample_rows=everywhere[:len(obs)]),
+        "scp_mean_policy_sampled": lambda obs, goal, env: agent.act(obs, goal, sample_rows=np.ones(len(obs), bool)),
         "sampled": lambda obs, goal, env: agent.act(obs, goal, temperature=1.0),
     }
     out = {"run": args.run, "method": cfg.online.method, "episodes_per_split": args.episodes, "success": {}}

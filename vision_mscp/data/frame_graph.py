@@ -34,6 +34,11 @@ UNKNOWN = -1
 """``distance`` where no recorded path joins the two states (or the component's table was left out)."""
 
 
+def frame_key(frame: np.ndarray) -> bytes:
+    """A 16-byte hash of a frame's bytes: equal frames, equal keys (what "the same state" means here)."""
+    return hashlib.blake2b(np.ascontiguousarray(frame).tobytes(), digest_size=16).digest()
+
+
 def frame_state_ids(frames, tolerance: float = 0.0, chunk: int = 4096,
                     max_states: int = 10_000) -> tuple[np.ndarray, int]:
     """(state id per frame, number of states). Frames with identical bytes share an id. With ``tolerance``
@@ -46,8 +51,7 @@ def frame_state_ids(frames, tolerance: float = 0.0, chunk: int = 4096,
     for lo in range(0, len(frames), chunk):  # chunked reads: a memmap pages in one block at a time
         block = np.ascontiguousarray(frames[lo:lo + chunk])
         for j in range(len(block)):
-            key = hashlib.blake2b(block[j].tobytes(), digest_size=16).digest()
-            exact[lo + j] = ids.setdefault(key, len(ids))
+            exact[lo + j] = ids.setdefault(frame_key(block[j]), len(ids))
     image = len(ids) > 0 and np.asarray(frames[:1]).dtype == np.uint8 and np.ndim(frames[:1]) == 4
     if tolerance <= 0 or not image or len(ids) > 10 * max_states:
         return exact, len(ids)

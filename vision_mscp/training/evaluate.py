@@ -22,7 +22,6 @@ The tasks depend only on ``online.eval_seed``, so every evaluation, method and s
 
 from __future__ import annotations
 
-import hashlib
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -31,6 +30,7 @@ import torch
 from gymnasium.vector import AutoresetMode
 
 from vision_mscp.config import RunConfig
+from vision_mscp.data.frame_graph import frame_key
 from vision_mscp.envs.maze_core import TEST_LEVEL_START, level_seeds, moving_actions
 from vision_mscp.errors import UserError
 from vision_mscp.training.rollout import (
@@ -127,7 +127,7 @@ class RevisitGreedy:
         self.seen = [set() for _ in range(n)]
 
     def __call__(self, obs: np.ndarray, goal: np.ndarray, env: Any) -> np.ndarray:
-        keys = [hashlib.blake2b(np.ascontiguousarray(o).tobytes(), digest_size=16).digest() for o in obs]
+        keys = [frame_key(o) for o in obs]
         if len(self.seen) != len(keys):
             self.start_episodes(len(keys))
         revisit = np.array([k in seen for k, seen in zip(keys, self.seen, strict=True)])

@@ -24,13 +24,13 @@ How the next state is chosen is a :class:`Transition`:
 
 from __future__ import annotations
 
-import hashlib
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 import numpy as np
 
+from vision_mscp.data.frame_graph import frame_key
 from vision_mscp.viz.retrieval import (
     LatentModel,
     latents_of_targets,
@@ -224,10 +224,6 @@ def fast_reward(model: LatentModel, frame: np.ndarray, next_frame: np.ndarray, f
     return -float(np.linalg.norm(z - np.asarray(fast_latent, dtype=np.float64)))
 
 
-def _frame_key(frame: np.ndarray) -> bytes:
-    return hashlib.blake2b(np.ascontiguousarray(frame).tobytes(), digest_size=16).digest()
-
-
 def rollout(
     model: LatentModel,
     world: VizWorld,
@@ -255,7 +251,7 @@ def rollout(
     for t in range(max_steps + 1):
         rec = analyse_state(model, world, frame, position, t, source, k, temperature, batch_size)
         records.append(rec)
-        seen.setdefault(_frame_key(frame), t)
+        seen.setdefault(frame_key(frame), t)
         if world.reached(rec.position) or (
             not np.isfinite(rec.position).all() and np.array_equal(frame, world.goal_frame)
         ):
@@ -266,7 +262,7 @@ def rollout(
         res = transition.step(rec)
         rec.r_fast = fast_reward(model, frame, res.frame, rec.fast.latent)
         frame, position = res.frame, res.position
-        key = _frame_key(frame)
+        key = frame_key(frame)
         if transition.deterministic and key in seen:
             records.append(analyse_state(model, world, frame, position, t + 1, source, k, temperature, batch_size))
             stop_reason = f"loop (step {t + 1} revisits the state of step {seen[key]}; the chain would repeat)"
