@@ -4,8 +4,8 @@
 
 Each command runs as a fresh subprocess, as a person types it (the console scripts next to this Python, else
 ``python -m``), ``--runs`` times, interleaved; the baseline ``python -c pass`` is measured in the same run, the
-same way. Prints the median wall time of each in seconds and its ratio to the baseline. Target (the command-
-line issue): ``vision-mscp --help`` under 0.5 s; building the parser imports no torch.
+same way. Prints the median wall time of each in seconds and its ratio to the baseline. Target:
+``vision-mscp --help`` under 0.5 s; building the parser imports no torch.
 """
 
 from __future__ import annotations

@@ -3,7 +3,7 @@
     .venv/bin/python benchmarks/bench_ingest.py [--files 8] [--frames 300] [--size 256] [--workers 1 2]
 
 Prints, in frames/s:
-- decode only: cv2.VideoCapture.read in a loop, one process, OpenCV's defaults (the issue's base);
+- decode only: cv2.VideoCapture.read in a loop, one process, OpenCV's defaults (the base);
 - decode only in N processes at once, each on its share of the files with one decoder thread,
   against one such process: what these cores allow, so that a shortfall of ingest can be told
   apart from a machine that does not scale;
@@ -16,8 +16,8 @@ Prints, in frames/s:
   PyAV's decode, ingest's fit in FFmpeg's filter graph, and the cv2 fit (``process_frame``); then the serial
   tail of an ingest (copying the decoded parts into frames.npy and hashing it, after the last file).
 Ingest decodes with PyAV (FFmpeg) and fits frames in FFmpeg's filter graph; the base stays plain
-OpenCV decoding, as the issue asks.
-Target (issue 2): ingest with 1 worker >= 0.8x decode-only; near-linear speed-up with workers
+OpenCV decoding.
+Target: ingest with 1 worker >= 0.8x decode-only; near-linear speed-up with workers
 (up to the number of cores).
 
 ``--gil-share`` (needs ``pip install py-spy``) also samples one single-threaded decode loop and
@@ -51,7 +51,7 @@ from data_tools.sources import DecodeOptions, Source  # noqa: E402
 
 
 def decode_only(paths: list[Path]) -> int:
-    """Frames decoded by plain OpenCV (the issue's baseline)."""
+    """Frames decoded by plain OpenCV (the baseline)."""
     n = 0
     for p in paths:
         cap = cv2.VideoCapture(str(p), cv2.CAP_FFMPEG)

@@ -13,7 +13,7 @@ Measures, with uniformly random actions over the 15 Procgen actions and autorese
     ``pip install procgen2 "numpy<2"``). If that fails the script says why and still prints ours.
 Both sides use the same distribution mode and unlimited levels (num_levels=0). Each figure is the
 best of --repeats runs of --seconds each, the two sides interleaved, because the machine's cores
-may be shared. Targets (issue 3): single env >= 0.5x Procgen's single env (the faster of its two
+may be shared. Targets: single env >= 0.5x Procgen's single env (the faster of its two
 single-env interfaces), batched >= 1.0x Procgen with the same number of envs.
 Results are also written to --out (JSON).
 """

@@ -10,7 +10,7 @@ For each encoder, batch size and precision, in one run:
 * **trainer**: ``vision_mscp.training.pretrain.pretrain`` itself on a real 64x64 maze dataset
   (memory-mapped frames, goal relabelling, conversion, logging, progress), timed over its second
   logging interval so that start-up is excluded;
-* the trainer's overhead over raw (issue 4: at most 15%), and the ratio to OGBench's JAX HIQL
+* the trainer's overhead over raw (target: at most 15%), and the ratio to OGBench's JAX HIQL
   (value plus two actors) measured on the same kind of 2-core machine (docs/benchmarks.md, "Pretraining throughput"):
   impala_small 0.24 / 1.16 and impala 0.21 / 0.97 gradient steps/s at batch 256 / 64 (target: 1.5x).
 

@@ -8,7 +8,7 @@ then measures in the same run:
   * the baseline: a plain NumPy fancy-index gather of the same number of random frames from the
     same memory-mapped array (the same bytes, no sampling logic);
   * the same gather from an in-memory copy, for reference.
-Target (issue 2): the sampler at >= 0.5x the plain gather.
+Target: the sampler at >= 0.5x the plain gather.
 """
 
 from __future__ import annotations

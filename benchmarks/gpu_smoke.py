@@ -1,4 +1,4 @@
-"""GPU smoke and benchmark of the paper-scale Procgen config (issues 4 and 5), in under 10 minutes.
+"""GPU smoke and benchmark of the paper-scale Procgen config, in under 10 minutes.
 
     .venv/bin/python benchmarks/gpu_smoke.py --out OUT_DIR            # on a GPU machine
     .venv/bin/python benchmarks/gpu_smoke.py --quick --out /tmp/smoke  # a CPU dry run of the script

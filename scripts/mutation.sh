@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Mutation testing of the core with mutmut 3 (issue 21). Not part of CI; run it before trusting a refactor
+# Mutation testing of the core with mutmut 3. Not part of CI; run it before trusting a refactor
 # of the agents, the sampler, the replay buffer, the evaluation or the atomic writers.
 #
 # WHAT IT DOES
@@ -59,7 +59,7 @@
 #   For each survivor either write a test that fails on its diff (then rerun the group, or just that mutant:
 #   cd $MUTATION_WORK/GROUP && REPO/.venv/bin/mutmut run NAME) or record it as equivalent (the
 #   same behaviour: e.g. "UTF-8" for "utf-8", a use_errno flag nothing reads) with a reason in the docs.
-#   The issue's target: at least 90% of the non-equivalent mutants killed in these modules.
+#   Target: at least 90% of the non-equivalent mutants killed in these modules.
 #   The scratch copies stay in $MUTATION_WORK for `mutmut show NAME`, `mutmut browse` (a terminal UI) and
 #   `mutmut tests-for-mutant NAME`; delete the folder when done.
 #

@@ -4,7 +4,7 @@ The losses themselves are checked by hand in test_losses.py. These tests check t
 each builds tiny state-vector agents (obs_shape (D,)) and hand-made batches, computes the arguments a
 loss must receive straight from the networks (``net(x, cat([g ; x]))``, not through the agent's helpers),
 and compares them with what the agent passes (a spy on the name in the module that calls the loss) and
-with the loss it returns. Each test names the one-line bug it was checked against (issue 21).
+with the loss it returns. Each test names the one-line bug it was checked against.
 """
 
 from __future__ import annotations

@@ -46,7 +46,7 @@ agent:
 train:
   steps: 7000                     # 42 minutes at 2.8 steps/s (batch 64, 40x40 crop) on 2 AMD EPYC cores in fp32; 30 minutes
                                   # on one core of an EPYC with bf16 (docs/benchmarks.md)
-  batch_size: 64                  # the batch of the value-only prototype that issue 4 cites
+  batch_size: 64                  # 64 frames a step: ~4x cheaper than the paper's 256 on 2 cores
   seed: 0
   device: auto                    # cpu here; a GPU if present
   amp: true                       # bf16 autocast on GPU
