@@ -823,6 +823,47 @@ def test_pretraining_adds_the_next_frame_contrast_times_its_coefficient():
     assert "next_frame_loss" not in tiny_agent().pretrain_losses(tb)[0]  # coefficient 0: no contrast
 
 
+def _pixel_contrast_batch(rng: np.random.Generator, n: int) -> SimpleNamespace:
+    frames = lambda: rng.integers(0, 256, (n, 16, 16, 3), dtype=np.uint8)  # noqa: E731
+    s = frames()
+    at_goal = (np.arange(n) % 3 == 0).astype(np.float32)
+    return SimpleNamespace(observations=s, next_observations=frames(), previous_observations=frames(),
+                           value_goals=np.where(at_goal[:, None, None, None] > 0, s, frames()),
+                           rewards=at_goal - 1.0, masks=1.0 - at_goal, planner_goals=frames(),
+                           targets={1: frames(), H: frames()})
+
+
+@pytest.mark.parametrize("contrast", [0.0, 0.5])
+@pytest.mark.parametrize("pixels", [False, True])
+def test_shared_encoder_passes_give_the_losses_and_gradients_of_separate_ones(pixels, contrast):
+    """pretrain_losses encodes s_t and phi([s_{t+h} ; s_t]) once for Eq. 5, the contrast and Eq. 6's targets."""
+    rng = np.random.default_rng(3)
+    if pixels:
+        agent = MSCPAgent((16, 16, 3), pixel_net(), AgentConfig(slow_horizon=H, next_frame_coef=contrast), seed=0)
+        b = _pixel_contrast_batch(rng, 6)
+    else:
+        agent = tiny_agent(next_frame_coef=contrast)
+        b = hand_batch(rng, 6)
+        b.previous_observations = b.observations - 1.0
+    tb = agent.batch_to_torch(b)
+    grads = []
+    for share in (True, False):
+        agent.zero_grad(set_to_none=True)
+        losses, metrics = agent.pretrain_losses(tb, share_passes=share)
+        torch.stack(list(losses.values())).sum().backward()
+        grads.append({k: p.grad.clone() for k, p in agent.named_parameters() if p.grad is not None})
+        if share:
+            shared = (losses, metrics)
+    assert set(shared[0]) == set(losses) and ("next_frame_loss" in losses) == (contrast > 0)
+    for k in losses:
+        torch.testing.assert_close(shared[0][k], losses[k])
+    for k in metrics:
+        torch.testing.assert_close(shared[1][k], metrics[k])
+    assert set(grads[0]) == set(grads[1]) and len(grads[0]) > 0
+    for k in grads[0]:
+        torch.testing.assert_close(grads[0][k], grads[1][k], rtol=1e-4, atol=1e-6)
+
+
 def test_the_next_frame_head_trains_with_the_value():
     agent = tiny_agent(next_frame_coef=1.0)
     value_params = {id(p) for p in agent.param_groups["value"]}

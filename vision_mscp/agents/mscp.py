@@ -362,32 +362,60 @@ class MSCPAgent(GuardedOptimizers, nn.Module):
         return vt[:, :b], vt[:, b:]
 
     @torch.no_grad()
-    def scp_targets(self, tb: TorchBatch) -> dict[str, torch.Tensor]:
+    def scp_targets(
+        self, tb: TorchBatch, state_features: torch.Tensor | None = None, slow_latents: torch.Tensor | None = None
+    ) -> dict[str, torch.Tensor]:
         """Eq. 6's advantages and latent targets for the fast (k = 1) and slow (k = h) SCP, in shared passes.
 
         ``adv_fast``/``adv_slow``: V(s_{t+k}, g) - V(s_t, g) (mean of the online heads); ``z_fast``/``z_slow``:
         phi([s_{t+k} ; s_t]); with g the planner goal and s_{t+k} = s_{min(t+k, g)}. All (B,) or (B, d), no gradient.
+        ``state_features`` (enc_v(s_t)) and ``slow_latents`` (phi([s_{t+h} ; s_t])), where the caller has them
+        from its own passes of the same value_net on the same batch, are used instead of encoding those again.
         """
         s, gp = tb.observations, tb.planner_goals
         x_fast, x_slow = tb.targets[1], tb.targets[self.cfg.slow_horizon]
         b = len(tb)
+        vn = self.value_net
         with self.autocast():
             xs = torch.cat([x_fast, x_slow, s])
-            vp = self.value_net(self.obs_input(xs), self.pair_input(torch.cat([gp, gp, gp]), xs)).float().mean(dim=0)
-            z = self.value_net.goal_rep(self.pair_input(torch.cat([x_fast, x_slow]), torch.cat([s, s]))).float()
-        return {"adv_fast": vp[:b] - vp[2 * b :], "adv_slow": vp[b : 2 * b] - vp[2 * b :], "z_fast": z[:b],
-                "z_slow": z[b:]}
+            if state_features is None:
+                enc = vn.state_encoder(self.obs_input(xs))
+            else:
+                enc = torch.cat([vn.state_encoder(self.obs_input(xs[: 2 * b])), state_features.detach()])
+            vp = vn.heads(enc, vn.goal_rep(self.pair_input(torch.cat([gp, gp, gp]), xs))).float().mean(dim=0)
+            if slow_latents is None:
+                z = vn.goal_rep(self.pair_input(torch.cat([x_fast, x_slow]), torch.cat([s, s]))).float()
+                z_fast, z_slow = z[:b], z[b:]
+            else:
+                z_fast = vn.goal_rep(self.pair_input(x_fast, s)).float()
+                z_slow = slow_latents.detach().float()
+        return {"adv_fast": vp[:b] - vp[2 * b :], "adv_slow": vp[b : 2 * b] - vp[2 * b :], "z_fast": z_fast,
+                "z_slow": z_slow}
 
-    def next_frame_loss(self, tb: TorchBatch) -> tuple[torch.Tensor, torch.Tensor]:
-        """The contrast of ``agent.next_frame_coef`` (not in the paper): (loss, accuracy), with gradient into the
-        value's state encoder, phi and the query head. The subgoal frame is s_{min(t+h, g)}."""
+    def contrast_frames(self, tb: TorchBatch) -> list[torch.Tensor]:
+        """[s_t, s_{t+1}, s_{t-1}]: the frames whose enc_v the next-frame contrast compares."""
         if self.next_frame_head is None or tb.previous_observations is None:
             raise UserError("agent.next_frame_coef > 0 needs batches with previous_observations "
                             "(GoalSampler(..., with_previous=True))")
-        s, s1, sp, x = tb.observations, tb.next_observations, tb.previous_observations, tb.targets[self.cfg.slow_horizon]
+        return [tb.observations, tb.next_observations, tb.previous_observations]
+
+    def next_frame_loss(
+        self, tb: TorchBatch, features: torch.Tensor | None = None, slow_latents: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The contrast of ``agent.next_frame_coef`` (not in the paper): (loss, accuracy), with gradient into the
+        value's state encoder, phi and the query head. The subgoal frame is s_{min(t+h, g)}.
+
+        ``features`` (enc_v of ``contrast_frames``, stacked: (3B, F)) and ``slow_latents`` (phi([s_{t+h} ; s_t]),
+        (B, d)), both with gradient, where the caller has computed them; else they are computed here.
+        """
+        frames = self.contrast_frames(tb)
+        s, s1, sp, x = *frames, tb.targets[self.cfg.slow_horizon]
         b = len(tb)
-        e = self.value_net.state_encoder(self.obs_input(torch.cat([s, s1, sp]))).float()
-        phi = self.value_net.goal_rep(self.pair_input(x, s)).float()
+        if features is None:
+            features = self.value_net.state_encoder(self.obs_input(torch.cat(frames)))
+        if slow_latents is None:
+            slow_latents = self.value_net.goal_rep(self.pair_input(x, s))
+        e, phi = features.float(), slow_latents.float()
         query = self.next_frame_head(torch.cat([e[:b], phi], dim=-1)).float()
         current_is_next = (s1 == s).flatten(1).all(dim=1)
         previous_is_next = (sp == s1).flatten(1).all(dim=1)
@@ -410,19 +438,37 @@ class MSCPAgent(GuardedOptimizers, nn.Module):
         return tb.graph_known
 
     def pretrain_losses(
-        self, tb: TorchBatch, with_scps: bool = True
+        self, tb: TorchBatch, with_scps: bool = True, share_passes: bool = True
     ) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
         """The three losses of Algorithm 3 on one batch, and detached diagnostics (0-d tensors).
 
         value_loss (Eq. 5) has gradient into value_net only; slow_scp_loss and fast_scp_loss
         (Eq. 6, k = h and k = 1) into their planner only: their advantages and latent targets
         come from value_net under no_grad. ``with_scps=False`` computes the value's loss alone.
+
+        ``share_passes`` encodes s_t once with enc_v and phi([s_{t+h} ; s_t]) once, for Eq. 5, the next-frame
+        contrast and Eq. 6's targets, in one batched pass of each encoder (the same losses, fewer CNN passes);
+        False lets each loss encode its own inputs, the reference that tests and
+        benchmarks/bench_pretrain_step.py compare it with.
         """
         cfg = self.cfg
         s, g, gp = tb.observations, tb.value_goals, tb.planner_goals
+        b = len(tb)
+        contrast = cfg.next_frame_coef > 0
+        vn = self.value_net
         with self.autocast():
             next_vt, vt = self.value_targets(tb)  # Eq. 5's targets from the Polyak copy
-            v, phi_g = self.value_net(self.obs_input(s), self.pair_input(g, s), return_goal_rep=True)
+            features = slow_latents = state_features = None
+            if share_passes:
+                frames = self.contrast_frames(tb) if contrast else [s]
+                features = vn.state_encoder(self.obs_input(torch.cat(frames)))
+                goals = [g, tb.targets[cfg.slow_horizon]] if contrast else [g]
+                phis = vn.goal_rep(self.pair_input(torch.cat(goals), torch.cat([s] * len(goals))))
+                state_features, phi_g = features[:b], phis[:b]
+                slow_latents = phis[b:] if contrast else None
+                v = vn.heads(state_features, phi_g)
+            else:
+                v, phi_g = vn(self.obs_input(s), self.pair_input(g, s), return_goal_rep=True)
             v = v.float()
             v_loss, v_info = value_loss(
                 v, next_vt, vt, tb.rewards, tb.masks, tb.value_discounts, cfg.expectile, self.value_lower_bounds(tb),
@@ -431,7 +477,7 @@ class MSCPAgent(GuardedOptimizers, nn.Module):
             losses = {"value_loss": v_loss}
             metrics = dict(v_info)
             if cfg.next_frame_coef > 0:  # not in the paper: phi and enc_v must tell which frame comes next
-                nf_loss, metrics["next_frame_acc"] = self.next_frame_loss(tb)
+                nf_loss, metrics["next_frame_acc"] = self.next_frame_loss(tb, features, slow_latents)
                 losses["next_frame_loss"] = cfg.next_frame_coef * nf_loss
             # per-dimension spread of phi([g ; s]) over the value goals; a fall signals a collapsing
             # representation (it can fall for a while and recover; docs/algorithm.md, "Networks")
@@ -439,7 +485,7 @@ class MSCPAgent(GuardedOptimizers, nn.Module):
             if not with_scps:
                 return losses, metrics
 
-            t = self.scp_targets(tb)  # Eq. 6's advantages and latent targets, stop-gradient
+            t = self.scp_targets(tb, state_features, slow_latents)  # Eq. 6's advantages and latent targets, stop-gradient
             gp_s = self.pair_input(gp, s)
             for name, planner, z_k, adv in (
                 ("slow", self.slow_scp, t["z_slow"], t["adv_slow"]),

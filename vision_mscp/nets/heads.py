@@ -108,8 +108,12 @@ class GoalConditionedValue(nn.Module):
         Returns the heads' values (heads, B), and phi([g ; s]) (B, d) too with ``return_goal_rep``.
         """
         phi = self.goal_rep(goal_and_state)
-        values = self.ensemble(torch.cat([self.state_encoder(state), phi], dim=-1))
+        values = self.heads(self.state_encoder(state), phi)
         return (values, phi) if return_goal_rep else values
+
+    def heads(self, state_features: torch.Tensor, phi: torch.Tensor) -> torch.Tensor:
+        """The heads' values (heads, B) from enc(s) (B, F) and phi([g ; s]) (B, d) computed elsewhere."""
+        return self.ensemble(torch.cat([state_features, phi], dim=-1))
 
 
 class GaussianSCP(nn.Module):

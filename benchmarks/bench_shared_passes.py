@@ -1,0 +1,78 @@
+"""Pretraining forward + backward of the CPU config with its encoder passes shared, against separate passes.
+
+``MSCPAgent.pretrain_losses`` encodes s_t with enc_v once, and phi([s_{t+h} ; s_t]) once, for Eq. 5, the
+next-frame contrast and Eq. 6's targets (``share_passes=True``, what pretraining runs); ``share_passes=False``
+lets each loss encode its own inputs. Both compute the same losses and gradients
+(tests/test_mutants_agents.py). One "step" here is the losses and their backward on one batch, no optimiser
+step; the config alternates steps with and without the SCPs (``agent.scp_update_every: 2``), so each
+timed round is one of each, and the two variants' rounds alternate so that a drifting load hits both.
+Random uint8 frames (the content does not change the cost). Prints steps/s of each and the ratio.
+
+    .venv/bin/python benchmarks/bench_shared_passes.py                       # configs/procgen_maze_cpu.yaml
+    .venv/bin/python benchmarks/bench_shared_passes.py --rounds 20 --set train.batch_size=256
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import torch
+
+from vision_mscp.agents import MSCPAgent
+from vision_mscp.config import load_config
+
+CONFIG = Path(__file__).resolve().parents[1] / "vision_mscp" / "configs" / "procgen_maze_cpu.yaml"
+
+
+def random_batch(n: int, size: int, ks: tuple[int, ...], rng: np.random.Generator) -> SimpleNamespace:
+    """A sampler-shaped batch of random frames with every field the CPU config's losses read."""
+    frames = lambda: rng.integers(0, 256, (n, size, size, 3), dtype=np.uint8)  # noqa: E731
+    at_goal = (rng.random(n) < 0.2).astype(np.float32)
+    return SimpleNamespace(
+        observations=frames(), next_observations=frames(), previous_observations=frames(), value_goals=frames(),
+        planner_goals=frames(), rewards=at_goal - 1.0, masks=1.0 - at_goal,
+        value_bounds=-rng.uniform(0.0, 50.0, n).astype(np.float32), targets={k: frames() for k in ks},
+    )
+
+
+def timed_round(agent: MSCPAgent, tb, share: bool) -> float:
+    """Seconds for one step with the SCPs and one without, each the losses and their backward."""
+    t0 = time.perf_counter()
+    for with_scps in (True, False):
+        agent.zero_grad(set_to_none=True)
+        losses, _ = agent.pretrain_losses(tb, with_scps, share_passes=share)
+        torch.stack(list(losses.values())).sum().backward()
+    return time.perf_counter() - t0
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--config", default=str(CONFIG), help="pretraining YAML")
+    ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    ap.add_argument("--rounds", type=int, default=10, help="timed rounds per variant (after one warm-up round)")
+    ap.add_argument("--size", type=int, default=64, help="frame height and width")
+    args = ap.parse_args()
+    cfg = load_config(args.config, args.overrides)
+    agent = MSCPAgent.from_config(cfg, (args.size, args.size, 3), device="cpu")
+    agent.train()
+    tb = agent.batch_to_torch(random_batch(cfg.train.batch_size, args.size, agent.target_offsets,
+                                           np.random.default_rng(0)))
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} CPU threads; {Path(args.config).name}, batch "
+          f"{cfg.train.batch_size}, {args.size}x{args.size} frames, next_frame_coef {cfg.agent.next_frame_coef}, "
+          f"bf16 autocast {agent.use_amp or agent.use_cpu_bf16}; {args.rounds} rounds of (SCP step + value-only step) per variant")
+    for share in (True, False):
+        timed_round(agent, tb, share)  # warm-up
+    spent = {True: 0.0, False: 0.0}
+    for i in range(args.rounds):
+        for share in ((True, False) if i % 2 == 0 else (False, True)):
+            spent[share] += timed_round(agent, tb, share)
+    separate, shared = 2 * args.rounds / spent[False], 2 * args.rounds / spent[True]
+    print(f"separate passes {separate:.3f} steps/s, shared passes {shared:.3f} steps/s: {shared / separate:.2f}x")
+
+
+if __name__ == "__main__":
+    main()
