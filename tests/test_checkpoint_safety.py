@@ -236,6 +236,27 @@ def test_a_broken_model_file_gets_one_line_with_the_reason(runs, tmp_path, capsy
     assert f"{model}: {reason}" in line and "Errno" not in line, line
 
 
+@pytest.mark.parametrize("change", ["extra key", "missing key", "other shape"])
+def test_weights_that_do_not_fit_the_networks_get_one_line_naming_the_file(runs, tmp_path, capsys, change):
+    """A model.pt of another version (a buffer it had, a layer it lacks or sized otherwise) is a one-line error."""
+    ds, pre, on = runs
+    run = _copy_run(pre, tmp_path / "run")
+    model = run / "model.pt"
+    blob = torch.load(model, weights_only=True)
+    name = next(iter(blob["agent"]))
+    if change == "extra key":
+        blob["agent"]["policy_head.action_class"] = torch.zeros(3)
+    elif change == "missing key":
+        del blob["agent"][name]
+    else:
+        blob["agent"][name] = torch.zeros(*blob["agent"][name].shape[:-1], blob["agent"][name].shape[-1] + 1)
+    torch.save(blob, model)
+    assert main(["eval-pretrain", "--run", str(run), "--test-levels", "1", "--pairs", "10"]) == 1
+    line = _one_error_line(capsys)
+    assert f"{model}: its weights do not fit the networks that its config builds" in line, line
+    assert "rerun the command that wrote it" in line and ("action_class" in line or name in line), line
+
+
 def test_load_checkpoint_of_a_folder_or_a_missing_file_is_one_line(tmp_path):
     (tmp_path / "dir.pt").mkdir()
     with pytest.raises(UserError, match=r"dir\.pt: cannot be read \(Is a directory\)"):

@@ -181,6 +181,21 @@ def _first_sentence(exc: BaseException) -> str:
     return text.split(". ")[0][:160]
 
 
+def load_weights(module: torch.nn.Module, state: dict[str, Any], source: str | os.PathLike) -> None:
+    """``module.load_state_dict(state)``, with a one-line UserError naming ``source`` when the weights do not fit.
+
+    They do not fit when the file was written by a version of this code with other networks, or for another
+    config (the config stored beside them builds the networks, so that is a file from elsewhere or edited).
+    """
+    try:
+        module.load_state_dict(state)
+    except RuntimeError as e:
+        detail = " ".join(str(e).split())
+        raise UserError(f"{source}: its weights do not fit the networks that its config builds ({detail[:200]}); "
+                        "it was written by another version of vision-mscp or changed since: rerun the command "
+                        "that wrote it") from None
+
+
 def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = "cpu") -> dict[str, Any]:
     """Load one checkpoint or model file: tensors and plain data only (``weights_only=True``).
 

@@ -362,7 +362,7 @@ def load_scored_agent(run: str | Path, step: int | None = None) -> tuple[MSCPAge
     ``step``: a checkpoint of the run (``checkpoints/step_N.pt``) instead of its final model.
     """
     from vision_mscp.config import config_from_dict
-    from vision_mscp.training.checkpoint import checkpoint_path, load_checkpoint
+    from vision_mscp.training.checkpoint import checkpoint_path, load_checkpoint, load_weights
     from vision_mscp.training.online import RUN_INFO_FILE, load_online
     from vision_mscp.training.pretrain import load_pretrained
 
@@ -382,7 +382,7 @@ def load_scored_agent(run: str | Path, step: int | None = None) -> tuple[MSCPAge
 
         base = MSCPAgent(blob["obs_shape"], cfg.network, cfg.agent)
         full = OnlineMSCP(base, ActionSpec.from_dict(blob["action_spec"]), method_spec(cfg.online.method), cfg.online)
-        full.load_state_dict(blob["agent"])
+        load_weights(full, blob["agent"], path)
         base.eval()
         return base, cfg
     from vision_mscp.data import open_dataset
@@ -391,6 +391,6 @@ def load_scored_agent(run: str | Path, step: int | None = None) -> tuple[MSCPAge
     obs_shape = blob.get("obs_shape") or training_observations(
         open_dataset(cfg.data.path), cfg.data.observations).shape[1:]
     agent = MSCPAgent(obs_shape, cfg.network, cfg.agent)
-    agent.load_state_dict(blob["agent"])
+    load_weights(agent, blob["agent"], path)
     agent.eval()
     return agent, cfg

@@ -61,6 +61,7 @@ from vision_mscp.training.checkpoint import (
     latest_checkpoint,
     load_checkpoint,
     load_final_or_latest,
+    load_weights,
     rng_state,
     save_checkpoint,
     set_rng_state,
@@ -174,7 +175,7 @@ def load_online(run_dir: str | os.PathLike, device: str | torch.device = "cpu") 
     cfg = config_from_dict(blob["config"], source=str(path))
     base = MSCPAgent(blob["obs_shape"], cfg.network, cfg.agent, device=device)
     agent = OnlineMSCP(base, ActionSpec.from_dict(blob["action_spec"]), method_spec(cfg.online.method), cfg.online)
-    agent.load_state_dict(blob["agent"])
+    load_weights(agent, blob["agent"], path)
     agent.eval()
     return agent, cfg
 
@@ -261,7 +262,7 @@ class OnlineRun:
         """Networks, optimisers, RNGs, counters, replay and the maze env's state from a checkpoint."""
         o, run_dir = self.o, self.run_dir
         ckpt = load_checkpoint(ckpt_path, map_location=self.agent.device)
-        self.agent.load_state_dict(ckpt["agent"])
+        load_weights(self.agent, ckpt["agent"], ckpt_path)
         self.agent.load_optimizer_state_dict(ckpt["optimizers"])
         self.agent.num_updates = ckpt["num_updates"]
         set_rng_state(ckpt["rng"], self.named_rngs)

@@ -43,6 +43,7 @@ from vision_mscp.training.checkpoint import (
     latest_checkpoint,
     load_checkpoint,
     load_final_or_latest,
+    load_weights,
     plain_data,
     rng_state,
     save_checkpoint,
@@ -231,7 +232,7 @@ class PretrainRun:
     def restore(self, ckpt_path: Path) -> None:
         """Networks, optimisers, RNGs, the step and the figures since the last log row, from a checkpoint."""
         ckpt = load_checkpoint(ckpt_path, map_location=self.device)
-        self.agent.load_state_dict(ckpt["agent"])
+        load_weights(self.agent, ckpt["agent"], ckpt_path)
         self.agent.load_optimizer_state_dict(ckpt["optimizers"])
         self.agent.num_updates = ckpt.get("num_updates", ckpt["step"])
         rng = ckpt["rng"][self.dinfo.rank] if isinstance(ckpt["rng"], list) else ckpt["rng"]
@@ -322,6 +323,6 @@ def load_pretrained(run_dir: str | os.PathLike, device: str | torch.device = "cp
     cfg = config_from_dict(blob["config"], source=str(path))
     obs_shape = blob.get("obs_shape") or training_observations(open_dataset(cfg.data.path), cfg.data.observations).shape[1:]
     agent = MSCPAgent(obs_shape, cfg.network, cfg.agent, device=device)
-    agent.load_state_dict(blob["agent"])
+    load_weights(agent, blob["agent"], path)
     agent.eval()
     return agent, cfg
