@@ -449,7 +449,7 @@ class MSCPAgent(GuardedOptimizers, nn.Module):
         ``share_passes`` encodes s_t once with enc_v and phi([s_{t+h} ; s_t]) once, for Eq. 5, the next-frame
         contrast and Eq. 6's targets, in one batched pass of each encoder (the same losses, fewer CNN passes);
         False lets each loss encode its own inputs, the reference that tests and
-        benchmarks/bench_pretrain_step.py compare it with.
+        benchmarks/bench_shared_passes.py compare it with.
         """
         cfg = self.cfg
         s, g, gp = tb.observations, tb.value_goals, tb.planner_goals
