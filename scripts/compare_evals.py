@@ -22,7 +22,13 @@ from typing import Any
 
 import yaml
 
-from vision_mscp.experiments.report import difference_intervals, format_stat, mean_std, method_sort_key
+from vision_mscp.experiments.report import (
+    difference_intervals,
+    differences_table,
+    format_stat,
+    mean_std,
+    method_sort_key,
+)
 
 
 def read_eval(path: Path) -> dict[str, Any]:
@@ -62,14 +68,8 @@ def mode_report(rows: list[dict[str, Any]]) -> str:
                              for r in rs)
         lines.append(f"| `{method}` | {len(rs)} | {format_stat(mean_std([r['train_success_rate'] for r in rs]))} | "
                      f"{format_stat(mean_std([r['test_success_rate'] for r in rs]))} | {per_seed} |")
-    found = difference_intervals(rows)
-    if found:
-        lines += ["", "| difference | split | seeds | points | 95% interval | |", "|---|---|---|---|---|---|"]
-        for d in found:
-            verdict = "higher" if d["lo"] > 0 else "lower" if d["hi"] < 0 else "not separated"
-            lines.append(f"| `{d['a']}` − `{d['b']}` | {d['split']} | {d['seeds']} | {100 * d['difference']:+.1f} | "
-                         f"[{100 * d['lo']:+.1f}, {100 * d['hi']:+.1f}] | {verdict} |")
-    return "\n".join(lines)
+    differences = differences_table(rows)
+    return "\n".join([*lines, "", differences] if differences else lines)
 
 
 def main(argv: list[str] | None = None) -> int:

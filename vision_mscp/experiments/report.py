@@ -385,7 +385,8 @@ def difference_intervals(rows: Sequence[dict[str, Any]], pairs: Sequence[tuple[s
     return out
 
 
-def _differences_text(rows: Sequence[dict[str, Any]], splits: Sequence[str]) -> str:
+def differences_table(rows: Sequence[dict[str, Any]], splits: Sequence[str] = ("train", "test")) -> str:
+    """The markdown table of :func:`difference_intervals` (empty when no pair shares a seed)."""
     found = difference_intervals(rows, splits=splits)
     if not found:
         return ""
@@ -428,7 +429,7 @@ def write_report(exp: Experiment, out: Path, expected: Sequence[Job] = ()) -> li
     if timing:
         md += [timing, ""]
     md.append(markdown_tables(agg, exp.name, splits) if rows else "No online run has finished yet.\n")
-    diffs = _differences_text(rows, splits)
+    diffs = differences_table(rows, splits)
     if diffs:
         md += ["## The paper's ordering", "",
                "Success differences in percentage points, mean over the seeds both methods finished, with a 95% "
