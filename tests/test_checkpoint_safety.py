@@ -255,6 +255,11 @@ def test_weights_that_do_not_fit_the_networks_get_one_line_naming_the_file(runs,
     line = _one_error_line(capsys)
     assert f"{model}: its weights do not fit the networks that its config builds" in line, line
     assert "rerun the command that wrote it" in line and ("action_class" in line or name in line), line
+    online_args = [f"--set={s}" for s in ONLINE]
+    assert main(["online", "--config", str(ROOT / "configs/online_procgen_maze_cpu.yaml"), "--pretrained", str(run),
+                 "--out", str(tmp_path / "on"), "-q", *online_args]) == 1
+    line = _one_error_line(capsys)
+    assert f"{run}: its weights do not fit the networks that its config builds" in line, line
 
 
 def test_load_checkpoint_of_a_folder_or_a_missing_file_is_one_line(tmp_path):

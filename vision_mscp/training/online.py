@@ -149,14 +149,17 @@ def _observation_shape(cfg: RunConfig, blob: dict[str, Any] | None) -> tuple[int
 
 def build_agent(
     cfg: RunConfig, obs_shape: tuple[int, ...], actions: ActionSpec, device: torch.device,
-    pretrained_state: dict[str, torch.Tensor] | None,
+    pretrained_state: dict[str, torch.Tensor] | None, pretrained_source: str | os.PathLike = "the pretrained run",
 ) -> OnlineMSCP:
-    """The online learner of the run's method, on the pretrained weights (when the method uses them)."""
+    """The online learner of the run's method, on the pretrained weights (when the method uses them).
+
+    ``pretrained_source`` names the weights' run in the error when they do not fit the config's networks.
+    """
     spec = method_spec(cfg.online.method)
     base = MSCPAgent(obs_shape, cfg.network, cfg.agent, device=device, amp=cfg.train.amp,
                      cpu_bf16=cfg.train.cpu_bf16, seed=cfg.train.seed)
     if spec.use_pretrained and pretrained_state is not None:
-        base.load_state_dict(pretrained_state)
+        load_weights(base, pretrained_state, pretrained_source)
     return OnlineMSCP(base, actions, spec, cfg.online, seed=cfg.train.seed + 1)
 
 
@@ -501,7 +504,7 @@ def build_online_run(cfg: RunConfig, run_dir: Path, pretrained: str | os.PathLik
     obs_shape = _observation_shape(cfg, blob)
     action_space = single_action_space(cfg, obs_shape)
     agent = build_agent(cfg, obs_shape, ActionSpec.from_space(action_space), device,
-                        blob["agent"] if blob is not None else None)
+                        blob["agent"] if blob is not None else None, pretrained)
     latent_mode = update_mode(spec, o.update) == "latent"  # frames kept only until their episode's latents are cached
 
     offline_sampler = offline_actions = None
