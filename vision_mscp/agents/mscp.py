@@ -476,7 +476,7 @@ class MSCPAgent(GuardedOptimizers, nn.Module):
             )
             losses = {"value_loss": v_loss}
             metrics = dict(v_info)
-            if cfg.next_frame_coef > 0:  # not in the paper: phi and enc_v must tell which frame comes next
+            if contrast:  # not in the paper: phi and enc_v must tell which frame comes next
                 nf_loss, metrics["next_frame_acc"] = self.next_frame_loss(tb, features, slow_latents)
                 losses["next_frame_loss"] = cfg.next_frame_coef * nf_loss
             # per-dimension spread of phi([g ; s]) over the value goals; a fall signals a collapsing
