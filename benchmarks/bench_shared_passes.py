@@ -21,6 +21,7 @@ from types import SimpleNamespace
 
 import numpy as np
 import torch
+from bench_pretrain_step import random_batch  # this folder is on sys.path when run as a script
 
 from vision_mscp.agents import MSCPAgent
 from vision_mscp.config import load_config
@@ -28,15 +29,12 @@ from vision_mscp.config import load_config
 CONFIG = Path(__file__).resolve().parents[1] / "vision_mscp" / "configs" / "procgen_maze_cpu.yaml"
 
 
-def random_batch(n: int, size: int, ks: tuple[int, ...], rng: np.random.Generator) -> SimpleNamespace:
-    """A sampler-shaped batch of random frames with every field the CPU config's losses read."""
-    frames = lambda: rng.integers(0, 256, (n, size, size, 3), dtype=np.uint8)  # noqa: E731
-    at_goal = (rng.random(n) < 0.2).astype(np.float32)
-    return SimpleNamespace(
-        observations=frames(), next_observations=frames(), previous_observations=frames(), value_goals=frames(),
-        planner_goals=frames(), rewards=at_goal - 1.0, masks=1.0 - at_goal,
-        value_bounds=-rng.uniform(0.0, 50.0, n).astype(np.float32), targets={k: frames() for k in ks},
-    )
+def contrast_batch(n: int, size: int, ks: tuple[int, ...], rng: np.random.Generator) -> SimpleNamespace:
+    """bench_pretrain_step's random batch plus the fields the CPU config's contrast and path bound read."""
+    batch = random_batch(n, size, ks, rng)
+    batch.previous_observations = rng.integers(0, 256, (n, size, size, 3), dtype=np.uint8)
+    batch.value_bounds = -rng.uniform(0.0, 50.0, n).astype(np.float32)
+    return batch
 
 
 def timed_round(agent: MSCPAgent, tb, share: bool) -> float:
@@ -59,7 +57,7 @@ def main() -> None:
     cfg = load_config(args.config, args.overrides)
     agent = MSCPAgent.from_config(cfg, (args.size, args.size, 3), device="cpu")
     agent.train()
-    tb = agent.batch_to_torch(random_batch(cfg.train.batch_size, args.size, agent.target_offsets,
+    tb = agent.batch_to_torch(contrast_batch(cfg.train.batch_size, args.size, agent.target_offsets,
                                            np.random.default_rng(0)))
     print(f"torch {torch.__version__}, {torch.get_num_threads()} CPU threads; {Path(args.config).name}, batch "
           f"{cfg.train.batch_size}, {args.size}x{args.size} frames, next_frame_coef {cfg.agent.next_frame_coef}, "
