@@ -10,6 +10,10 @@ Random uint8 frames (the content does not change the cost). Prints steps/s of ea
 
     .venv/bin/python benchmarks/bench_shared_passes.py                       # configs/procgen_maze_cpu.yaml
     .venv/bin/python benchmarks/bench_shared_passes.py --rounds 20 --set train.batch_size=256
+
+``--online`` times Algorithm 2's full online step instead (``OnlineMSCP.online_losses`` with V and both SCPs
+fine-tuned, ``share_passes`` True against False): an online and an offline batch of ``online.batch_size``
+rows each (``--set online.batch_size=32`` is online_only's CPU setting), 15 discrete actions.
 """
 
 from __future__ import annotations
@@ -24,6 +28,8 @@ import torch
 from bench_pretrain_step import random_batch  # this folder is on sys.path when run as a script
 
 from vision_mscp.agents import MSCPAgent
+from vision_mscp.agents.online import ActionSpec, OnlineMSCP
+from vision_mscp.agents.presets import method_spec
 from vision_mscp.config import load_config
 
 CONFIG = Path(__file__).resolve().parents[1] / "vision_mscp" / "configs" / "procgen_maze_cpu.yaml"
@@ -47,14 +53,26 @@ def timed_round(agent: MSCPAgent, tb, share: bool) -> float:
     return time.perf_counter() - t0
 
 
+def timed_online_step(agent: OnlineMSCP, on, off, actions: torch.Tensor, share: bool) -> float:
+    """Seconds for one full online step's losses and their backward."""
+    t0 = time.perf_counter()
+    agent.zero_grad(set_to_none=True)
+    losses, _ = agent.online_losses(on, off, actions, share_passes=share)
+    torch.stack([v.float() for v in losses.values()]).sum().backward()
+    return time.perf_counter() - t0
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--config", default=str(CONFIG), help="pretraining YAML")
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     ap.add_argument("--rounds", type=int, default=10, help="timed rounds per variant (after one warm-up round)")
     ap.add_argument("--size", type=int, default=64, help="frame height and width")
+    ap.add_argument("--online", action="store_true", help="time Algorithm 2's full online step instead")
     args = ap.parse_args()
     cfg = load_config(args.config, args.overrides)
+    if args.online:
+        return bench_online(cfg, args)
     agent = MSCPAgent.from_config(cfg, (args.size, args.size, 3), device="cpu")
     agent.train()
     tb = agent.batch_to_torch(contrast_batch(cfg.train.batch_size, args.size, agent.target_offsets,
@@ -69,6 +87,28 @@ def main() -> None:
         for share in ((True, False) if i % 2 == 0 else (False, True)):
             spent[share] += timed_round(agent, tb, share)
     separate, shared = 2 * args.rounds / spent[False], 2 * args.rounds / spent[True]
+    print(f"separate passes {separate:.3f} steps/s, shared passes {shared:.3f} steps/s: {shared / separate:.2f}x")
+
+
+def bench_online(cfg, args) -> None:
+    """Prints the full online step's steps/s with and without the value loss's encoder pass shared."""
+    base = MSCPAgent.from_config(cfg, (args.size, args.size, 3), device="cpu")
+    agent = OnlineMSCP(base, ActionSpec("discrete", 15), method_spec("mscp"), cfg.online, seed=0)
+    assert agent.tune_value and agent.tune_scps, "the full update fine-tunes V and the SCPs"
+    agent.train()
+    n, rng = cfg.online.batch_size, np.random.default_rng(0)
+    on, off = (base.batch_to_torch(contrast_batch(n, args.size, base.target_offsets, rng)) for _ in range(2))
+    actions = torch.as_tensor(rng.integers(0, 15, n))
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} CPU threads; {Path(args.config).name}, full online "
+          f"step (V and SCPs fine-tuned), {n} online + {n} offline rows, {args.size}x{args.size} frames; "
+          f"{args.rounds} steps per variant")
+    for share in (True, False):
+        timed_online_step(agent, on, off, actions, share)  # warm-up
+    spent = {True: 0.0, False: 0.0}
+    for i in range(args.rounds):
+        for share in ((True, False) if i % 2 == 0 else (False, True)):
+            spent[share] += timed_online_step(agent, on, off, actions, share)
+    separate, shared = args.rounds / spent[False], args.rounds / spent[True]
     print(f"separate passes {separate:.3f} steps/s, shared passes {shared:.3f} steps/s: {shared / separate:.2f}x")
 
 

@@ -886,3 +886,48 @@ def test_a_batch_with_previous_frames_of_another_shape_is_refused_naming_them():
     b.previous_observations = np.zeros((4, D + 1), np.float32)
     with pytest.raises(UserError, match=rf"^batch\.previous_observations: expected shape \(B, {D}\), got \(4, {D + 1}\)"):
         agent.batch_to_torch(b)
+
+
+@pytest.mark.parametrize("method, fast_value_offline", [("mscp", True), ("mscp", False), ("oracle_hiql", False),
+                                                        ("mscp_no_slow", True)])
+def test_the_online_losses_with_shared_encoder_passes_equal_those_with_separate_ones(method, fast_value_offline):
+    """Algorithm 2's full step reuses the value loss's enc_v(s_t) of the online and offline rows for Eq. 6's
+    targets and pi_l's and V_f's inputs; a wrong slice of those rows (the batches differ in size) changes a loss."""
+    agent = online_agent(method, net={"mlp_encoder_dims": (8,)}, fast_value_offline=fast_value_offline)
+    assert agent.tune_value and agent.tune_scps
+    rng = np.random.default_rng(11)
+    on, off = _tb(agent, rng, 6), _tb(agent, rng, 9, 5.0)
+    acts = (torch.as_tensor(actions_for(rng, 6)), None) if method != "oracle_hiql" else \
+        (None, torch.as_tensor(actions_for(rng, 9)))
+    results = []
+    for share in (True, False):
+        agent.zero_grad(set_to_none=True)
+        losses, metrics = agent.online_losses(on, off, *acts, share_passes=share)
+        torch.stack(list(losses.values())).sum().backward()
+        grads = {k: p.grad.clone() for k, p in agent.named_parameters() if p.grad is not None}
+        results.append((losses, metrics, grads))
+    (l1, m1, g1), (l0, m0, g0) = results
+    assert set(l1) == set(l0) >= {"value_loss", "slow_scp_loss", "fast_scp_loss", "fast_value_loss", "policy_loss"}
+    for k in l0:
+        torch.testing.assert_close(l1[k], l0[k])
+    for k in m0:
+        torch.testing.assert_close(m1[k], m0[k])
+    assert set(g1) == set(g0) and any(k.startswith("base.value_net.state_encoder") for k in g0)
+    for k in g0:
+        torch.testing.assert_close(g1[k], g0[k], rtol=1e-4, atol=1e-6)
+
+
+def test_the_online_step_encodes_the_batch_frames_fewer_times_with_shared_passes():
+    agent = online_agent(net={"mlp_encoder_dims": (8,)})
+    rng = np.random.default_rng(12)
+    on, off = _tb(agent, rng, 6), _tb(agent, rng, 9, 5.0)
+    acts = torch.as_tensor(actions_for(rng, 6))
+    rows = {}
+    encoder = agent.base.value_net.state_encoder
+    for share in (True, False):
+        seen: list[int] = []
+        handle = encoder.register_forward_hook(lambda m, i, o, seen=seen: seen.append(len(o)))
+        agent.online_losses(on, off, acts, share_passes=share)
+        handle.remove()
+        rows[share] = sum(seen)
+    assert rows[False] - rows[True] == 2 * 15  # the SCP targets' and V_f's passes over the 15 rows

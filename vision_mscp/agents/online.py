@@ -244,17 +244,23 @@ class OnlineMSCP(GuardedOptimizers, nn.Module):
         return self.base.value_net.ensemble(torch.cat([enc_s, z], dim=-1)).float().mean(dim=0)
 
     def value_finetune_loss(
-        self, parts: Sequence[tuple[str, TorchBatch, float]]
+        self, parts: Sequence[tuple[str, TorchBatch, float]], features_out: list[torch.Tensor] | None = None
     ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """Online fine-tuning of V (Eq. 5; Alg. 2 line 10): the mean over ``parts`` of the expectile losses.
 
         ``parts``: (name, batch, expectile), e.g. ("online", B_R, 0.5) and ("offline", B_D, 0.7). One
-        pass of the online and of the target network over all rows.
+        pass of the online and of the target network over all rows. ``features_out``, a list, receives
+        enc_v(s_t) of those rows (in ``parts``' order, with gradient) for the other losses to reuse.
         """
         base = self.base
+        vn = base.value_net
         tb = _cat(*(p[1] for p in parts)) if len(parts) == 2 else parts[0][1]
         next_vt, vt = base.value_targets(tb)  # Eq. 5's targets, as in pretraining
-        v = base.value_heads(tb.observations, tb.value_goals)  # under the caller's autocast, as every online loss
+        # under the caller's autocast, as every online loss
+        features = vn.state_encoder(base.obs_input(tb.observations))
+        v = vn.heads(features, vn.goal_rep(base.pair_input(tb.value_goals, tb.observations))).float()
+        if features_out is not None:
+            features_out.append(features)
         bounds, graph = base.value_lower_bounds(tb), base.value_graph_targets(tb)
         losses, info, start = [], {}, 0
         for name, part, expectile in parts:
@@ -271,17 +277,18 @@ class OnlineMSCP(GuardedOptimizers, nn.Module):
         return torch.stack(losses).mean(), info
 
     def scp_finetune_losses(
-        self, tb: TorchBatch
+        self, tb: TorchBatch, state_features: torch.Tensor | None = None
     ) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor], dict[str, torch.Tensor]]:
         """AWR losses of the slow and the fast SCP (Eq. 6, k = h and k = 1; Alg. 2 lines 14-16).
 
         ``tb`` holds the online and the offline rows together, so the loss is the mean of the two
         batches' losses. Returns (losses, diagnostics, shared) where ``shared`` keeps the
         stop-gradient latents phi([s_{t+1} ; s_t]) ("z_fast"), phi([s_{t+h} ; s_t]) ("z_slow") and the
-        fast SCP's mean ("fast_mean") for reuse by the policy's guidance.
+        fast SCP's mean ("fast_mean") for reuse by the policy's guidance. ``state_features``: enc_v(s_t) of
+        ``tb``'s rows where the caller has them (the value loss's), instead of a pass of their own.
         """
         base, cfg = self.base, self.cfg
-        t = base.scp_targets(tb)  # Eq. 6's advantages and latent targets, as in pretraining
+        t = base.scp_targets(tb, state_features)  # Eq. 6's advantages and latent targets, as in pretraining
         adv = {"fast": t["adv_fast"], "slow": t["adv_slow"]}
         targets = {"fast": t["z_fast"], "slow": t["z_slow"]}
         gp_s = base.pair_input(tb.planner_goals, tb.observations)
@@ -405,12 +412,18 @@ class OnlineMSCP(GuardedOptimizers, nn.Module):
         offline: TorchBatch | None,
         online_actions: torch.Tensor | None = None,
         offline_actions: torch.Tensor | None = None,
+        share_passes: bool = True,
     ) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
         """Every loss of one online gradient step, from the same parameters (no step taken).
 
         ``online`` is a replay batch with the actions taken (``online_actions``); ``offline`` a
         passive-dataset batch. Only the oracle preset (``policy_data="offline"``) passes
         ``offline_actions``, and only then does an offline batch reach the policy loss.
+
+        ``share_passes``: with V fine-tuned, the value loss's enc_v(s_t) of the online and offline rows also
+        serves Eq. 6's targets and pi_l's and V_f's inputs (detached), instead of two more passes of the
+        encoder over the same frames; the same losses and gradients. False encodes them again (the
+        reference of tests and ``benchmarks/bench_shared_passes.py --online``).
         """
         spec, cfg = self.spec, self.cfg
         if spec.policy_data == "online":
@@ -430,12 +443,14 @@ class OnlineMSCP(GuardedOptimizers, nn.Module):
         losses: dict[str, torch.Tensor] = {}
         metrics: dict[str, torch.Tensor] = {}
         shared = shared_all = None
+        features: list[torch.Tensor] = []  # enc_v(s_t) of [online ; offline] rows, from the value loss
         with self.base.autocast():
             if self.tune_value:  # Alg. 2 line 10 (Eq. 5, expectile 0.5 online / 0.7 offline)
-                losses["value_loss"], info = self.value_finetune_loss(parts)
+                losses["value_loss"], info = self.value_finetune_loss(parts, features if share_passes else None)
                 metrics.update(info)
+            enc_rows = features[0].detach() if features else None
             if self.tune_scps:  # Alg. 2 lines 14-16 (Eq. 6, k = h and k = 1)
-                scp_losses, info, shared_all = self.scp_finetune_losses(_cat(online, offline))
+                scp_losses, info, shared_all = self.scp_finetune_losses(_cat(online, offline), enc_rows)
                 losses.update(scp_losses)
                 metrics.update(info)
                 shared = {k: v[policy_rows] for k, v in shared_all.items()}
@@ -447,7 +462,12 @@ class OnlineMSCP(GuardedOptimizers, nn.Module):
             n_pol = len(policy_tb)
             w_all, z_next_all = self.policy_goal_latents(vf_tb, vf_shared)
             with torch.no_grad():
-                enc_all = self.base.value_net.state_encoder(self.base.obs_input(vf_tb.observations)).float()
+                if enc_rows is None:
+                    enc_all = self.base.value_net.state_encoder(self.base.obs_input(vf_tb.observations)).float()
+                elif vf_tb is policy_tb:
+                    enc_all = enc_rows[policy_rows].float()
+                else:  # V_f's rows are [online ; offline], the value loss's own
+                    enc_all = enc_rows.float()
                 enc_s1 = self.base.value_net.state_encoder(self.base.obs_input(policy_tb.next_observations)).float()
             w, z_next, enc_s = w_all[:n_pol], z_next_all[:n_pol], enc_all[:n_pol]
             # Alg. 2 line 11 (Eq. 11) on V_f's rows, and A_f of the policy's
