@@ -504,7 +504,7 @@ def test_online_value_finetuning_passes_each_halfs_bounds(monkeypatch):
     calls = []
     real = online_module.value_loss
     monkeypatch.setattr(online_module, "value_loss", lambda *a, **k: calls.append(a) or real(*a, **k))
-    _, info = agent.value_finetune_loss([("online", on, 0.5), ("offline", off, 0.7)])
+    _, info, _ = agent.value_finetune_loss([("online", on, 0.5), ("offline", off, 0.7)])
     assert [a[7].tolist() for a in calls] == [on.value_bounds.tolist(), off.value_bounds.tolist()]
     assert set(info) == {"value_loss_online", "v_mean_online", "value_loss_offline", "v_mean_offline"}
 

@@ -244,13 +244,13 @@ class OnlineMSCP(GuardedOptimizers, nn.Module):
         return self.base.value_net.ensemble(torch.cat([enc_s, z], dim=-1)).float().mean(dim=0)
 
     def value_finetune_loss(
-        self, parts: Sequence[tuple[str, TorchBatch, float]], features_out: list[torch.Tensor] | None = None
-    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        self, parts: Sequence[tuple[str, TorchBatch, float]]
+    ) -> tuple[torch.Tensor, dict[str, torch.Tensor], torch.Tensor]:
         """Online fine-tuning of V (Eq. 5; Alg. 2 line 10): the mean over ``parts`` of the expectile losses.
 
         ``parts``: (name, batch, expectile), e.g. ("online", B_R, 0.5) and ("offline", B_D, 0.7). One
-        pass of the online and of the target network over all rows. ``features_out``, a list, receives
-        enc_v(s_t) of those rows (in ``parts``' order, with gradient) for the other losses to reuse.
+        pass of the online and of the target network over all rows. Returns (loss, diagnostics, enc_v(s_t)
+        of those rows in ``parts``' order, with gradient, for the other losses to reuse).
         """
         base = self.base
         vn = base.value_net
@@ -259,8 +259,6 @@ class OnlineMSCP(GuardedOptimizers, nn.Module):
         # under the caller's autocast, as every online loss
         features = vn.state_encoder(base.obs_input(tb.observations))
         v = vn.heads(features, vn.goal_rep(base.pair_input(tb.value_goals, tb.observations))).float()
-        if features_out is not None:
-            features_out.append(features)
         bounds, graph = base.value_lower_bounds(tb), base.value_graph_targets(tb)
         losses, info, start = [], {}, 0
         for name, part, expectile in parts:
@@ -274,7 +272,7 @@ class OnlineMSCP(GuardedOptimizers, nn.Module):
             losses.append(loss)
             info[f"value_loss_{name}"] = loss.detach()
             info[f"v_mean_{name}"] = part_info["v_mean"]
-        return torch.stack(losses).mean(), info
+        return torch.stack(losses).mean(), info, features
 
     def scp_finetune_losses(
         self, tb: TorchBatch, state_features: torch.Tensor | None = None
@@ -443,12 +441,13 @@ class OnlineMSCP(GuardedOptimizers, nn.Module):
         losses: dict[str, torch.Tensor] = {}
         metrics: dict[str, torch.Tensor] = {}
         shared = shared_all = None
-        features: list[torch.Tensor] = []  # enc_v(s_t) of [online ; offline] rows, from the value loss
+        enc_rows = None  # enc_v(s_t) of the [online ; offline] rows, from the value loss (share_passes)
         with self.base.autocast():
             if self.tune_value:  # Alg. 2 line 10 (Eq. 5, expectile 0.5 online / 0.7 offline)
-                losses["value_loss"], info = self.value_finetune_loss(parts, features if share_passes else None)
+                losses["value_loss"], info, value_features = self.value_finetune_loss(parts)
                 metrics.update(info)
-            enc_rows = features[0].detach() if features else None
+                if share_passes:
+                    enc_rows = value_features.detach()
             if self.tune_scps:  # Alg. 2 lines 14-16 (Eq. 6, k = h and k = 1)
                 scp_losses, info, shared_all = self.scp_finetune_losses(_cat(online, offline), enc_rows)
                 losses.update(scp_losses)
