@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import time
+from collections.abc import Callable
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -62,6 +63,19 @@ def timed_online_step(agent: OnlineMSCP, on, off, actions: torch.Tensor, share: 
     return time.perf_counter() - t0
 
 
+def report_alternating(timed: Callable[[bool], float], rounds: int, steps_per_round: int) -> None:
+    """Times ``timed(share)`` for shared and separate passes, alternating which goes first each round (so a
+    drifting load hits both) after one warm-up each, and prints both steps/s and their ratio."""
+    for share in (True, False):
+        timed(share)  # warm-up
+    spent = {True: 0.0, False: 0.0}
+    for i in range(rounds):
+        for share in ((True, False) if i % 2 == 0 else (False, True)):
+            spent[share] += timed(share)
+    separate, shared = steps_per_round * rounds / spent[False], steps_per_round * rounds / spent[True]
+    print(f"separate passes {separate:.3f} steps/s, shared passes {shared:.3f} steps/s: {shared / separate:.2f}x")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--config", default=str(CONFIG), help="pretraining YAML")
@@ -80,14 +94,7 @@ def main() -> None:
     print(f"torch {torch.__version__}, {torch.get_num_threads()} CPU threads; {Path(args.config).name}, batch "
           f"{cfg.train.batch_size}, {args.size}x{args.size} frames, next_frame_coef {cfg.agent.next_frame_coef}, "
           f"bf16 autocast {agent.use_amp or agent.use_cpu_bf16}; {args.rounds} rounds of (SCP step + value-only step) per variant")
-    for share in (True, False):
-        timed_round(agent, tb, share)  # warm-up
-    spent = {True: 0.0, False: 0.0}
-    for i in range(args.rounds):
-        for share in ((True, False) if i % 2 == 0 else (False, True)):
-            spent[share] += timed_round(agent, tb, share)
-    separate, shared = 2 * args.rounds / spent[False], 2 * args.rounds / spent[True]
-    print(f"separate passes {separate:.3f} steps/s, shared passes {shared:.3f} steps/s: {shared / separate:.2f}x")
+    report_alternating(lambda share: timed_round(agent, tb, share), args.rounds, steps_per_round=2)
 
 
 def bench_online(cfg, args) -> None:
@@ -102,14 +109,8 @@ def bench_online(cfg, args) -> None:
     print(f"torch {torch.__version__}, {torch.get_num_threads()} CPU threads; {Path(args.config).name}, full online "
           f"step (V and SCPs fine-tuned), {n} online + {n} offline rows, {args.size}x{args.size} frames; "
           f"{args.rounds} steps per variant")
-    for share in (True, False):
-        timed_online_step(agent, on, off, actions, share)  # warm-up
-    spent = {True: 0.0, False: 0.0}
-    for i in range(args.rounds):
-        for share in ((True, False) if i % 2 == 0 else (False, True)):
-            spent[share] += timed_online_step(agent, on, off, actions, share)
-    separate, shared = args.rounds / spent[False], args.rounds / spent[True]
-    print(f"separate passes {separate:.3f} steps/s, shared passes {shared:.3f} steps/s: {shared / separate:.2f}x")
+    report_alternating(lambda share: timed_online_step(agent, on, off, actions, share), args.rounds,
+                       steps_per_round=1)
 
 
 if __name__ == "__main__":
