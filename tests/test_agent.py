@@ -201,6 +201,26 @@ def test_scp_update_every_k_steps_the_planners_only_every_kth_update():
         AgentConfig(scp_update_every=0).validate()
 
 
+def test_scp_lr_sets_the_planners_adam_rate_and_leaves_the_value_at_lr():
+    batch, _, _ = chain_batch(one_hot)
+    same, slower = state_agent(lr=1e-3), state_agent(lr=1e-3, scp_lr=1e-4)
+    before = clone_params(same)
+    for agent in (same, slower):
+        agent.pretrain_update(batch)
+    names = [n for n, _ in same.named_parameters()]
+    for name, p0, a, b in zip(names, before, same.parameters(), slower.parameters(), strict=True):
+        step_same, step_slower = (a - p0).abs().max().item(), (b - p0).abs().max().item()
+        if name.startswith(("slow_scp.", "fast_scp.")) and step_same > 0:
+            # Adam's first step moves a parameter by about its rate: a tenth of the rate, a tenth of the step
+            assert step_slower == pytest.approx(step_same / 10, rel=0.05), name
+        elif name.startswith("value_net."):
+            assert torch.equal(a, b), name  # the value keeps agent.lr
+    assert slower.optimizers["slow_scp"].param_groups[0]["lr"] == 1e-4
+    assert slower.optimizers["value"].param_groups[0]["lr"] == 1e-3
+    with pytest.raises(ValueError, match="scp_lr"):
+        AgentConfig(scp_lr=-1.0).validate()
+
+
 def test_scp_losses_do_not_reach_the_value_network_and_value_loss_not_the_planners():
     batch, _, _ = chain_batch(render)
     agent = pixel_agent()

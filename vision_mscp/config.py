@@ -160,7 +160,10 @@ class AgentConfig:
     target_update_rate: float = 0.005
     """Polyak rate of the value's target network (Algorithm 3, line 8)."""
     lr: float = 3e-4
-    """Adam learning rate of every network."""
+    """Adam learning rate of every network (the SCPs' too, unless ``scp_lr`` is set)."""
+    scp_lr: float = 0.0
+    """Adam learning rate of the slow and fast SCPs (Eq. 6), pretraining and online; 0: ``lr``, as the paper (one
+    rate for every network). The SCPs regress onto phi, which moves as the value learns."""
     scp_update_every: int = 1
     """Pretraining: the SCP losses (Eq. 6) on every k-th gradient step only, the value's (Eq. 5) on every step.
     1 is Algorithm 3; CPU configs use k > 1, as the two SCPs cost most of a step and need fewer updates."""
@@ -219,6 +222,8 @@ class AgentConfig:
             raise ValueError(f"agent.target_update_rate must be in (0, 1], got {self.target_update_rate}")
         if self.lr <= 0.0:
             raise ValueError(f"agent.lr must be > 0, got {self.lr}")
+        if self.scp_lr < 0.0:
+            raise ValueError(f"agent.scp_lr must be >= 0 (0: agent.lr), got {self.scp_lr}")
         if self.awr_max_weight <= 0.0:
             raise ValueError(f"agent.awr_max_weight must be > 0, got {self.awr_max_weight}")
         if self.scp_update_every < 1:

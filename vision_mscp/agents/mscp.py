@@ -191,8 +191,12 @@ class MSCPAgent(GuardedOptimizers, nn.Module):
             "fast_scp": list(self.fast_scp.parameters()),
         }
         self.optimizers: dict[str, torch.optim.Optimizer] = {
-            name: torch.optim.Adam(params, lr=self.cfg.lr) for name, params in self.param_groups.items()
+            name: torch.optim.Adam(params, lr=self.learning_rate(name)) for name, params in self.param_groups.items()
         }
+
+    def learning_rate(self, group: str) -> float:
+        """Adam's rate for a parameter group: ``agent.scp_lr`` for the SCPs where it is set, else ``agent.lr``."""
+        return self.cfg.scp_lr if group in ("slow_scp", "fast_scp") and self.cfg.scp_lr > 0 else self.cfg.lr
 
     @classmethod
     def from_config(
