@@ -10,6 +10,9 @@ import torch
 
 from vision_mscp.errors import UserError
 
+SCP_GROUPS = ("slow_scp", "fast_scp")
+"""The optimiser groups of the slow and fast SCP: the groups ``agent.scp_lr`` and ``agent.scp_max_grad_norm`` apply to."""
+
 
 class NonFiniteLossError(UserError):
     """Too many gradient steps in a row had a NaN or Inf loss or gradient."""
@@ -67,7 +70,7 @@ class GuardedOptimizers:
         """
         for name, params in groups.items():
             limit = self.cfg.max_grad_norm
-            if name in ("slow_scp", "fast_scp") and self.cfg.scp_max_grad_norm >= 0:
+            if name in SCP_GROUPS and self.cfg.scp_max_grad_norm >= 0:
                 limit = self.cfg.scp_max_grad_norm
             norm = norms[f"grad_norm_{name}"]
             if limit > 0 and norm > limit:

@@ -31,7 +31,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from vision_mscp.agents.guard import GuardedOptimizers, NonFiniteLossError  # noqa: F401 (re-exported)
+from vision_mscp.agents.guard import SCP_GROUPS, GuardedOptimizers, NonFiniteLossError  # noqa: F401 (re-exported)
 from vision_mscp.agents.losses import next_frame_contrast_loss, polyak_update, scp_awr_loss, value_loss
 from vision_mscp.config import AgentConfig, NetworkConfig, RunConfig
 from vision_mscp.errors import UserError
@@ -196,7 +196,7 @@ class MSCPAgent(GuardedOptimizers, nn.Module):
 
     def learning_rate(self, group: str) -> float:
         """Adam's rate for a parameter group: ``agent.scp_lr`` for the SCPs where it is set, else ``agent.lr``."""
-        return self.cfg.scp_lr if group in ("slow_scp", "fast_scp") and self.cfg.scp_lr > 0 else self.cfg.lr
+        return self.cfg.scp_lr if group in SCP_GROUPS and self.cfg.scp_lr > 0 else self.cfg.lr
 
     @classmethod
     def from_config(

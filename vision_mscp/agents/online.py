@@ -40,7 +40,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from vision_mscp.agents.guard import GuardedOptimizers, NonFiniteLossError  # noqa: F401 (re-exported)
+from vision_mscp.agents.guard import SCP_GROUPS, GuardedOptimizers, NonFiniteLossError  # noqa: F401 (re-exported)
 from vision_mscp.agents.losses import (
     fast_scp_reward,
     fast_value_loss,
@@ -183,7 +183,7 @@ class OnlineMSCP(GuardedOptimizers, nn.Module):
         if self.tune_value or self.online_cfg.policy_goal_rep_grad:
             self.active.append("value")
         if self.tune_scps:
-            self.active += ["slow_scp", "fast_scp"]
+            self.active += list(SCP_GROUPS)
 
     @property
     def device(self) -> torch.device:
