@@ -7,7 +7,12 @@ import pytest
 import torch
 
 from vision_mscp.envs.maze_layouts import maze_layout
-from vision_mscp.training.maze_ceilings import exact_scorer, lookahead_success, value_scorer
+from vision_mscp.training.maze_ceilings import (
+    cell_step_accuracy,
+    exact_scorer,
+    lookahead_success,
+    value_scorer,
+)
 
 
 def test_free_neighbours_are_the_free_cells_one_step_away():
@@ -58,3 +63,23 @@ def test_the_value_scorer_asks_v_of_the_neighbours_at_rest_against_the_envs_goal
     obs, goals = agent.calls[0]
     assert obs.shape[1] == 4 and np.all(obs[:, 2:] == 0)  # candidate states: cell centres, at rest
     assert np.all(goals == goals[0]) and np.all(goals[:, 2:] == 0)  # the env's goal, the same for each
+
+
+def test_the_step_accuracy_names_the_cells_whose_best_neighbour_leaves_every_shortest_path():
+    env_id = "vision_mscp/PointMaze-Medium-v0"
+    exact = cell_step_accuracy(value_scorer(_GeodesicAgent("medium")), env_id, "state")
+    assert exact["step_accuracy"] == 1.0 and exact["wrong_cells"] == [[]] * 5
+
+    def dead_end_first(env, cells, goal):  # exact, except that the dead end (6, 5) always looks best
+        return np.where([c == (6, 5) for c in cells], np.inf, exact_scorer(env, cells, goal))
+
+    r = cell_step_accuracy(dead_end_first, env_id, "state")
+    # only (6, 6) has (6, 5) as a neighbour: it turns into the dead end for every goal but its own (task 1's)
+    assert r["wrong_cells"] == [[], [[6, 6]], [[6, 6]], [[6, 6]], [[6, 6]]]
+    task4 = r["wrong_steps"][3][0]  # goal (6, 1): from (6, 6), 9 steps, the way goes on to (5, 6)
+    assert task4["cell"] == [6, 6] and task4["chosen"] == [6, 5] and task4["chosen_score"] == np.inf
+    assert task4["on_path"] == [5, 6] and task4["steps_to_goal"] == 9 and task4["chosen_steps"] == 10
+    assert task4["on_path_score"] == -8
+    free = len(maze_layout("medium").free_cells())
+    assert r["task_step_accuracy"] == [1.0] + [1 - 1 / (free - 1)] * 4
+    assert r["step_accuracy"] == pytest.approx(1 - 4 / (5 * (free - 1)))

@@ -235,6 +235,39 @@ def test_umaze_is_a_u():
     assert maze.geodesic_distance(maze.cell_to_xy((1, 1)), maze.cell_to_xy((3, 1))) == 6 * maze.unit
 
 
+def test_the_exact_geodesic_bends_at_the_wall_corners_of_the_umaze():
+    maze = mm.maze_layout("umaze")
+    grown = maze.unit * (0.5 + maze.WALL_CLEARANCE)  # the walls' half width with the clearance
+    corner_low, corner_high = np.array([4 + grown, 4 - grown]), np.array([4 + grown, 4 + grown])  # wall (2, 2)'s corners
+    start, across, diagonal = maze.cell_to_xy((1, 1)), maze.cell_to_xy((3, 1)), maze.cell_to_xy((3, 3))
+    to_across = (np.linalg.norm(start - corner_low) + np.linalg.norm(corner_high - corner_low)
+                 + np.linalg.norm(across - corner_high))  # round both corners of the wall's end
+    to_diagonal = np.linalg.norm(start - corner_low) + np.linalg.norm(diagonal - corner_low)  # one bend
+    along = maze.cell_to_xy((1, 3))  # same row, nothing in the way
+    got = maze.any_angle_distances(np.stack([start, start, start]), np.stack([across, diagonal, along]))
+    np.testing.assert_allclose(got, [to_across, to_diagonal, 2 * maze.unit])
+    np.testing.assert_array_equal(maze.line_of_sight(np.stack([start] * 3), np.stack([across, diagonal, along])),
+                                  [False, False, True])
+    # shorter than walking cell centre to cell centre, never shorter than the straight line
+    assert got[0] < maze.geodesic_distance(start, across) and got[0] > np.linalg.norm(start - across)
+    assert maze.any_angle_distances(across[None], start[None])[0] == pytest.approx(to_across)  # symmetric
+
+
+def test_the_straight_line_is_blocked_along_the_seam_of_two_walls_and_between_walls_touching_at_a_corner():
+    # walls (2, 2) and (3, 3) touch at one corner; walls (2, 1) and (2, 2) share an edge
+    from vision_mscp.envs.maze_layouts import MazeLayout
+
+    maze = MazeLayout(["111111", "100001", "111001", "100101", "100001", "111111"])
+    seam = maze.cell_to_xy((2, 1)) + [maze.unit / 2, 0]  # the middle of the shared edge
+    assert not maze.line_of_sight(seam - [0, maze.unit], seam + [0, maze.unit])  # along the seam, inside the walls
+    touch = (maze.cell_to_xy((2, 2)) + maze.cell_to_xy((3, 3))) / 2  # the corner the two walls share
+    ne, sw = maze.cell_to_xy((2, 3)), maze.cell_to_xy((3, 2))  # the free cells either side of that corner
+    assert not maze.line_of_sight(ne, sw)  # through the zero-width gap: no way
+    assert np.linalg.norm(touch - (ne + sw) / 2) < 1e-9
+    assert maze.any_angle_distances(ne[None], sw[None])[0] > maze.unit * 2  # round a wall, not through the corner
+    assert maze.line_of_sight(maze.cell_to_xy((1, 1)), maze.cell_to_xy((1, 4)))  # a free row
+
+
 # ----- waypoint controllers -----
 
 

@@ -165,7 +165,10 @@ def test_evaluation_runs_only_the_splits_asked_and_refuses_the_others():
 
 class _ScriptedEnv:
     """Task k (1..5) succeeds at step k + 1; a random task (None) is truncated at step 3. Its state is
-    [task, t, 0, 0], its image that value in every pixel, its goal [task, -1, 0, 0]."""
+    [task, t, 0, 0], its image that value in every pixel, its goal [task, -1, 0, 0]. The tasks in
+    ``fail_tasks`` are truncated at step 3 as a random one."""
+
+    fail_tasks: tuple[int, ...] = ()
 
     def __init__(self, kwargs, log):
         self.kwargs, self.log = kwargs, log
@@ -187,8 +190,9 @@ class _ScriptedEnv:
         if self.ended:
             self.steps_after_end += 1
         self.t += 1
-        term = self.task is not None and self.t == self.task + 1
-        trunc = self.task is None and self.t == 3
+        failing = self.task is None or self.task in self.fail_tasks
+        term = not failing and self.t == self.task + 1
+        trunc = failing and self.t == 3
         self.ended = self.ended or term or trunc
         return self._obs(), 0.0, term, trunc, {}
 
@@ -212,7 +216,7 @@ def test_mujoco_tasks_round_robin_succeed_with_their_lengths(scripted):
 
     res = ev.evaluate_policy(act, mujoco_cfg(), (4,), splits=("tasks",))
     assert res == {"tasks": {"success_rate": 1.0, "num_successes": 5, "num_episodes": 5,
-                             "mean_success_length": (2 + 3 + 4 + 5 + 6) / 5}}
+                             "mean_success_length": (2 + 3 + 4 + 5 + 6) / 5, "task_success_rates": [1.0] * 5}}
     assert [e.task for e in scripted] == [1, 2, 3, 4, 5]
     assert all(e.steps_after_end == 0 for e in scripted), "an ended episode was stepped again"
     # chunks of 2, 2, 1 envs; env i of a chunk starting at c resets with 3 * 100_003 + 3 * 10_007 + c + i
@@ -222,6 +226,17 @@ def test_mujoco_tasks_round_robin_succeed_with_their_lengths(scripted):
     np.testing.assert_array_equal(goal, [[1, -1, 0, 0], [2, -1, 0, 0]])
     obs, _ = seen[1]  # after one step
     np.testing.assert_array_equal(obs[:, :2], [[1, 1], [2, 1]])
+
+
+def test_mujoco_tasks_report_each_tasks_success(scripted, monkeypatch):
+    monkeypatch.setattr(_ScriptedEnv, "fail_tasks", (2, 4))
+    res = ev.evaluate_policy(lambda o, g, e: np.zeros((len(o), 2), np.float32), mujoco_cfg(), (4,), splits=("tasks",),
+                             episodes=7)["tasks"]  # tasks 1 2 3 4 5 1 2
+    assert res["task_success_rates"] == [1.0, 0.0, 1.0, 0.0, 1.0] and res["num_successes"] == 4
+    assert "(per task: 100 0 100 0 100)" in ev.format_results({"tasks": res})
+    three = ev.evaluate_policy(lambda o, g, e: np.zeros((len(o), 2), np.float32), mujoco_cfg(), (4,),
+                               splits=("tasks",), episodes=3)["tasks"]
+    assert three["task_success_rates"] == [1.0, 0.0, 1.0, None, None]  # tasks 4 and 5 not run
 
 
 def test_mujoco_tasks_cycle_through_the_five_tasks(scripted):

@@ -1,5 +1,5 @@
 """Long wandering MuJoCo-maze episodes (``data-tools collect --policy navigate``), the wall-aware value
-score of the MuJoCo mazes (``value_wall_spearman``), and the pixel PointMaze config on such data."""
+scores of the MuJoCo mazes (``value_wall_spearman``, ``value_wall_separation``), and the pixel PointMaze config on such data."""
 
 from __future__ import annotations
 
@@ -103,16 +103,27 @@ def value_of(kind: str, maze):
             return torch.as_tensor(-euclid)
         if kind == "euclidean_bin":  # constant within each bin of the score
             return torch.as_tensor(-np.floor(euclid / WALL_BIN_WIDTH))
-        return torch.as_tensor([-maze.geodesic_distance(a, b) for a, b in zip(s, g, strict=True)])
+        if kind == "exact":  # the any-angle geodesic of the continuous maze
+            return torch.as_tensor(-maze.any_angle_distances(s, g))
+        bfs = {}  # the cell geodesic, one BFS per goal cell
+        for cell in {maze.xy_to_cell(p) for p in g}:
+            bfs[cell] = maze.bfs_distances(cell)
+        return torch.as_tensor([-bfs[maze.xy_to_cell(b)][maze.xy_to_cell(a)] * maze.unit for a, b in zip(s, g, strict=True)])
     return SimpleNamespace(value=value)
 
 
-def test_the_wall_score_is_one_for_the_geodesic_and_about_zero_for_the_euclidean_distance():
+@pytest.fixture(scope="module")
+def medium_scores():
+    """evaluate_state_maze's report for each kind of value of value_of, on the same 3,000 Medium pairs."""
     maze = maze_layout("medium")
     xy = medium_states()
     dataset = SimpleNamespace(sidecar=lambda name: xy)
-    scores = {kind: evaluate_state_maze(value_of(kind, maze), dataset, xy, "medium", pairs=3000, seed=1)
-              for kind in ("geodesic", "euclidean", "euclidean_bin")}
+    return {kind: evaluate_state_maze(value_of(kind, maze), dataset, xy, "medium", pairs=3000, seed=1)
+            for kind in ("geodesic", "euclidean", "euclidean_bin", "exact")}
+
+
+def test_the_wall_score_is_one_for_the_geodesic_and_about_zero_for_the_euclidean_distance(medium_scores):
+    scores = medium_scores
     geo, euclid = scores["geodesic"], scores["euclidean"]
     assert geo["value_spearman_geodesic"] == pytest.approx(1.0) and geo["value_wall_spearman"] == pytest.approx(1.0)
     # the wall-blind value ranks far pairs well overall, and knows nothing of walls within a bin
@@ -123,8 +134,24 @@ def test_the_wall_score_is_one_for_the_geodesic_and_about_zero_for_the_euclidean
     assert scores["euclidean_bin"]["value_wall_spearman"] == 0.0
     assert geo["wall_bin_width"] == WALL_BIN_WIDTH and geo["pairs"] == 3000
     report = format_report(geo)
-    assert "among pairs of equal Euclidean distance" in report and "1.000 (0 wall-blind, 1 exact" in report
+    assert "among pairs of equal Euclidean distance" in report and "1.000 (0 wall-blind, 1 the cell geodesic" in report
     assert "does V see walls" not in format_report({k: v for k, v in geo.items() if "wall" not in k})
+
+
+
+def test_the_wall_separation_is_one_for_the_exact_geodesic_and_about_zero_for_the_euclidean_distance(medium_scores):
+    scores = medium_scores
+    exact, euclid, cells = scores["exact"], scores["euclidean"], scores["geodesic"]
+    assert exact["value_wall_separation"] == 1.0 and exact["exact_wall_separation"] == 1.0
+    assert abs(euclid["value_wall_separation"]) < 0.15
+    assert euclid["value_wall_separation"] == pytest.approx(euclid["euclidean_wall_separation"], abs=1e-3)
+    assert exact["value_spearman_exact_geodesic"] == pytest.approx(1.0)
+    # the cell-counting score marks the exact geodesic down: within a bin it asks which cells the states are in
+    assert exact["value_wall_spearman"] == pytest.approx(exact["exact_wall_spearman"])
+    assert exact["value_wall_spearman"] < 0.8 < cells["value_wall_spearman"]
+    assert 0.2 < exact["clear_share"] < 0.8 and 0.05 < exact["walled_share"] < 1 - exact["clear_share"]
+    report = format_report(exact)
+    assert "the wall question alone" in report and "1.000 (Euclidean" in report
 
 
 # ----- the pixel PointMaze config (and the state one) on a tiny navigate dataset -----
@@ -153,7 +180,8 @@ def test_pointmaze_configs_pretrain_on_navigate_data(navigate_dataset, tmp_path,
     report = json.loads((tmp_path / "run" / "eval_pretrain.json").read_text())
     assert report["layout"] == "medium" and report["pairs"] == 200
     assert {"value_spearman_geodesic", "value_wall_spearman", "euclidean_wall_spearman", "value_greedy_success",
-            "exact_greedy_success"} <= report.keys()
+            "exact_greedy_success", "value_wall_separation", "exact_wall_separation", "value_step_accuracy"} <= report.keys()
+    assert len(report["value_wrong_cells"]) == 5 and 0 <= report["value_step_accuracy"] <= 1
 
 
 def test_eval_pretrain_in_another_layout_than_the_datasets_is_a_one_line_error(navigate_dataset, tmp_path, capsys):

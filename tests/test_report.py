@@ -75,9 +75,10 @@ def test_the_pretraining_table_shows_the_mujoco_mazes_scores_and_only_columns_wi
     d.mkdir(parents=True)
     (d / "summary.json").write_text(json.dumps({"finished": True, "steps": 20000, "seconds": 600.0}))
     (d / "eval_pretrain.json").write_text(json.dumps({
-        "value_spearman_geodesic": 0.967, "value_wall_spearman": 0.474, "value_greedy_success": 0.76}))
+        "value_spearman_geodesic": 0.967, "value_wall_spearman": 0.474, "value_wall_separation": 0.998,
+        "value_greedy_success": 0.76}))
     table = _pretrain_table(tmp_path)
     header = table.splitlines()[0]
-    assert "wall-aware Spearman" in header and "V-greedy tasks (%)" in header
+    assert "wall-aware Spearman" in header and "wall separation" in header and "V-greedy tasks (%)" in header
     assert "value Spearman train" not in header and "V-greedy train (%)" not in header  # the Procgen maze's
-    assert "| 0 | yes | 20000 | 10.0 | 0.967 | 0.474 | 76 |" in table
+    assert "| 0 | yes | 20000 | 10.0 | 0.967 | 0.474 | 0.998 | 76 |" in table

@@ -73,9 +73,19 @@ def _cmd_eval_state_maze(args, agent: Any, cfg: Any) -> int:
     report = evaluate_state_maze(agent, dataset, training_observations(dataset, cfg.data.observations), layout,
                                  pairs=args.pairs, seed=args.seed)
     if args.episodes > 0:
-        from vision_mscp.training.maze_ceilings import exact_scorer, lookahead_success, value_scorer
+        from vision_mscp.training.maze_ceilings import (
+            cell_step_accuracy,
+            exact_scorer,
+            lookahead_success,
+            value_scorer,
+        )
 
         obs_type = "state" if cfg.data.observations == "state" else "pixels"
+        steps = cell_step_accuracy(value_scorer(agent), args.env, obs_type)
+        report["value_step_accuracy"] = steps["step_accuracy"]
+        report["value_task_step_accuracy"] = steps["task_step_accuracy"]
+        report["value_wrong_cells"] = steps["wrong_cells"]
+        report["value_wrong_steps"] = steps["wrong_steps"]
         for name, scorer in (("value_greedy", value_scorer(agent)), ("exact_greedy", exact_scorer)):
             r = lookahead_success(scorer, args.env, obs_type, args.episodes, seed=args.seed, max_steps=args.max_steps)
             report[f"{name}_success"] = r["success_rate"]

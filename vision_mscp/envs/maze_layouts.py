@@ -174,6 +174,73 @@ class MazeLayout:
         steps = self.bfs_distances(self.xy_to_cell(xy_b))[self.xy_to_cell(xy_a)]
         return float(steps) * self.unit if steps >= 0 else float("inf")
 
+    # ----- continuous geometry: straight lines and shortest paths of a point through the free cells
+
+    #: how far (a share of a cell) the continuous geometry keeps a point from the walls: it closes the seams
+    #: between neighbouring wall cells and the zero-width gaps where two walls touch at a corner
+    WALL_CLEARANCE = 0.01
+
+    def wall_boxes(self) -> np.ndarray:
+        """(B, 4) world rectangles ``[x_low, y_low, x_high, y_high]`` of the wall cells, each grown by
+        ``WALL_CLEARANCE`` of a cell on every side."""
+        if not hasattr(self, "_wall_boxes"):
+            centres = np.array([self.cell_to_xy((int(i), int(j))) for i, j in zip(*np.nonzero(self.grid == 1),
+                                                                                    strict=True)])
+            half = self.unit * (0.5 + self.WALL_CLEARANCE)
+            self._wall_boxes = np.concatenate([centres - half, centres + half], axis=1)
+        return self._wall_boxes
+
+    def line_of_sight(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """Whether the straight segment from each ``a`` to each ``b`` (broadcast, ``(..., 2)``) stays out of
+        every (grown) wall box's interior; grazing a box's edge or corner is clear. Liang-Barsky clipping."""
+        a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+        boxes = self.wall_boxes() + np.array([1, 1, -1, -1]) * 1e-9 * self.unit  # open interiors
+        start, delta = a[..., None, :], (b - a)[..., None, :]  # (..., 1, 2), against (B, 2) bounds
+        low, high = boxes[:, :2], boxes[:, 2:]
+        inside = (start > low) & (start < high)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t_low, t_high = (low - start) / delta, (high - start) / delta
+        still = delta == 0  # no motion on an axis: inside the slab for all t, or never
+        t_enter = np.where(still, np.where(inside, -np.inf, np.inf), np.minimum(t_low, t_high)).max(-1)
+        t_leave = np.where(still, np.where(inside, np.inf, -np.inf), np.maximum(t_low, t_high)).min(-1)
+        hits = np.maximum(t_enter, 0.0) < np.minimum(t_leave, 1.0)
+        return ~hits.any(-1)
+
+    def wall_corners(self) -> np.ndarray:
+        """(C, 2) the convex corners of the walls (grown boxes): the corners with wall in one of the four
+        quadrants around them and free space in the other three, the only places where a shortest path
+        of a point through the maze bends."""
+        if not hasattr(self, "_wall_corners"):
+            b = self.wall_boxes()
+            corners = np.unique(np.concatenate([b[:, [0, 1]], b[:, [0, 3]], b[:, [2, 1]], b[:, [2, 3]]]), axis=0)
+            probes = corners[:, None] + 1e-3 * self.unit * np.array([[1, 1], [1, -1], [-1, 1], [-1, -1]])
+            in_wall = ((probes[..., None, :] > b[:, :2]) & (probes[..., None, :] < b[:, 2:])).all(-1).any(-1)
+            self._wall_corners = corners[in_wall.sum(-1) == 1]
+        return self._wall_corners
+
+    def any_angle_distances(self, xy_a: np.ndarray, xy_b: np.ndarray, chunk: int = 1024) -> np.ndarray:
+        """The exact geodesic: the length of the shortest path of a point from each ``xy_a[k]`` to
+        ``xy_b[k]`` (``(N, 2)`` each) through the free cells, in world units; inf if none. The path is
+        straight where the segment is clear, else it bends only at wall corners (a visibility graph).
+        :meth:`geodesic_distance` counts cells instead, so it is constant within a cell and can differ
+        from this by up to a few units."""
+        xy_a, xy_b = np.atleast_2d(np.asarray(xy_a, np.float64)), np.atleast_2d(np.asarray(xy_b, np.float64))
+        corners = self.wall_corners()
+        if not hasattr(self, "_corner_paths"):
+            d = np.linalg.norm(corners[:, None] - corners[None], axis=-1)
+            d = np.where(self.line_of_sight(corners[:, None], corners[None]), d, np.inf)
+            for k in range(len(corners)):  # Floyd-Warshall over the visibility graph
+                d = np.minimum(d, d[:, k : k + 1] + d[k : k + 1, :])
+            self._corner_paths = d
+        out = np.empty(len(xy_a))
+        for lo in range(0, len(xy_a), chunk):
+            a, b = xy_a[lo : lo + chunk], xy_b[lo : lo + chunk]
+            to_a = np.where(self.line_of_sight(a[:, None], corners[None]), np.linalg.norm(a[:, None] - corners, axis=-1), np.inf)
+            to_b = np.where(self.line_of_sight(b[:, None], corners[None]), np.linalg.norm(b[:, None] - corners, axis=-1), np.inf)
+            via = (to_a[:, :, None] + self._corner_paths[None] + to_b[:, None, :]).min(axis=(1, 2))
+            out[lo : lo + chunk] = np.where(self.line_of_sight(a, b), np.linalg.norm(a - b, axis=-1), via)
+        return out
+
 
 def maze_layout(name: str) -> MazeLayout:
     """The named layout (``umaze``, ``medium`` or ``large``)."""

@@ -333,11 +333,12 @@ def _pretrain_table(out: Path) -> str:
 
     Columns no seed has a figure for are left out: the Procgen maze's have train and test splits, the
     MuJoCo mazes' the geodesic scores and one ceiling on the fixed tasks."""
-    scores = ("value_spearman_train", "value_spearman_test", "value_spearman_geodesic", "value_wall_spearman")
+    scores = ("value_spearman_train", "value_spearman_test", "value_spearman_geodesic", "value_wall_spearman",
+              "value_wall_separation")
     percents = [(f"{k}_{split}", f"{label} {split} (%)") for k, label in CEILING_COLUMNS for split in ("train", "test")]
     percents.append(("value_greedy_success", "V-greedy tasks (%)"))
     header = ["seed", "finished", "steps", "minutes", "value Spearman train", "value Spearman test",
-              "value Spearman geodesic", "wall-aware Spearman", *(label for _, label in percents)]
+              "value Spearman geodesic", "wall-aware Spearman", "wall separation", *(label for _, label in percents)]
     body = []
     for seed, d in _seed_dirs(Path(out) / "pretrain"):
         s = _read_json(d / SUMMARY_FILE) or {}
@@ -442,8 +443,10 @@ def write_report(exp: Experiment, out: Path, expected: Sequence[Job] = ()) -> li
                "are success rates of agents that know the maze's one-step dynamics and walk up V, toward the slow "
                "SCP's decoded subgoal, or along the fast SCP's prediction, under the evaluation protocol: what the "
                "pretrained parts allow before any policy is learned. On the MuJoCo mazes the Spearman scores are "
-               "against the geodesic distance (wall-aware: within bins of equal Euclidean distance), and V-greedy "
-               "walks cell by cell to the neighbour of highest V on the fixed tasks.", "", pre, ""]
+               "against the cell geodesic distance (wall-aware: within bins of equal Euclidean distance), the wall "
+               "separation ranks pairs with a clear straight line against pairs a wall makes longer, within the same "
+               "bins (0 wall-blind, 1 exact), and V-greedy walks cell by cell to the neighbour of highest V on the "
+               "fixed tasks.", "", pre, ""]
     if missing:
         rec = _load_records(out)["jobs"]
         md += ["## Not finished", ""]

@@ -29,7 +29,9 @@ figures then score its fine-tuned value and SCPs.
 On the MuJoCo mazes (``--env vision_mscp/PointMaze-Medium-v0`` ...; :func:`evaluate_state_maze`)
 the pairs are dataset states with their recorded positions: ``value_spearman_geodesic`` against
 minus the cell-BFS geodesic distance, beside ``euclidean_spearman_geodesic``, and
-``value_wall_spearman``, the same within bins of equal Euclidean distance (0 wall-blind, 1 exact).
+``value_wall_spearman``, the same within bins of equal Euclidean distance (0 wall-blind, 1 the cell
+geodesic), and ``value_wall_separation``, whether V ranks pairs with a clear straight line above pairs
+a wall makes longer, within the same bins (0 wall-blind, 1 the exact any-angle geodesic).
 """
 
 from __future__ import annotations
@@ -131,6 +133,30 @@ def wall_spearman(v: np.ndarray, true_d: np.ndarray, wall_blind: np.ndarray, min
         if sel.sum() >= min_group and np.ptp(true_d[sel]) > 0:
             scores.append(spearman(v[sel], -true_d[sel]))
             weights.append(sel.sum())
+    return float(np.average(scores, weights=weights)) if scores else float("nan")
+
+
+def wall_separation(v: np.ndarray, clear: np.ndarray, walled: np.ndarray, wall_blind: np.ndarray,
+                    min_each: int = 5) -> float:
+    """How well V tells a clear straight line from a wall in the way, at equal wall-blind distance.
+
+    Within each group of ``wall_blind`` (the Euclidean distance's bin), ``2 P(V(clear) > V(walled)) - 1``
+    over the ``clear`` pairs (the straight segment between the states is free) against the ``walled``
+    ones (a wall makes the shortest path longer than the straight line by more than the bin is wide);
+    ties count one half (a rank-biserial correlation, as the Mann-Whitney U). A wall-blind value scores
+    about 0 and the exact geodesic 1. The mean over the groups with at least ``min_each`` pairs of each
+    kind, weighted by their number.
+    """
+    scores, weights = [], []
+    for m in np.unique(wall_blind):
+        sel = (wall_blind == m) & (clear | walled)
+        c = clear[sel]
+        n_clear, n_walled = int(c.sum()), int((~c).sum())
+        if n_clear >= min_each and n_walled >= min_each:
+            rank_sum = rankdata(v[sel])[c].sum()
+            auc = (rank_sum - n_clear * (n_clear + 1) / 2) / (n_clear * n_walled)
+            scores.append(2 * auc - 1)
+            weights.append(n_clear + n_walled)
     return float(np.average(scores, weights=weights)) if scores else float("nan")
 
 
@@ -256,6 +282,9 @@ def evaluate_pretraining(
 
 #: width (world units) of the Euclidean-distance bins within which the MuJoCo mazes' wall score ranks pairs
 WALL_BIN_WIDTH = 0.5
+#: the detour (a share of a cell) past which a wall counts as in the way for :func:`wall_separation`; a
+#: quarter cell (1 unit in our mazes) is wider than a bin, so the exact geodesic ranks every such pair lower
+WALL_DETOUR = 0.25
 
 
 def evaluate_state_maze(agent: MSCPAgent, dataset, observations: np.ndarray, layout: str, pairs: int = 2000,
@@ -268,7 +297,15 @@ def evaluate_state_maze(agent: MSCPAgent, dataset, observations: np.ndarray, lay
     (``WALL_BIN_WIDTH`` wide, bins of fewer than 20 pairs skipped), averaged weighted by bin size. A
     function of the Euclidean distance alone scores about 0 there (``euclidean_wall_spearman``, not
     exactly 0: within a bin the Euclidean distance still varies a little, and so does the cell
-    geodesic), minus the geodesic distance 1.
+    geodesic), minus the cell geodesic 1.
+
+    The cell geodesic counts cells, so within a bin much of its spread says which cells the two states
+    are in, not whether a wall lies between them: the exact geodesic of the continuous maze
+    (:meth:`~vision_mscp.envs.maze_layouts.MazeLayout.any_angle_distances`) scores far below 1 on it
+    (``exact_wall_spearman``). ``value_wall_separation`` (:func:`wall_separation`) asks the wall question
+    alone: within the same bins, does V rank the pairs with a clear straight line above those where a wall
+    makes the way longer by ``WALL_DETOUR`` of a cell or more? About 0 for a wall-blind value, 1 for the
+    exact geodesic (``exact_wall_separation``).
     """
     from vision_mscp.envs.maze_layouts import maze_layout
 
@@ -290,14 +327,27 @@ def evaluate_state_maze(agent: MSCPAgent, dataset, observations: np.ndarray, lay
         geo[p] = cells[goal_cell][maze.xy_to_cell(xy[i[p]])] * maze.unit
     ok = geo >= 0
     v = _batched(agent.value, np.asarray(observations[i]), np.asarray(observations[j]))
-    euclid = np.linalg.norm(xy[i] - xy[j], axis=1)
-    bins = np.floor(euclid[ok] / WALL_BIN_WIDTH)
+    a, b = xy[i][ok].astype(np.float64), xy[j][ok].astype(np.float64)
+    v, geo = v[ok], geo[ok]
+    euclid = np.linalg.norm(a - b, axis=1)
+    exact = maze.any_angle_distances(a, b)
+    clear = maze.line_of_sight(a, b)
+    walled = exact - euclid > WALL_DETOUR * maze.unit
+    bins = np.floor(euclid / WALL_BIN_WIDTH)
     return {
         "layout": layout, "pairs": int(ok.sum()),
-        "value_spearman_geodesic": spearman(v[ok], -geo[ok]),
-        "euclidean_spearman_geodesic": spearman(-euclid[ok], -geo[ok]),
-        "value_wall_spearman": wall_spearman(v[ok], geo[ok], bins),  # 0 wall-blind, 1 exact
-        "euclidean_wall_spearman": wall_spearman(-euclid[ok], geo[ok], bins),  # the wall-blind baseline: about 0
+        "value_spearman_geodesic": spearman(v, -geo),
+        "euclidean_spearman_geodesic": spearman(-euclid, -geo),
+        "value_wall_spearman": wall_spearman(v, geo, bins),  # 0 wall-blind, 1 the cell geodesic
+        "euclidean_wall_spearman": wall_spearman(-euclid, geo, bins),  # the wall-blind baseline: about 0
+        # the exact (any-angle) geodesic on the cell-geodesic score: what a value that knew the maze perfectly gets
+        "exact_wall_spearman": wall_spearman(-exact, geo, bins),
+        "value_spearman_exact_geodesic": spearman(v, -exact),
+        "euclidean_spearman_exact_geodesic": spearman(-euclid, -exact),
+        "value_wall_separation": wall_separation(v, clear, walled, bins),  # 0 wall-blind, 1 exact
+        "euclidean_wall_separation": wall_separation(-euclid, clear, walled, bins),
+        "exact_wall_separation": wall_separation(-exact, clear, walled, bins),
+        "clear_share": float(clear.mean()), "walled_share": float(walled.mean()),
         "wall_bin_width": WALL_BIN_WIDTH,
         "seconds": round(time.perf_counter() - t0, 2),
     }
@@ -310,8 +360,22 @@ def format_report(r: dict[str, Any]) -> str:
                  f"{r['euclidean_spearman_geodesic']:.3f}; {r['seconds']:.1f} s)"]
         if "value_wall_spearman" in r:  # absent from reports written before the wall score existed
             lines.append(f"does V see walls? Spearman vs -geodesic distance among pairs of equal Euclidean distance "
-                         f"({r['wall_bin_width']:g}-unit bins): {r['value_wall_spearman']:.3f} (0 wall-blind, 1 exact; "
+                         f"({r['wall_bin_width']:g}-unit bins): {r['value_wall_spearman']:.3f} (0 wall-blind, "
+                         "1 the cell geodesic; "
                          f"the Euclidean baseline: {r['euclidean_wall_spearman']:.3f})")
+        if "value_wall_separation" in r:
+            lines.append(f"  on that score the exact (any-angle) geodesic gets {r['exact_wall_spearman']:.3f}: much of a bin's "
+                         f"cell-geodesic spread is which cell each state is in; the wall question alone, V ranking pairs "
+                         f"with a clear straight line ({100 * r['clear_share']:.0f}% of pairs) above those a wall makes longer by a "
+                         f"quarter cell or more ({100 * r['walled_share']:.0f}%): "
+                         f"{r['value_wall_separation']:.3f} (Euclidean {r['euclidean_wall_separation']:.3f}, exact geodesic "
+                         f"{r['exact_wall_separation']:.3f}); V vs the exact geodesic: Spearman "
+                         f"{r['value_spearman_exact_geodesic']:.3f} (Euclidean {r['euclidean_spearman_exact_geodesic']:.3f})")
+        if "value_step_accuracy" in r:
+            wrong = "; ".join(f"task {k}: " + " ".join(f"({c[0]}, {c[1]})" for c in cells)
+                              for k, cells in enumerate(r["value_wrong_cells"], start=1) if cells)
+            lines.append(f"V's best neighbouring cell lies on a shortest path from {100 * r['value_step_accuracy']:.1f}% of "
+                         f"(cell, task goal) pairs" + (f"; off it from {wrong}" if wrong else ""))
         if "value_greedy_success" in r:
             tasks = lambda key: " ".join("-" if x is None else f"{100 * x:.0f}" for x in r[key])  # noqa: E731
             lines.append(f"ceiling, walking cell by cell to the neighbour of highest V ({r['ceiling_protocol']['episodes']} "

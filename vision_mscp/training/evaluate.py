@@ -228,6 +228,10 @@ def evaluate_policy(
                 successes.append(s)
                 lengths.append(n)
         results[split] = _summary(np.concatenate(successes), np.concatenate(lengths))
+        if split == "tasks":  # which of the fixed tasks the policy reaches
+            won, ids = np.concatenate(successes), np.asarray(tasks)
+            results[split]["task_success_rates"] = [float(won[ids == k].mean()) if (ids == k).any() else None
+                                                    for k in range(1, 6)]
     return results
 
 
@@ -258,6 +262,9 @@ def format_results(results: dict[str, dict[str, Any]]) -> str:
     parts = []
     for split, r in results.items():
         length = "n/a" if r["mean_success_length"] is None else f"{r['mean_success_length']:.1f}"
-        parts.append(f"{split}: {100 * r['success_rate']:.1f}% ({r['num_successes']}/{r['num_episodes']}), "
+        per_task = ""
+        if r.get("task_success_rates"):
+            per_task = " (per task: " + " ".join("-" if x is None else f"{100 * x:.0f}" for x in r["task_success_rates"]) + ")"
+        parts.append(f"{split}: {100 * r['success_rate']:.1f}% ({r['num_successes']}/{r['num_episodes']}){per_task}, "
                      f"mean success length {length}")
     return "; ".join(parts)

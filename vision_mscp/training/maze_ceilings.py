@@ -109,3 +109,49 @@ def lookahead_success(
         "task_success_rates": [float(k / n) if n else None for k, n in per_task.T],
         "seconds": round(time.perf_counter() - t0, 2),
     }
+
+
+def cell_step_accuracy(scorer: CellScorer, env_id: str, obs_type: str) -> dict[str, Any]:
+    """Where following ``scorer`` goes wrong, without walking: for each fixed task's goal cell (goal at its
+    centre) and every other free cell, whether the neighbour with the best score lies on a shortest path.
+
+    The MuJoCo mazes' ``value_step_accuracy``: the local order that :func:`lookahead_success`'s walker
+    needs, cell by cell. Returns ``step_accuracy`` (over every cell and task goal), ``task_step_accuracy``
+    (tasks 1..5), ``wrong_cells`` (per task, the cells whose best neighbour by the score is off every
+    shortest path: where the walker leaves the way or loops) and ``wrong_steps`` (per task, for each of
+    those cells: its BFS steps to the goal, the neighbour chosen with its steps and score, and the best
+    neighbour on a shortest path with its score).
+    """
+    import gymnasium as gym
+
+    import vision_mscp.envs  # noqa: F401  (registers the ids)
+
+    env = gym.make(env_id, obs_type=obs_type)
+    base = env.unwrapped
+    per_task, wrong_cells = [], []
+    try:
+        for task_id, task in enumerate(base.tasks, start=1):
+            obs, _ = env.reset(seed=0, options={"task_id": task_id, "goal_xy": base.maze.cell_to_xy(task.goal_cell)})
+            dist = base.goal_bfs_distances
+            right, wrong = 0, []
+            for cell in base.maze.free_cells():
+                if dist[cell] <= 0:  # the goal's cell, or one that cannot reach it
+                    continue
+                cells = base.maze.free_neighbours(cell)
+                scores = np.asarray(scorer(base, cells, obs["goal"]), dtype=np.float64)
+                best = int(np.argmax(scores))
+                if dist[cells[best]] == dist[cell] - 1:
+                    right += 1
+                    continue
+                on_path = max((k for k, c in enumerate(cells) if dist[c] == dist[cell] - 1), key=lambda k: scores[k])
+                wrong.append({"cell": list(cell), "steps_to_goal": int(dist[cell]),
+                              "chosen": list(cells[best]), "chosen_steps": int(dist[cells[best]]),
+                              "chosen_score": float(scores[best]),
+                              "on_path": list(cells[on_path]), "on_path_score": float(scores[on_path])})
+            per_task.append(right / max(right + len(wrong), 1))
+            wrong_cells.append(wrong)
+    finally:
+        env.close()
+    return {"step_accuracy": float(np.mean(per_task)) if per_task else float("nan"),
+            "task_step_accuracy": per_task, "wrong_cells": [[w["cell"] for w in ws] for ws in wrong_cells],
+            "wrong_steps": wrong_cells}
