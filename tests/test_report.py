@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from vision_mscp.experiments.report import _pretrain_table, difference_intervals, run_row
+from vision_mscp.experiments.report import _pretrain_table, _task_table, difference_intervals, run_row
 
 
 def _rows(rates: dict[str, list[float]], episodes: int = 100) -> list[dict]:
@@ -44,6 +44,22 @@ def test_run_rows_carry_the_sampled_evaluation_and_episode_counts():
                "final_eval_sampled": {"train": {"success_rate": 0.25}}}
     row = run_row("mscp", 0, summary)
     assert (row["train_success_rate"], row["train_sampled_success_rate"], row["train_episodes"]) == (0.5, 0.25, 4)
+
+
+def test_the_fixed_tasks_table_averages_each_tasks_success_over_seeds_greedy_and_sampled():
+    def summary(greedy, sampled):
+        return {"finished": True, "final_eval": {"tasks": {"success_rate": 0.5,
+                                                           "task_success_rates": greedy}},
+                "final_eval_sampled": {"tasks": {"success_rate": 0.5, "task_success_rates": sampled}}}
+    rows = [run_row("mscp", 0, summary([1.0, 1.0, 0.0, 0.0, 0.9], [1.0, 1.0, 0.2, 0.0, 1.0])),
+            run_row("mscp", 1, summary([1.0, 0.5, 0.0, 0.0, 0.7], [1.0, 0.8, 0.4, 0.0, 1.0])),
+            run_row("hiql", 0, summary([0.0, 1.0, 1.0, None, 0.1], [0.5, 1.0, 1.0, 0.0, 0.3]))]
+    assert rows[0]["task3_sampled"] == 0.2 and "task3_success_rate" not in rows[0]  # not read as a split
+    table = _task_table(rows).splitlines()
+    assert table[0] == "| method | actions | seeds | task 1 (%) | task 2 (%) | task 3 (%) | task 4 (%) | task 5 (%) |"
+    assert table[2].startswith("| HIQL") and "| greedy | 1 | 0 | 100 | 100 | – | 10 |" in table[2]  # paper's order
+    assert "| greedy | 2 | 100 | 75 | 0 | 0 | 80 |" in table[4] and "| sampled | 2 | 100 | 90 | 30 | 0 | 100 |" in table[5]
+    assert _task_table([run_row("mscp", 0, {"finished": True, "final_eval": {"train": {"success_rate": 0.5}}})]) == ""
 
 
 def test_the_pretraining_table_shows_the_ceilings_when_eval_pretrain_measured_them(tmp_path):

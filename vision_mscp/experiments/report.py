@@ -272,6 +272,9 @@ def run_row(method: str, seed: int, summary: dict[str, Any]) -> dict[str, Any] |
         row[f"{split}_episodes"] = r.get("num_episodes")
     for split, r in (summary.get("final_eval_sampled") or {}).items():  # the policy as it explores
         row[f"{split}_sampled_success_rate"] = r.get("success_rate")
+    for kind, ev in (("greedy", summary["final_eval"]), ("sampled", summary.get("final_eval_sampled") or {})):
+        for k, rate in enumerate((ev.get("tasks") or {}).get("task_success_rates") or (), start=1):
+            row[f"task{k}_{kind}"] = rate  # the MuJoCo mazes' fixed tasks, one by one
     for k in ("env_steps", "grad_steps", "seconds"):
         row[k] = summary.get(k)
     return row
@@ -351,6 +354,25 @@ def _pretrain_table(out: Path) -> str:
         return ""
     keep = [c for c in range(len(header)) if c < 4 or any(row[c] != "–" for row in body)]
     return _table([header[c] for c in keep], [[row[c] for c in keep] for row in body])
+
+
+def _task_table(rows: Sequence[dict[str, Any]]) -> str:
+    """The MuJoCo mazes' fixed tasks one by one: per method, each task's success (%) averaged over its seeds,
+    greedy then sampled; empty when no row has them (the Procgen maze)."""
+    tasks = sorted({int(k[4:].split("_")[0]) for r in rows for k in r if k.startswith("task") and k[4:5].isdigit()})
+    if not tasks:
+        return ""
+    body = []
+    for m in sorted({r["method"] for r in rows}, key=method_sort_key):
+        mine = [r for r in rows if r["method"] == m]
+        for kind in ("greedy", "sampled"):
+            cells = []
+            for k in tasks:
+                vals = [r[f"task{k}_{kind}"] for r in mine if _is_number(r.get(f"task{k}_{kind}"))]
+                cells.append(f"{100 * float(np.mean(vals)):.0f}" if vals else "–")
+            if any(c != "–" for c in cells):
+                body.append([f"{METHOD_LABELS.get(m, m)} (`{m}`)", kind, str(len(mine)), *cells])
+    return _table(["method", "actions", "seeds", *(f"task {k} (%)" for k in tasks)], body) if body else ""
 
 
 #: Method pairs whose success difference the report gives with a 95% interval (the paper's ordering).
@@ -436,6 +458,12 @@ def write_report(exp: Experiment, out: Path, expected: Sequence[Job] = ()) -> li
                "Success differences in percentage points, mean over the seeds both methods finished, with a 95% "
                "interval from a bootstrap over seeds and evaluation episodes. \"higher\": the interval lies above 0.",
                "", diffs, ""]
+    per_task = _task_table(rows)
+    if per_task:
+        md += ["## The fixed tasks one by one", "",
+               "Success on each of the layout's five fixed tasks (10 episodes a task and seed at the default 50 "
+               "episodes), averaged over the seeds: which tasks a method reaches and which it never does.", "",
+               per_task, ""]
     pre = _pretrain_table(out)
     if pre:
         md += ["## Pretraining runs (Algorithm 3, shared by the methods of a seed) and their ceilings", "",
