@@ -11,6 +11,7 @@ from vision_mscp.training.maze_ceilings import (
     cell_step_accuracy,
     exact_scorer,
     lookahead_success,
+    slow_subgoal_scorer,
     value_scorer,
 )
 
@@ -83,3 +84,35 @@ def test_the_step_accuracy_names_the_cells_whose_best_neighbour_leaves_every_sho
     free = len(maze_layout("medium").free_cells())
     assert r["task_step_accuracy"] == [1.0] + [1 - 1 / (free - 1)] * 4
     assert r["step_accuracy"] == pytest.approx(1 - 4 / (5 * (free - 1)))
+
+
+class _PlannerAgent(_GeodesicAgent):
+    """phi([x ; s]) = x's position; the slow SCP's latent = the centre of a cell one step from s's cell,
+    toward the goal (``toward=True``) or away from it; V = minus the cell geodesic (as the parent)."""
+
+    def __init__(self, layout: str, toward: bool):
+        super().__init__(layout)
+        self.toward = toward
+
+    def goal_rep(self, g, s):
+        return torch.as_tensor(np.asarray(g)[:, :2], dtype=torch.float32)
+
+    def plan(self, s, g, which="slow"):
+        assert which == "slow"
+        out = []
+        for here, goal in zip(np.asarray(s), np.asarray(g), strict=True):
+            dist = self.maze.bfs_distances(self.maze.xy_to_cell(goal[:2]))
+            cells = self.maze.free_neighbours(self.maze.xy_to_cell(here[:2]))
+            pick = min if self.toward else max
+            out.append(self.maze.cell_to_xy(pick(cells, key=lambda c: dist[c])))
+        return torch.as_tensor(np.stack(out), dtype=torch.float32)
+
+
+def test_the_slow_subgoal_walker_goes_where_the_planner_points():
+    env_id = "vision_mscp/PointMaze-Medium-v0"
+    good = cell_step_accuracy(slow_subgoal_scorer(_PlannerAgent("medium", toward=True)), env_id, "state")
+    assert good["step_accuracy"] == 1.0  # the subgoal is read at the cell the robot stands in
+    assert lookahead_success(slow_subgoal_scorer(_PlannerAgent("medium", toward=True)), env_id, "state",
+                             episodes=5)["success_rate"] == 1.0
+    bad = cell_step_accuracy(slow_subgoal_scorer(_PlannerAgent("medium", toward=False)), env_id, "state")
+    assert bad["step_accuracy"] < 0.5  # V toward a subgoal behind the robot leads away, however good V is

@@ -77,16 +77,20 @@ def _cmd_eval_state_maze(args, agent: Any, cfg: Any) -> int:
             cell_step_accuracy,
             exact_scorer,
             lookahead_success,
+            slow_subgoal_scorer,
             value_scorer,
         )
 
         obs_type = "state" if cfg.data.observations == "state" else "pixels"
-        steps = cell_step_accuracy(value_scorer(agent), args.env, obs_type)
-        report["value_step_accuracy"] = steps["step_accuracy"]
-        report["value_task_step_accuracy"] = steps["task_step_accuracy"]
-        report["value_wrong_cells"] = steps["wrong_cells"]
-        report["value_wrong_steps"] = steps["wrong_steps"]
-        for name, scorer in (("value_greedy", value_scorer(agent)), ("exact_greedy", exact_scorer)):
+        scorers = {"value": value_scorer(agent), "slow": slow_subgoal_scorer(agent)}
+        for part, scorer in scorers.items():
+            steps = cell_step_accuracy(scorer, args.env, obs_type)
+            report[f"{part}_step_accuracy"] = steps["step_accuracy"]
+            report[f"{part}_task_step_accuracy"] = steps["task_step_accuracy"]
+            report[f"{part}_wrong_cells"] = steps["wrong_cells"]
+            report[f"{part}_wrong_steps"] = steps["wrong_steps"]
+        for name, scorer in (("value_greedy", scorers["value"]), ("slow_greedy", scorers["slow"]),
+                             ("exact_greedy", exact_scorer)):
             r = lookahead_success(scorer, args.env, obs_type, args.episodes, seed=args.seed, max_steps=args.max_steps)
             report[f"{name}_success"] = r["success_rate"]
             report[f"{name}_task_success"] = r["task_success_rates"]

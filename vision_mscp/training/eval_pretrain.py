@@ -371,17 +371,22 @@ def format_report(r: dict[str, Any]) -> str:
                          f"{r['value_wall_separation']:.3f} (Euclidean {r['euclidean_wall_separation']:.3f}, exact geodesic "
                          f"{r['exact_wall_separation']:.3f}); V vs the exact geodesic: Spearman "
                          f"{r['value_spearman_exact_geodesic']:.3f} (Euclidean {r['euclidean_spearman_exact_geodesic']:.3f})")
-        if "value_step_accuracy" in r:
-            wrong = "; ".join(f"task {k}: " + " ".join(f"({c[0]}, {c[1]})" for c in cells)
-                              for k, cells in enumerate(r["value_wrong_cells"], start=1) if cells)
-            lines.append(f"V's best neighbouring cell lies on a shortest path from {100 * r['value_step_accuracy']:.1f}% of "
-                         f"(cell, task goal) pairs" + (f"; off it from {wrong}" if wrong else ""))
+        for part, what in (("value", "V's best neighbouring cell"),
+                           ("slow", "the best neighbouring cell by V toward the slow SCP's decoded subgoal")):
+            if f"{part}_step_accuracy" in r:
+                wrong = "; ".join(f"task {k}: " + " ".join(f"({c[0]}, {c[1]})" for c in cells)
+                                  for k, cells in enumerate(r[f"{part}_wrong_cells"], start=1) if cells)
+                lines.append(f"{what} lies on a shortest path from {100 * r[f'{part}_step_accuracy']:.1f}% of "
+                             f"(cell, task goal) pairs" + (f"; off it from {wrong}" if wrong else ""))
         if "value_greedy_success" in r:
             tasks = lambda key: " ".join("-" if x is None else f"{100 * x:.0f}" for x in r[key])  # noqa: E731
             lines.append(f"ceiling, walking cell by cell to the neighbour of highest V ({r['ceiling_protocol']['episodes']} "
                          f"episodes on tasks 1-5): {100 * r['value_greedy_success']:.0f}% (per task: "
                          f"{tasks('value_greedy_task_success')}); by the exact distance: "
                          f"{100 * r['exact_greedy_success']:.0f}%")
+            if "slow_greedy_success" in r:
+                lines.append(f"ceiling, walking toward the slow SCP's subgoals: {100 * r['slow_greedy_success']:.0f}% "
+                             f"(per task: {tasks('slow_greedy_task_success')})")
         return "\n".join(lines)
     lines = [
         f"value Spearman vs -true distance: train {r['value_spearman_train']:.3f}  test {r['value_spearman_test']:.3f}"

@@ -27,17 +27,43 @@ from vision_mscp.envs.maze_layouts import Cell
 CellScorer = Callable[[Any, list[Cell], np.ndarray], np.ndarray]
 
 
+def _obs_at(env: Any, cells: list[Cell]) -> np.ndarray:
+    """The observations with the robot at rest at each cell's centre (canonical states, or rendered frames)."""
+    centres = [env.maze.cell_to_xy(c) for c in cells]
+    if env.obs_type == "state":
+        return np.stack([env.canonical_state(xy) for xy in centres])
+    return np.stack([env.render_at(xy) for xy in centres])
+
+
 def value_scorer(agent: Any) -> CellScorer:
     """V(x_n, g) of ``agent`` (an :class:`~vision_mscp.agents.mscp.MSCPAgent`) for each candidate cell n."""
 
     def score(env: Any, cells: list[Cell], goal_obs: np.ndarray) -> np.ndarray:
-        centres = [env.maze.cell_to_xy(c) for c in cells]
-        if env.obs_type == "state":
-            obs = np.stack([env.canonical_state(xy) for xy in centres])
-        else:
-            obs = np.stack([env.render_at(xy) for xy in centres])
         goals = np.repeat(np.asarray(goal_obs)[None], len(cells), axis=0)
-        return agent.value(obs, goals).float().cpu().numpy()
+        return agent.value(_obs_at(env, cells), goals).float().cpu().numpy()
+
+    return score
+
+
+def slow_subgoal_scorer(agent: Any) -> CellScorer:
+    """V(x_n, w) toward the slow SCP's subgoal for each candidate cell n, as the Procgen maze's ``slow_greedy``.
+
+    With the robot in cell c (at rest at its centre, s), the slow SCP plans w = SCP(s, g); w is decoded to
+    the free cell x whose phi([x ; s]) is nearest, and the candidates are scored by V(x_n, x). A walker
+    following it goes where the planner's subgoals lead, which is what the hierarchical policies learn to do.
+    """
+    candidates: dict[int, tuple[list[Cell], np.ndarray]] = {}
+
+    def score(env: Any, cells: list[Cell], goal_obs: np.ndarray) -> np.ndarray:
+        if id(env) not in candidates:
+            free = env.maze.free_cells()
+            candidates[id(env)] = (free, _obs_at(env, free))
+        free, cand = candidates[id(env)]
+        here = _obs_at(env, [env.maze.xy_to_cell(env.agent_xy)])
+        w = agent.plan(here, np.asarray(goal_obs)[None], "slow").float().cpu().numpy()
+        z = agent.goal_rep(cand, np.repeat(here, len(cand), axis=0)).float().cpu().numpy()
+        subgoal = cand[int(np.argmin(((z - w) ** 2).sum(axis=1)))]
+        return agent.value(_obs_at(env, cells), np.repeat(subgoal[None], len(cells), axis=0)).float().cpu().numpy()
 
     return score
 
@@ -113,7 +139,8 @@ def lookahead_success(
 
 def cell_step_accuracy(scorer: CellScorer, env_id: str, obs_type: str) -> dict[str, Any]:
     """Where following ``scorer`` goes wrong, without walking: for each fixed task's goal cell (goal at its
-    centre) and every other free cell, whether the neighbour with the best score lies on a shortest path.
+    centre) and every other free cell (the robot set down at rest at its centre), whether the neighbour
+    with the best score lies on a shortest path.
 
     The MuJoCo mazes' ``value_step_accuracy``: the local order that :func:`lookahead_success`'s walker
     needs, cell by cell. Returns ``step_accuracy`` (over every cell and task goal), ``task_step_accuracy``
@@ -137,6 +164,7 @@ def cell_step_accuracy(scorer: CellScorer, env_id: str, obs_type: str) -> dict[s
             for cell in base.maze.free_cells():
                 if dist[cell] <= 0:  # the goal's cell, or one that cannot reach it
                     continue
+                base.set_agent_xy(base.maze.cell_to_xy(cell))  # the robot stands there, for scorers that ask
                 cells = base.maze.free_neighbours(cell)
                 scores = np.asarray(scorer(base, cells, obs["goal"]), dtype=np.float64)
                 best = int(np.argmax(scores))
