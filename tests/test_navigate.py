@@ -176,7 +176,7 @@ def test_pointmaze_configs_pretrain_on_navigate_data(navigate_dataset, tmp_path,
     from vision_mscp.cli import main
 
     assert main(["eval-pretrain", "--run", str(tmp_path / "run"), "--env", MEDIUM, "--pairs", "200", "--episodes", "2",
-                 "--json"]) == 0
+                 "--max-steps", "100", "--json"]) == 0
     report = json.loads((tmp_path / "run" / "eval_pretrain.json").read_text())
     assert report["layout"] == "medium" and report["pairs"] == 200
     assert {"value_spearman_geodesic", "value_wall_spearman", "euclidean_wall_spearman", "value_greedy_success",
