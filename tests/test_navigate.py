@@ -138,7 +138,6 @@ def test_the_wall_score_is_one_for_the_geodesic_and_about_zero_for_the_euclidean
     assert "does V see walls" not in format_report({k: v for k, v in geo.items() if "wall" not in k})
 
 
-
 def test_the_wall_separation_is_one_for_the_exact_geodesic_and_about_zero_for_the_euclidean_distance(medium_scores):
     scores = medium_scores
     exact, euclid, cells = scores["exact"], scores["euclidean"], scores["geodesic"]

@@ -52,13 +52,13 @@ def slow_subgoal_scorer(agent: Any) -> CellScorer:
     the free cell x whose phi([x ; s]) is nearest, and the candidates are scored by V(x_n, x). A walker
     following it goes where the planner's subgoals lead, which is what the hierarchical policies learn to do.
     """
-    candidates: dict[int, tuple[list[Cell], np.ndarray]] = {}
+    candidates: dict[tuple[str, str], np.ndarray] = {}  # (layout, obs type) -> every free cell's observation
 
     def score(env: Any, cells: list[Cell], goal_obs: np.ndarray) -> np.ndarray:
-        if id(env) not in candidates:
-            free = env.maze.free_cells()
-            candidates[id(env)] = (free, _obs_at(env, free))
-        free, cand = candidates[id(env)]
+        key = (env.layout_name, env.obs_type)
+        if key not in candidates:
+            candidates[key] = _obs_at(env, env.maze.free_cells())
+        cand = candidates[key]
         here = _obs_at(env, [env.maze.xy_to_cell(env.agent_xy)])
         w = agent.plan(here, np.asarray(goal_obs)[None], "slow").float().cpu().numpy()
         z = agent.goal_rep(cand, np.repeat(here, len(cand), axis=0)).float().cpu().numpy()
