@@ -59,11 +59,13 @@ def _full_batch(frames: np.ndarray, goal_preset: bool):
     return b
 
 
-@pytest.mark.parametrize("method", ["mscp", "hiql", "mscp_no_Al", "mscp_no_slow"])
-def test_a_cached_update_equals_the_full_update_of_the_same_frozen_networks(method):
-    """Same networks, same transitions: the cached rows give the full path's losses and gradients."""
+@pytest.mark.parametrize("method, encoder", [("mscp", "value"), ("hiql", "value"), ("mscp_no_Al", "value"),
+                                             ("mscp_no_slow", "value"), ("mscp", "own")])
+def test_a_cached_update_equals_the_full_update_of_the_same_frozen_networks(method, encoder):
+    """Same networks, same transitions: the cached rows give the full path's losses and gradients (with pi_l's own
+    encoder, its gradients too)."""
     frames, actions = _episode()
-    full, cached = _agent(method), _agent(method, update="latent")
+    full, cached = _agent(method, policy_encoder=encoder), _agent(method, update="latent", policy_encoder=encoder)
     cached.load_state_dict(full.state_dict())
     tb = full.base.batch_to_torch(_full_batch(frames, method == "mscp_no_slow"))
     losses_full, metrics_full = full.online_losses(tb, None, torch.as_tensor(actions))
@@ -79,6 +81,12 @@ def test_a_cached_update_equals_the_full_update_of_the_same_frozen_networks(meth
     sum(losses_cached.values()).backward()
     for (name, a), b in zip(full.policy_head.named_parameters(), cached.policy_head.parameters(), strict=True):
         torch.testing.assert_close(b.grad, a.grad, rtol=1e-4, atol=1e-7, msg=name)
+    assert ("observations" in rows) == (encoder == "own")
+    if encoder == "own":
+        np.testing.assert_array_equal(rows["observations"], frames[:-1])
+        for (name, a), b in zip(full.policy_encoder.named_parameters(), cached.policy_encoder.parameters(),
+                                strict=True):
+            torch.testing.assert_close(b.grad, a.grad, rtol=1e-4, atol=1e-7, msg=name)
 
 
 def test_latent_updates_move_only_the_policy_and_v_f():

@@ -723,11 +723,28 @@ def test_latent_update_steps_the_heads_with_the_right_action_dtype_and_counts(di
     assert agent.num_updates == 2
 
 
-def test_latent_update_needs_the_value_encoder_and_names_its_phase():
-    own = online_agent(policy_encoder="own")
-    with pytest.raises(UserError, match=r"^online\.update=latent trains pi_l on the value's frozen features: "
-                                        r"set online\.policy_encoder=value$"):
-        own.latent_update(_latent_rows(own, np.random.default_rng(13)))
+def test_latent_update_with_the_policys_own_encoder_trains_it_on_the_cached_states():
+    """State vectors: pi_l's own encoder reads each row's cached s_t and steps with the head; rows without s_t are
+    refused; pixel observations are refused by name (a frame a row would not fit a replay of latents)."""
+    own = online_agent(update="latent", policy_encoder="own", fast_value_warm_start=False)
+    rng = np.random.default_rng(13)
+    rows = dict(_latent_rows(own, rng), observations=rng.normal(size=(8, D)).astype(np.float32))
+    before = _params(own.policy_encoder)
+    own.latent_update(rows)
+    assert all(not torch.equal(a, b) for a, b in zip(before, own.policy_encoder.parameters(), strict=True))
+    # the loss reads s_t through the own encoder: other states, another loss
+    t = {k: torch.as_tensor(v).float() for k, v in rows.items()}
+    moved = dict(t, observations=t["observations"] + 1.0)
+    assert not torch.isclose(own.latent_losses(t)[0]["policy_loss"], own.latent_losses(moved)[0]["policy_loss"])
+    with pytest.raises(ValueError, match=r"the latent rows need s_t"):
+        own.latent_losses({k: v for k, v in t.items() if k != "observations"})
+    pixels = online_agent(update="latent", policy_encoder="own", obs_shape=(16, 16, 3))
+    with pytest.raises(UserError, match=r"^online\.update=latent caches one latent row per transition, not frames: "
+                                        r"with pixel observations set online\.policy_encoder=value"):
+        pixels.latent_update(_latent_rows(pixels, np.random.default_rng(15)))
+
+
+def test_latent_update_names_its_phase_on_a_non_finite_loss():
     agent = online_agent(update="latent", policy_encoder="value", agent={"max_consecutive_nonfinite": 2})
     rows = _latent_rows(agent, np.random.default_rng(14))
     bad = dict(rows, fast_reward=np.full_like(rows["fast_reward"], np.nan))

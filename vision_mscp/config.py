@@ -320,7 +320,8 @@ class OnlineConfig:
     their pretrained values, each finished episode's inputs of Eqs. 11-12 are computed once (the value's state
     features, the hindsight subgoal phi([s_{min(t+h, T)} ; s_t]), A_l, and r_f toward the episode's last frame),
     and every step trains only pi_l and V_f, two small MLPs, on batches of those cached rows. Needs
-    policy_encoder=value and policy_goal_rep_grad=false; online_only and oracle_hiql need "full"."""
+    policy_goal_rep_grad=false, and policy_encoder=value on pixels (policy_encoder=own caches each state vector, so
+    pi_l keeps the whole state); online_only and oracle_hiql need "full"."""
     max_seconds: float = 0.0
     """Stop collecting and updating after this much wall-clock time (then evaluate and save as at the end); 0: no
     limit. Gives methods the same time budget rather than the same step count."""
@@ -389,8 +390,6 @@ class OnlineConfig:
         from vision_mscp.agents.presets import method_spec, update_mode  # agents import this module
 
         latent = update_mode(method_spec(self.method), self.update) == "latent"  # a preset may force the full update
-        if latent and self.policy_encoder != "value":
-            raise ValueError("online.update=latent trains pi_l on the value's frozen features: set online.policy_encoder=value")
         if latent and self.policy_goal_rep_grad:
             raise ValueError("online.update=latent keeps phi frozen: set online.policy_goal_rep_grad=false")
         if self.greedy_revisit_temperature < 0.0:

@@ -492,7 +492,9 @@ class OnlineMSCP(GuardedOptimizers, nn.Module):
         ``frames``: the episode's T + 1 observations. For t < T, with the hindsight goal g = s_T (the episode's
         last frame) and the subgoal frame x_t = s_{min(t+h, T)} (g itself for the final-goal preset):
 
-        * ``features``: enc_v(s_t), pi_l's and V_f's state input, (T, D);
+        * ``features``: enc_v(s_t), V_f's state input and pi_l's with ``online.policy_encoder: value``, (T, D);
+        * ``observations``: s_t itself, pi_l's input with its own encoder (``online.policy_encoder: own``, state
+          vectors only: a frame per row would not fit a replay of latents), (T, obs_dim);
         * ``goal_latent``: w_t = phi([x_t ; s_t]), (T, d);
         * ``slow_advantage``: A_l = V(s_{t+1}, phi([x_t ; s_{t+1}])) - V(s_t, w_t) (Eq. 12), (T,);
         * ``fast_reward``: r_f = -|| phi([s_{t+1} ; s_t]) - s~_{t+1} || with s~_{t+1} the fast SCP's mean for
@@ -511,6 +513,9 @@ class OnlineMSCP(GuardedOptimizers, nn.Module):
         goal = obs[n].expand(n, *obs.shape[1:])
         out: dict[str, list[torch.Tensor]] = {"features": [], "goal_latent": [], "slow_advantage": [],
                                               "fast_reward": []}
+        if self.policy_encoder is not None:
+            self._check_latent_policy_input()
+            out["observations"] = [obs[:n].float()]
         with base.autocast():
             enc_all = torch.cat([base.value_net.state_encoder(base.obs_input(obs[a : a + chunk])).float()
                                  for a in range(0, n + 1, chunk)])
@@ -527,6 +532,12 @@ class OnlineMSCP(GuardedOptimizers, nn.Module):
                 out["fast_reward"].append(fast_scp_reward(z1, fast_mean))
         return {k: torch.cat(v).cpu().numpy() for k, v in out.items()}
 
+    def _check_latent_policy_input(self) -> None:
+        """online.update=latent with pi_l's own encoder caches s_t per row: state vectors only, not frames."""
+        if self.base.pixels:
+            raise UserError("online.update=latent caches one latent row per transition, not frames: with pixel "
+                            "observations set online.policy_encoder=value (pi_l over the value's frozen features)")
+
     def latent_losses(self, batch: dict[str, torch.Tensor]) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
         """V_f's loss (Eq. 11) and pi_l's (Eq. 12) on cached transitions (:meth:`episode_latents` rows + actions)."""
         enc, w = batch["features"], batch["goal_latent"]
@@ -534,7 +545,13 @@ class OnlineMSCP(GuardedOptimizers, nn.Module):
         losses: dict[str, torch.Tensor] = {}
         losses["fast_value_loss"], adv_fast = self.fast_value_loss_and_advantage(enc, w, r_f)
         adv_low = batch["slow_advantage"] if self.spec.slow_guidance else torch.zeros_like(adv_fast)
-        features = torch.cat([enc, w], dim=-1)
+        if self.policy_encoder is None:
+            state = enc
+        elif "observations" in batch:  # pi_l's own encoder over the cached s_t
+            state = self.policy_encoder(self.base.obs_input(batch["observations"])).float()
+        else:
+            raise ValueError("pi_l has an encoder of its own: the latent rows need s_t (\"observations\")")
+        features = torch.cat([state, w], dim=-1)
         losses["policy_loss"], metrics = self.policy_loss_on_features(features, batch["actions"], adv_low, adv_fast)
         metrics.update({"adv_low_mean": adv_low.mean(), "adv_fast_mean": adv_fast.mean(),
                         "fast_reward_mean": r_f.mean()})
@@ -547,13 +564,14 @@ class OnlineMSCP(GuardedOptimizers, nn.Module):
         gradient steps cost two small MLPs instead of ~1,000 CNN passes (``online.update: latent``).
         """
         if self.policy_encoder is not None:
-            raise UserError("online.update=latent trains pi_l on the value's frozen features: "
-                            "set online.policy_encoder=value")
+            self._check_latent_policy_input()
         dev = self.device
         tb = {k: torch.as_tensor(np.asarray(v)).to(dev) for k, v in batch.items()}
         tb["actions"] = tb["actions"].to(torch.int64 if self.action_spec.kind == "discrete" else torch.float32)
         self.policy_head.train()  # only the two heads step (walking the frozen CNNs' modules costs more than the MLPs)
         self.fast_value.train()
+        if self.policy_encoder is not None:
+            self.policy_encoder.train()
         names = ["policy", "fast_value"]
         for k in names:
             self.optimizers[k].zero_grad(set_to_none=True)
