@@ -155,3 +155,23 @@ def test_viz_rolls_an_online_run_out_as_evaluate_acts(monkeypatch):
     assert act(frame, frame, None) == 4  # a new frame: the greedy action
     act(frame, frame, None)  # the same frame again: pi_l sampled
     assert [rows.tolist() for _, rows, _ in agent.calls] == [[False], [True]]
+
+
+def test_evaluate_goals_picks_the_mujoco_split_and_refuses_the_procgen_maze(tmp_path, monkeypatch, capsys):
+    mujoco = config_from_dict({"online": {"env_id": "vision_mscp/PointMaze-Medium-v0"}})
+    seen = []
+    monkeypatch.setattr(evaluate_command, "evaluate_agent", lambda a, c, episodes, temperature: seen.append(
+        c.online.eval_goals) or {})
+    monkeypatch.setattr(evaluate_command, "load_online", lambda run, device: (object(), mujoco))
+    for argv, expected in (((), "tasks"), (("--goals", "random"), "random"), (("--goals", "tasks"), "tasks")):
+        args = _parse("--run", str(tmp_path), "--json", *argv)
+        assert args.func(args) == 0
+        assert seen[-1] == expected
+    assert mujoco.online.eval_goals == "tasks"  # the run's config is not changed
+    monkeypatch.setattr(evaluate_command, "load_online", lambda run, device: (object(), _maze_cfg(0.0)))
+    args = _parse("--run", str(tmp_path), "--goals", "random")
+    with pytest.raises(UserError, match=r"^--goals random: the MuJoCo mazes' evaluation goals; "
+                                        r"vision_mscp/ProcgenMaze-v0 is scored on its train and test levels$"):
+        args.func(args)
+    with pytest.raises(SystemExit):
+        _parse("--run", str(tmp_path), "--goals", "everywhere")

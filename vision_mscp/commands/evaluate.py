@@ -46,6 +46,13 @@ def cmd_evaluate(args) -> int:
             raise UserError(f"--revisit-temperature must be >= 0, got {args.revisit_temperature}")
         cfg = dataclasses.replace(cfg, online=dataclasses.replace(
             cfg.online, greedy_revisit_temperature=args.revisit_temperature))
+    if args.goals is not None:
+        from vision_mscp.training.rollout import is_procgen_maze
+
+        if is_procgen_maze(cfg.online.env_id):
+            raise UserError(f"--goals {args.goals}: the MuJoCo mazes' evaluation goals; {cfg.online.env_id} is "
+                            "scored on its train and test levels")
+        cfg = dataclasses.replace(cfg, online=dataclasses.replace(cfg.online, eval_goals=args.goals))
     t0 = time.perf_counter()
     results = evaluate_agent(agent, cfg, args.episodes, temperature=args.temperature)
     out = {"run": str(Path(args.run)), "method": cfg.online.method, "env_id": cfg.online.env_id,
@@ -81,6 +88,9 @@ def register(subparsers) -> None:
                    help="greedy actions only: sample the policy at T where an episode comes back to a frame it "
                         "stood on (0: always the greedy action, the paper's); default: the run's "
                         "online.greedy_revisit_temperature")
+    p.add_argument("--goals", choices=("tasks", "random"), default=None,
+                   help="MuJoCo mazes: the fixed tasks 1..5, or random start and goal cells (drawn from "
+                        "online.eval_seed, the same for every run); default: the run's online.eval_goals")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--out", "--output", dest="output", metavar="FILE",
                    help="also write the JSON to FILE (atomically); --output: the old spelling, kept for one release")
