@@ -12,6 +12,7 @@ from vision_mscp.training.maze_ceilings import (
     exact_scorer,
     lookahead_success,
     slow_subgoal_scorer,
+    subgoal_line_of_sight,
     value_scorer,
 )
 
@@ -116,3 +117,27 @@ def test_the_slow_subgoal_walker_goes_where_the_planner_points():
                              episodes=5)["success_rate"] == 1.0
     bad = cell_step_accuracy(slow_subgoal_scorer(_PlannerAgent("medium", toward=False)), env_id, "state")
     assert bad["step_accuracy"] < 0.5  # V toward a subgoal behind the robot leads away, however good V is
+
+
+class _GoalPlannerAgent(_PlannerAgent):
+    """The slow SCP's latent = the goal's own position: usable only where the goal is in plain sight."""
+
+    def plan(self, s, g, which="slow"):
+        return torch.as_tensor(np.asarray(g)[:, :2], dtype=torch.float32)
+
+
+def test_subgoals_are_usable_where_a_straight_walk_reaches_them_and_gets_nearer_the_goal():
+    env_id = "vision_mscp/PointMaze-Medium-v0"
+    toward = subgoal_line_of_sight(_PlannerAgent("medium", toward=True), env_id, "state", states_per_cell=8)
+    # the next cell's centre on a shortest path: in sight from anywhere in this cell, and nearer the goal
+    assert toward["usable"] == 1.0 and toward["start_usable"] == [1.0] * 5
+    away = subgoal_line_of_sight(_PlannerAgent("medium", toward=False), env_id, "state", states_per_cell=8)
+    # in sight, but farther from the goal, except in a dead end, whose one neighbour is the way on
+    assert away["usable"] < 0.2
+    goal = subgoal_line_of_sight(_GoalPlannerAgent("medium", toward=True), env_id, "state", states_per_cell=8)
+    # task 3: the goal (4, 2) is a diagonal neighbour of the start (5, 3) across a wall corner; task 4: the goal
+    # (6, 1) is behind the wall (6, 4), straight west of the start (6, 5)
+    assert goal["start_usable"][2] == 0.0 and goal["start_usable"][3] == 0.0
+    assert goal["cell_usable"][2]["4,1"] == 1.0  # the goal's row, a clear line: always usable
+    assert 0.1 < goal["usable"] < 0.5  # the cells that see their goal
+    assert set(goal["cell_usable"][0]) == {f"{i},{j}" for i, j in maze_layout("medium").free_cells()} - {"6,6"}  # task 1: goal (6, 6)

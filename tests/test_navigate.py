@@ -180,7 +180,7 @@ def test_pointmaze_configs_pretrain_on_navigate_data(navigate_dataset, tmp_path,
     assert report["layout"] == "medium" and report["pairs"] == 200
     assert {"value_spearman_geodesic", "value_wall_spearman", "euclidean_wall_spearman", "value_greedy_success",
             "exact_greedy_success", "value_wall_separation", "exact_wall_separation", "value_step_accuracy",
-            "slow_step_accuracy", "slow_greedy_success"} <= report.keys()
+            "slow_step_accuracy", "slow_greedy_success", "slow_subgoal_usable", "slow_subgoal_start_usable"} <= report.keys()
     assert len(report["value_wrong_cells"]) == 5 and 0 <= report["value_step_accuracy"] <= 1
 
 

@@ -78,6 +78,7 @@ def _cmd_eval_state_maze(args, agent: Any, cfg: Any) -> int:
             exact_scorer,
             lookahead_success,
             slow_subgoal_scorer,
+            subgoal_line_of_sight,
             value_scorer,
         )
 
@@ -94,6 +95,11 @@ def _cmd_eval_state_maze(args, agent: Any, cfg: Any) -> int:
             r = lookahead_success(scorer, args.env, obs_type, args.episodes, seed=args.seed, max_steps=args.max_steps)
             report[f"{name}_success"] = r["success_rate"]
             report[f"{name}_task_success"] = r["task_success_rates"]
+        # on frames every (position, candidate) pair is a CNN pass: fewer positions, cell centres as candidates
+        sight = subgoal_line_of_sight(agent, args.env, obs_type, seed=args.seed,
+                                      **({} if obs_type == "state" else {"states_per_cell": 4, "candidates_per_side": 1}))
+        for key in ("usable", "task_usable", "start_usable", "cell_usable"):
+            report[f"slow_subgoal_{key}"] = sight[key]
         report["ceiling_protocol"] = {"episodes": args.episodes, "tasks": "1-5", "max_steps": args.max_steps or "the id's"}
     report["run"] = str(args.run)
     atomic_write_json(Path(args.run) / "eval_pretrain.json", report)

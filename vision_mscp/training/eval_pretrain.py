@@ -31,7 +31,10 @@ the pairs are dataset states with their recorded positions: ``value_spearman_geo
 minus the cell-BFS geodesic distance, beside ``euclidean_spearman_geodesic``, and
 ``value_wall_spearman``, the same within bins of equal Euclidean distance (0 wall-blind, 1 the cell
 geodesic), and ``value_wall_separation``, whether V ranks pairs with a clear straight line above pairs
-a wall makes longer, within the same bins (0 wall-blind, 1 the exact any-angle geodesic).
+a wall makes longer, within the same bins (0 wall-blind, 1 the exact any-angle geodesic). With
+``--episodes`` > 0 the command adds the cell-by-cell walkers of ``vision_mscp/training/maze_ceilings.py``
+and ``slow_subgoal_usable``: the share of positions from which the slow SCP's decoded subgoal lies in a
+clear straight line and nearer the goal, what a policy that heads straight for its subgoal needs.
 """
 
 from __future__ import annotations
@@ -387,6 +390,10 @@ def format_report(r: dict[str, Any]) -> str:
             if "slow_greedy_success" in r:
                 lines.append(f"ceiling, walking toward the slow SCP's subgoals: {100 * r['slow_greedy_success']:.0f}% "
                              f"(per task: {tasks('slow_greedy_task_success')})")
+            if "slow_subgoal_usable" in r:
+                lines.append(f"slow SCP subgoals a straight walk reaches, nearer the goal, from anywhere: "
+                             f"{100 * r['slow_subgoal_usable']:.0f}% (per task: {tasks('slow_subgoal_task_usable')}; "
+                             f"in the task's start cell: {tasks('slow_subgoal_start_usable')})")
         return "\n".join(lines)
     lines = [
         f"value Spearman vs -true distance: train {r['value_spearman_train']:.3f}  test {r['value_spearman_test']:.3f}"

@@ -23,16 +23,27 @@ import numpy as np
 
 from vision_mscp.envs.maze_layouts import Cell
 
+#: world units between the cell borders and the positions :func:`subgoal_line_of_sight` draws (the point's radius
+#: is 0.5, so a position this far inside a free cell next to a wall can be stood on)
+CLEARANCE = 0.6
+#: how much nearer the goal along the exact geodesic (world units) a usable subgoal in a cell as many steps from the
+#: goal as the robot's must be
+PROGRESS = 0.5
+
 #: scores the candidate cells for the env's current goal: (env, cells, goal observation) -> (N,) scores
 CellScorer = Callable[[Any, list[Cell], np.ndarray], np.ndarray]
 
 
 def _obs_at(env: Any, cells: list[Cell]) -> np.ndarray:
     """The observations with the robot at rest at each cell's centre (canonical states, or rendered frames)."""
-    centres = [env.maze.cell_to_xy(c) for c in cells]
+    return _obs_at_xy(env, np.array([env.maze.cell_to_xy(c) for c in cells]))
+
+
+def _obs_at_xy(env: Any, xys: np.ndarray) -> np.ndarray:
+    """The observations with the robot at rest at each world position (canonical states, or rendered frames)."""
     if env.obs_type == "state":
-        return np.stack([env.canonical_state(xy) for xy in centres])
-    return np.stack([env.render_at(xy) for xy in centres])
+        return np.stack([env.canonical_state(xy) for xy in xys])
+    return np.stack([env.render_at(xy) for xy in xys])
 
 
 def value_scorer(agent: Any) -> CellScorer:
@@ -183,3 +194,69 @@ def cell_step_accuracy(scorer: CellScorer, env_id: str, obs_type: str) -> dict[s
     return {"step_accuracy": float(np.mean(per_task)) if per_task else float("nan"),
             "task_step_accuracy": per_task, "wrong_cells": [[w["cell"] for w in ws] for ws in wrong_cells],
             "wrong_steps": wrong_cells}
+
+
+def subgoal_line_of_sight(agent: Any, env_id: str, obs_type: str, states_per_cell: int = 20,
+                          candidates_per_side: int = 3, seed: int = 0) -> dict[str, Any]:
+    """Whether the slow SCP's subgoals can be walked to in a straight line, from anywhere in the maze.
+
+    A low-level policy trained on hindsight subgoals about h steps ahead mostly learns to head straight for its
+    subgoal. For each fixed task's goal and ``states_per_cell`` positions drawn uniformly in each free cell (the
+    robot at rest, clear of the walls by ``CLEARANCE``), the slow SCP plans w for (s, g); w is decoded to the
+    candidate position x (a ``candidates_per_side``-square grid in each free cell) whose phi([x ; s]) is nearest.
+    The goal's own cell is left out. The subgoal is *usable* when the straight segment from s to x is clear of walls and x is nearer the goal than s:
+    fewer cell steps (BFS) from its cell, or as many and nearer along the exact geodesic by ``PROGRESS`` world units
+    or more (cell steps first, as :func:`slow_subgoal_scorer`'s walker, since where two routes tie in steps the exact
+    geodesic picks one and would call the other a step back). Unlike :func:`slow_subgoal_scorer`'s walker,
+    which knows the cells and routes round the walls by V, a policy that heads straight for an unusable subgoal
+    runs into a wall.
+
+    Returns ``usable`` (mean over the tasks), ``task_usable`` (tasks 1..5), ``start_usable`` (per task, the
+    positions in its start cell only), ``cell_usable`` (per task, {"i,j": share} for every free cell) and
+    ``seconds``.
+    """
+    import gymnasium as gym
+
+    import vision_mscp.envs  # noqa: F401  (registers the ids)
+
+    t0 = time.perf_counter()
+    env = gym.make(env_id, obs_type=obs_type)
+    base, rng = env.unwrapped, np.random.default_rng(seed)
+    maze = base.maze
+    half = maze.unit / 2 - CLEARANCE
+    offsets = np.linspace(-half, half, candidates_per_side) if candidates_per_side > 1 else np.zeros(1)
+    free = maze.free_cells()
+    cand_xy = np.array([maze.cell_to_xy(c) + (dx, dy) for c in free for dx in offsets for dy in offsets])
+    state_cell = np.repeat(np.arange(len(free)), states_per_cell)
+    s_xy = np.array([maze.cell_to_xy(free[k]) for k in state_cell]) + rng.uniform(-half, half, (len(state_cell), 2))
+    try:
+        cand, states = _obs_at_xy(base, cand_xy), _obs_at_xy(base, s_xy)
+        # phi([x ; s]) of every candidate x for every s, once: the decoding depends on s, not on the task
+        latents = np.concatenate([
+            agent.goal_rep(np.tile(cand, (len(chunk),) + (1,) * (cand.ndim - 1)), np.repeat(chunk, len(cand), axis=0))
+            .float().cpu().numpy().reshape(len(chunk), len(cand), -1)
+            for chunk in np.array_split(states, max(1, len(states) * len(cand) // 2048))])
+        per_task, starts, cells_usable = [], [], []
+        for task_id, task in enumerate(base.tasks, start=1):
+            obs, _ = env.reset(seed=0, options={"task_id": task_id, "goal_xy": maze.cell_to_xy(task.goal_cell)})
+            goal_xy = np.asarray(base.goal_xy, np.float64)
+            w = agent.plan(states, np.repeat(np.asarray(obs["goal"])[None], len(states), axis=0), "slow")
+            w = w.float().cpu().numpy()
+            sub = cand_xy[np.argmin(((latents - w[:, None]) ** 2).sum(axis=2), axis=1)]
+            dist = base.goal_bfs_distances
+            steps = np.array([dist[maze.xy_to_cell(p)] for p in np.concatenate([s_xy, sub])])
+            to_goal = maze.any_angle_distances(np.concatenate([s_xy, sub]), np.repeat(goal_xy[None], 2 * len(sub), 0))
+            n = len(sub)
+            nearer = (steps[n:] < steps[:n]) | ((steps[n:] == steps[:n]) & (to_goal[n:] <= to_goal[:n] - PROGRESS))
+            usable = maze.line_of_sight(s_xy, sub) & nearer
+            per_task.append(float(usable[state_cell != free.index(task.goal_cell)].mean()))  # the goal's cell: arrived
+            start = state_cell == free.index(task.start_cell)
+            starts.append(float(usable[start].mean()))
+            cells_usable.append({f"{c[0]},{c[1]}": float(usable[state_cell == k].mean()) for k, c in enumerate(free)
+                                 if c != task.goal_cell})
+    finally:
+        env.close()
+    return {"usable": float(np.mean(per_task)), "task_usable": per_task, "start_usable": starts,
+            "cell_usable": cells_usable, "seconds": round(time.perf_counter() - t0, 2)}
+
+
