@@ -16,10 +16,15 @@ online:
   vector_env: sync
   env_steps: 200000               # paper: 3M
   replay_capacity: 200000         # paper: 300K
-  update_ratio: 1.0               # gradient steps per round of 8 env steps (paper: 2)
+  update: latent                  # not the paper's: V, phi and the SCPs stay frozen, each finished episode's
+                                  # inputs of Eqs. 11-12 are cached once, and a gradient step trains pi_l and V_f
+                                  # only, two small MLPs (online_only runs the full update, its preset's: give it
+                                  # --set online.update_ratio=1, as the experiments do)
+  update_ratio: 8.0               # gradient steps per round of 8 env steps (paper: 2): cheap steps, so many
+  policy_encoder: own             # pi_l's own MLP over the whole state (x, y, vx, vy); V sees x, y only
   warmup_steps: 100               # random actions per worker first
-  batch_size: 256                 # each of the online and the offline batch (paper: 1024)
-  tune_value: true                # Table 4: tune value
+  batch_size: 256                 # rows a step (full update: each of the online and offline batches; paper: 1024)
+  tune_value: false               # frozen by update: latent (Table 4 tunes V, on the full update)
   tune_scps: false                # Table 4: the SCPs stay frozen on the state-based mazes
   policy_subgoal: hindsight
   policy_goal_rep_grad: false     # true: pi_l's gradient also trains phi (HIQL's policy_train_rep on pixels)
