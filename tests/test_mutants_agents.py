@@ -738,9 +738,11 @@ def test_latent_update_with_the_policys_own_encoder_trains_it_on_the_cached_stat
     assert not torch.isclose(own.latent_losses(t)[0]["policy_loss"], own.latent_losses(moved)[0]["policy_loss"])
     with pytest.raises(ValueError, match=r"the latent rows need s_t"):
         own.latent_losses({k: v for k, v in t.items() if k != "observations"})
-    pixels = online_agent(update="latent", policy_encoder="own", obs_shape=(16, 16, 3))
     with pytest.raises(UserError, match=r"^online\.update=latent caches one latent row per transition, not frames: "
                                         r"with pixel observations set online\.policy_encoder=value"):
+        online_agent(update="latent", policy_encoder="own", obs_shape=(16, 16, 3))  # refused at the start
+    pixels = online_agent(update="full", policy_encoder="own", obs_shape=(16, 16, 3))
+    with pytest.raises(UserError, match=r"^online\.update=latent caches one latent row per transition, not frames"):
         pixels.latent_update(_latent_rows(pixels, np.random.default_rng(15)))
 
 

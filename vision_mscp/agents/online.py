@@ -164,6 +164,8 @@ class OnlineMSCP(GuardedOptimizers, nn.Module):
                     in_dim, actions.n, net.policy_hidden_dims, net.log_std_min, net.log_std_max
                 )
             self.fast_value = ValueEnsemble(state_dim + net.latent_dim, net.value_hidden_dims, num_heads=1)
+        if self.update_mode == "latent" and self.policy_encoder is not None:
+            self._check_latent_policy_input()  # before any env step: a pixel run would fail at its first episode
         for m in (self.policy_encoder, self.policy_head, self.fast_value):
             if m is not None:
                 m.to(base.device)
