@@ -23,8 +23,8 @@ import numpy as np
 
 from vision_mscp.envs.maze_layouts import Cell
 
-#: world units between the cell borders and the positions :func:`subgoal_line_of_sight` draws (the point's radius
-#: is 0.5, so a position this far inside a free cell next to a wall can be stood on)
+#: world units between a cell's borders and the positions :func:`subgoal_line_of_sight` draws in it (the point's
+#: radius is 0.5, so it can stand there even where the border is a wall)
 CLEARANCE = 0.6
 #: how much nearer the goal along the exact geodesic (world units) a usable subgoal in a cell as many steps from the
 #: goal as the robot's must be
@@ -202,14 +202,14 @@ def subgoal_line_of_sight(agent: Any, env_id: str, obs_type: str, states_per_cel
 
     A low-level policy trained on hindsight subgoals about h steps ahead mostly learns to head straight for its
     subgoal. For each fixed task's goal and ``states_per_cell`` positions drawn uniformly in each free cell (the
-    robot at rest, clear of the walls by ``CLEARANCE``), the slow SCP plans w for (s, g); w is decoded to the
+    robot at rest, ``CLEARANCE`` inside the cell's borders), the slow SCP plans w for (s, g); w is decoded to the
     candidate position x (a ``candidates_per_side``-square grid in each free cell) whose phi([x ; s]) is nearest.
-    The goal's own cell is left out. The subgoal is *usable* when the straight segment from s to x is clear of walls and x is nearer the goal than s:
-    fewer cell steps (BFS) from its cell, or as many and nearer along the exact geodesic by ``PROGRESS`` world units
-    or more (cell steps first, as :func:`slow_subgoal_scorer`'s walker, since where two routes tie in steps the exact
-    geodesic picks one and would call the other a step back). Unlike :func:`slow_subgoal_scorer`'s walker,
-    which knows the cells and routes round the walls by V, a policy that heads straight for an unusable subgoal
-    runs into a wall.
+    The goal's own cell is left out. The subgoal is *usable* when the straight segment from s to x is clear of
+    walls and x is nearer the goal than s: fewer cell steps (BFS) from its cell, or as many and nearer along the
+    exact geodesic by ``PROGRESS`` world units or more (cell steps first, as :func:`slow_subgoal_scorer`'s walker:
+    where two routes tie in steps, the exact geodesic picks one and would call the other a step back). Unlike
+    that walker, which knows the cells and routes round the walls by V, a policy that heads straight for an
+    unusable subgoal runs into a wall.
 
     Returns ``usable`` (mean over the tasks), ``task_usable`` (tasks 1..5), ``start_usable`` (per task, the
     positions in its start cell only), ``cell_usable`` (per task, {"i,j": share} for every free cell) and
