@@ -182,6 +182,8 @@ def test_pointmaze_configs_pretrain_on_navigate_data(navigate_dataset, tmp_path,
             "exact_greedy_success", "value_wall_separation", "exact_wall_separation", "value_step_accuracy",
             "slow_step_accuracy", "slow_greedy_success", "slow_subgoal_usable", "slow_subgoal_start_usable"} <= report.keys()
     assert len(report["value_wrong_cells"]) == 5 and 0 <= report["value_step_accuracy"] <= 1
+    assert len(report["slow_subgoal_start_usable"]) == 5 and 0 <= report["slow_subgoal_usable"] <= 1
+    assert "slow SCP subgoals a straight walk reaches, nearer the goal, from anywhere: " in format_report(report)
 
 
 def test_eval_pretrain_in_another_layout_than_the_datasets_is_a_one_line_error(navigate_dataset, tmp_path, capsys):
