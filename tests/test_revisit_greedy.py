@@ -58,6 +58,32 @@ def test_only_frames_the_episode_stood_on_before_are_sampled():
     assert agent.calls[-1][1].tolist() == [False, False]
 
 
+def test_continuous_states_count_as_revisited_while_they_stand_still():
+    """State vectors never repeat exactly: a row is sampled once no entry has moved by more than the tolerance over
+    the whole window; walking rows, a window not yet full and a new episode stay greedy."""
+    agent = StandStillAgent()
+    act = ev.RevisitGreedy(agent, temperature=0.5)
+    k, tol = act.STALL_STEPS, act.STALL_TOLERANCE
+    act.start_episodes(3)
+    rng = np.random.default_rng(0)
+    for t in range(k + 3):
+        walking = [0.3 * t, 0.0, 1.0, 0.0]  # 0.3 a step: 3 over the window
+        pressed = [5.0, 5.0 + rng.uniform(-0.4, 0.4) * tol, 0.0, 0.0]  # jitter against a wall, inside the tolerance
+        slow = [5.0 + 0.9 * tol * t / k, 0.0, 0.0, 0.0]  # just under the tolerance over the window: still
+        act(np.array([walking, pressed, slow], np.float32), np.zeros((3, 4), np.float32), None)
+    rows = np.array([r for _, r, _ in agent.calls])
+    assert not rows[:, 0].any()
+    assert not rows[:k, 1:].any() and rows[k:, 1:].all()  # from the first full window on
+    act.start_episodes(3)
+    act(np.zeros((3, 4), np.float32), np.zeros((3, 4), np.float32), None)
+    assert not agent.calls[-1][1].any()
+    leave = ev.RevisitGreedy(StandStillAgent(), temperature=0.5)  # a step of more than the tolerance breaks the stall
+    leave.start_episodes(1)
+    for t in range(k + 1):
+        leave(np.array([[0.0 if t < k else 1.1 * tol, 0.0]], np.float32), np.zeros((1, 2), np.float32), None)
+    assert not leave.agent.calls[-1][1].any()
+
+
 def test_a_policy_stuck_in_place_reaches_goals_only_when_revisits_are_sampled():
     results = {}
     for revisit in (0.0, 1.0):

@@ -360,7 +360,8 @@ class OnlineConfig:
     """Greedy acting (evaluation): where the episode comes back to a frame it already stood on, pi_l's action is
     sampled at this temperature instead of taken as its mode (the slow SCP keeps its mean). 0: always the mode, as the
     paper. Under deterministic dynamics a deterministic policy that returns to a state repeats that loop until a
-    random move breaks it. Frames are compared byte for byte (vision_mscp/training/evaluate.py: RevisitGreedy)."""
+    random move breaks it. Frames are compared byte for byte; continuous states (the MuJoCo mazes') count as revisited
+    while the robot stands still, pressed against a wall (vision_mscp/training/evaluate.py: RevisitGreedy)."""
     eval_num_envs: int = 50
     """Evaluation episodes run side by side (a batch of the policy's forward pass)."""
     eval_goals: Literal["tasks", "random"] = "tasks"

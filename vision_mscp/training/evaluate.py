@@ -22,6 +22,7 @@ The tasks depend only on ``online.eval_seed``, so every evaluation, method and s
 
 from __future__ import annotations
 
+from collections import deque
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -109,30 +110,52 @@ def _start_episodes(act: ActFn, n: int) -> None:
 
 
 class RevisitGreedy:
-    """The greedy act function of an online agent that samples pi_l where an episode returns to a frame.
+    """The greedy act function of an online agent that samples pi_l where an episode returns to a state.
 
-    At a frame the episode has not stood on, the action is the protocol's greedy one (the slow SCP's mean
-    subgoal, pi_l's mode). At a frame it has, pi_l's action is drawn at ``temperature``, the subgoal still the
+    At a state the episode has not stood on, the action is the protocol's greedy one (the slow SCP's mean
+    subgoal, pi_l's mode). At one it has, pi_l's action is drawn at ``temperature``, the subgoal still the
     SCP's mean: under deterministic dynamics a deterministic policy that returns to a state would repeat the
-    same loop until a random move broke it (``online.greedy_revisit_temperature``). Frames are compared by a
-    hash of their bytes, so continuous states, which do not repeat, always get the greedy action.
+    same loop until a random move broke it (``online.greedy_revisit_temperature``).
+
+    Frames (integer arrays) are compared by a hash of their bytes. Continuous states (float vectors, the
+    MuJoCo mazes') never repeat exactly; there an episode counts as standing where it stood when no entry of
+    its observation has moved by more than ``STALL_TOLERANCE`` over the last ``STALL_STEPS`` steps: a robot
+    pressed against a wall by a policy that points through it.
     """
+
+    #: continuous states: a window of this many steps ...
+    STALL_STEPS = 10
+    #: ... in which no entry of the observation moves by more than this (world units on the point maze, where the
+    #: point walks about 2 in 10 steps) counts as standing still
+    STALL_TOLERANCE = 0.5
 
     def __init__(self, agent: Any, temperature: float):
         self.agent, self.temperature = agent, float(temperature)
         self.seen: list[set[bytes]] = []
+        self.recent: list[deque[np.ndarray]] = []
 
     def start_episodes(self, n: int) -> None:
-        """Forget every frame: ``n`` new episodes begin, one a worker."""
+        """Forget every state: ``n`` new episodes begin, one a worker."""
         self.seen = [set() for _ in range(n)]
+        self.recent = [deque(maxlen=self.STALL_STEPS + 1) for _ in range(n)]
+
+    def _stalled(self, obs: np.ndarray) -> np.ndarray:
+        out = np.zeros(len(obs), bool)
+        for i, (o, recent) in enumerate(zip(obs, self.recent, strict=True)):
+            recent.append(np.array(o, np.float64))
+            out[i] = len(recent) == recent.maxlen and float(np.abs(recent[-1] - recent[0]).max()) <= self.STALL_TOLERANCE
+        return out
 
     def __call__(self, obs: np.ndarray, goal: np.ndarray, env: Any) -> np.ndarray:
-        keys = [frame_key(o) for o in obs]
-        if len(self.seen) != len(keys):
-            self.start_episodes(len(keys))
-        revisit = np.array([k in seen for k, seen in zip(keys, self.seen, strict=True)])
-        for k, seen in zip(keys, self.seen, strict=True):
-            seen.add(k)
+        if len(self.seen) != len(obs):
+            self.start_episodes(len(obs))
+        if np.issubdtype(np.asarray(obs).dtype, np.floating):
+            revisit = self._stalled(np.asarray(obs))
+        else:
+            keys = [frame_key(o) for o in obs]
+            revisit = np.array([k in seen for k, seen in zip(keys, self.seen, strict=True)])
+            for k, seen in zip(keys, self.seen, strict=True):
+                seen.add(k)
         return self.agent.act(obs, goal, 0.0, sample_rows=revisit, row_temperature=self.temperature)
 
 
