@@ -16,7 +16,8 @@ pretrain:                         # Algorithm 3, once a seed, shared by the meth
 
 online:                           # Algorithm 2, once a method and seed
   config: ../online_pointmaze_state.yaml  # online YAML (relative to this file)
-  # a fast check: 48K env steps (6K rounds of 8 workers; at update ratio 8 up to 48K gradient steps of batch 256, from the first finished episode)
+  # a fast check: 48K env steps (6K rounds of 8 workers; at update ratio 8 up to 48K gradient steps of
+  # batch 256, from the first finished episode on)
   set: [online.env_steps=48000, online.eval_every=16000, online.checkpoint_every=16000,
         online.env_id=vision_mscp/PointMaze-Large-v0]
 
