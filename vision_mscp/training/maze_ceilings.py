@@ -46,6 +46,21 @@ def _obs_at_xy(env: Any, xys: np.ndarray) -> np.ndarray:
     return np.stack([env.render_at(xy) for xy in xys])
 
 
+def _candidate_latents(agent: Any, candidates: np.ndarray, states: np.ndarray, rows: int = 2048) -> np.ndarray:
+    """phi([x ; s]) of every candidate observation x for every state s: (S, C, latent_dim), ``rows`` pairs a pass."""
+    tile = (1,) * (candidates.ndim - 1)
+    return np.concatenate([
+        agent.goal_rep(np.tile(candidates, (len(chunk), *tile)), np.repeat(chunk, len(candidates), axis=0))
+        .float().cpu().numpy().reshape(len(chunk), len(candidates), -1)
+        for chunk in np.array_split(states, max(1, len(states) * len(candidates) // rows))])
+
+
+def _nearest_candidate(latents: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """For each state, the candidate whose latent (``latents``, (S, C, d)) is nearest the planned w ((S, d)):
+    the decoding of a latent subgoal into an observation."""
+    return np.argmin(((latents - w[:, None]) ** 2).sum(axis=2), axis=1)
+
+
 def value_scorer(agent: Any) -> CellScorer:
     """V(x_n, g) of ``agent`` (an :class:`~vision_mscp.agents.mscp.MSCPAgent`) for each candidate cell n."""
 
@@ -72,8 +87,7 @@ def slow_subgoal_scorer(agent: Any) -> CellScorer:
         cand = candidates[key]
         here = _obs_at(env, [env.maze.xy_to_cell(env.agent_xy)])
         w = agent.plan(here, np.asarray(goal_obs)[None], "slow").float().cpu().numpy()
-        z = agent.goal_rep(cand, np.repeat(here, len(cand), axis=0)).float().cpu().numpy()
-        subgoal = cand[int(np.argmin(((z - w) ** 2).sum(axis=1)))]
+        subgoal = cand[_nearest_candidate(_candidate_latents(agent, cand, here), w)[0]]
         return agent.value(_obs_at(env, cells), np.repeat(subgoal[None], len(cells), axis=0)).float().cpu().numpy()
 
     return score
@@ -231,18 +245,14 @@ def subgoal_line_of_sight(agent: Any, env_id: str, obs_type: str, states_per_cel
     s_xy = np.array([maze.cell_to_xy(free[k]) for k in state_cell]) + rng.uniform(-half, half, (len(state_cell), 2))
     try:
         cand, states = _obs_at_xy(base, cand_xy), _obs_at_xy(base, s_xy)
-        # phi([x ; s]) of every candidate x for every s, once: the decoding depends on s, not on the task
-        latents = np.concatenate([
-            agent.goal_rep(np.tile(cand, (len(chunk),) + (1,) * (cand.ndim - 1)), np.repeat(chunk, len(cand), axis=0))
-            .float().cpu().numpy().reshape(len(chunk), len(cand), -1)
-            for chunk in np.array_split(states, max(1, len(states) * len(cand) // 2048))])
+        latents = _candidate_latents(agent, cand, states)  # once: the decoding depends on s, not on the task
         per_task, starts, cells_usable = [], [], []
         for task_id, task in enumerate(base.tasks, start=1):
             obs, _ = env.reset(seed=0, options={"task_id": task_id, "goal_xy": maze.cell_to_xy(task.goal_cell)})
             goal_xy = np.asarray(base.goal_xy, np.float64)
             w = agent.plan(states, np.repeat(np.asarray(obs["goal"])[None], len(states), axis=0), "slow")
             w = w.float().cpu().numpy()
-            sub = cand_xy[np.argmin(((latents - w[:, None]) ** 2).sum(axis=2), axis=1)]
+            sub = cand_xy[_nearest_candidate(latents, w)]
             dist = base.goal_bfs_distances
             steps = np.array([dist[maze.xy_to_cell(p)] for p in np.concatenate([s_xy, sub])])
             to_goal = maze.any_angle_distances(np.concatenate([s_xy, sub]), np.repeat(goal_xy[None], 2 * len(sub), 0))
