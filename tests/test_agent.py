@@ -57,8 +57,9 @@ def chain_batch(obs_fn, h: int = H):
     return batch, t, g
 
 
-def state_agent(seed: int = 0, **agent_kw) -> MSCPAgent:
-    net = NetworkConfig(goal_rep_mlp_dims=(64,), value_hidden_dims=(64, 64), scp_hidden_dims=(32,), latent_dim=4)
+def state_agent(seed: int = 0, scp_components: int = 1, **agent_kw) -> MSCPAgent:
+    net = NetworkConfig(goal_rep_mlp_dims=(64,), value_hidden_dims=(64, 64), scp_hidden_dims=(32,), latent_dim=4,
+                        scp_components=scp_components)
     kw = {"lr": 3e-3, "target_update_rate": 0.05, "slow_horizon": H} | agent_kw
     return MSCPAgent((N,), net, AgentConfig(**kw), seed=seed)
 
@@ -118,15 +119,18 @@ def test_pixel_agent_learns_value_ordering_on_rendered_chain():
     assert spearmanr(v, -(g - t)).statistic > 0.85
 
 
-def test_slow_and_fast_scps_fit_their_latent_targets():
+@pytest.mark.parametrize("scp_components", [1, 3])
+def test_slow_and_fast_scps_fit_their_latent_targets(scp_components):
     """Each SCP's mean approaches phi([s_{min(t+k, g)} ; s_t]) for its own k (h for the slow, 1 for the fast),
     computed here from the chain's indices and the value's goal representation, not from the batch's targets
-    or the agent's own metrics; and it ends nearer its own target than the other SCP's where the two differ."""
+    or the agent's own metrics; and it ends nearer its own target than the other SCP's where the two differ.
+    With 3 components (``network.scp_components``) the acting mean is the most probable component's."""
     batch, t, g = chain_batch(one_hot)
     pg = np.minimum(np.maximum(g, t + 1), N - 1)  # the chain's planner goals, by hand
     s = one_hot(t)
     ahead = pg > t + 1  # here the 1-step and the h-step targets are different states
-    agent = state_agent()
+    agent = state_agent(scp_components=scp_components)
+    assert getattr(agent.slow_scp.head, "num_components", 1) == scp_components
 
     def errors() -> dict[str, dict[int, float]]:
         out = {}
@@ -145,6 +149,25 @@ def test_slow_and_fast_scps_fit_their_latent_targets():
         assert last[name][k] < 0.5 * last[name][other], f"{name} SCP fits the other SCP's target"
     last_metrics = agent.pretrain_update(batch)
     assert last_metrics["slow_log_std_mean"] < 0.0 and last_metrics["fast_log_std_mean"] < 0.0  # more confident than 1
+
+
+def test_mixture_scps_plan_on_the_sphere_and_round_trip():
+    """network.scp_components > 1: plan() keeps returning latents of length sqrt(d), a drawn component with
+    temperature, and the weights reload; 0 fails validation naming the key."""
+    batch, t, g = chain_batch(one_hot)
+    agent = state_agent(scp_components=3)
+    for _ in range(5):
+        agent.pretrain_update(batch)
+    s, pg = one_hot(t[:6]), one_hot(np.minimum(np.maximum(g[:6], t[:6] + 1), N - 1))
+    for temperature in (0.0, 1.0):
+        z = agent.plan(s, pg, "slow", temperature)
+        torch.testing.assert_close(torch.linalg.vector_norm(z, dim=-1), torch.full((6,), 2.0))
+    twin = state_agent(seed=1, scp_components=3)
+    assert not torch.allclose(twin.plan(s, pg, "slow"), agent.plan(s, pg, "slow"))
+    twin.load_state_dict(agent.state_dict())
+    torch.testing.assert_close(twin.plan(s, pg, "slow"), agent.plan(s, pg, "slow"))
+    with pytest.raises(ValueError, match="network.scp_components"):
+        NetworkConfig(scp_components=0).validate()
 
 
 def test_update_steps_every_network_and_moves_target_by_the_polyak_rate():

@@ -7,12 +7,14 @@ import math
 import pytest
 import torch
 
+from vision_mscp.agents.losses import scp_awr_loss
 from vision_mscp.nets import (
     CategoricalPolicy,
     GaussianSCP,
     GoalConditionedValue,
     GoalRepresentation,
     ImpalaCNN,
+    MixtureSCP,
     MLPEncoder,
     ResidualBlock,
     TanhGaussianPolicy,
@@ -20,6 +22,7 @@ from vision_mscp.nets import (
     frames_to_input,
     length_normalize,
     make_encoder,
+    mixture_log_prob,
 )
 
 
@@ -190,6 +193,56 @@ def test_gaussian_scp_log_std_is_clipped():
     f = torch.randn(1, 2)
     torch.testing.assert_close(head.sample(f, 0.0), head(f)[0])
     assert not torch.allclose(head.sample(f, 1.0), head(f)[0])
+
+
+def test_mixture_scp_log_prob_matches_torch_mixture_and_one_component_is_the_gaussian():
+    head = MixtureSCP(5, latent_dim=3, hidden_dims=(8,), num_components=3)
+    with torch.no_grad():
+        head.log_std_param.copy_(torch.tensor([-1.0, 0.5, 1.0]))
+    f, target = torch.randn(4, 5), torch.randn(4, 3)
+    means, log_std, logits = head.components(f)
+    assert means.shape == (4, 3, 3) and logits.shape == (4, 3)
+    ref = torch.distributions.MixtureSameFamily(
+        torch.distributions.Categorical(logits=logits),
+        torch.distributions.Independent(torch.distributions.Normal(means, log_std.exp().expand_as(means)), 1))
+    torch.testing.assert_close(head.log_prob(f, target), ref.log_prob(target))
+    # acting reads the most probable component's mean
+    mean, _ = head(f)
+    torch.testing.assert_close(mean, means[torch.arange(4), logits.argmax(-1)])
+    torch.testing.assert_close(head.sample(f, 0.0), mean)
+    gauss = GaussianSCP(5, latent_dim=3, hidden_dims=(8,))
+    m1, s1, l1 = gauss.components(f)
+    torch.testing.assert_close(mixture_log_prob(m1, s1, l1, target), gauss.log_prob(f, target))
+    with pytest.raises(ValueError, match="2 or more components"):
+        MixtureSCP(5, num_components=1)
+
+
+def test_mixture_scp_keeps_two_equally_good_routes_apart_where_the_gaussian_averages_them():
+    """One input, two targets at opposite ends of the sphere, equal AWR weights: Eq. 6's Gaussian fit puts
+    its mean near the middle (length near 0, so re-normalising points nowhere), the mixture's acting mean
+    lands on one of the two."""
+    d = 4
+    a = torch.full((d,), 1.0)  # length sqrt(d) = 2, like phi's latents
+    routes = torch.stack([a, -a])
+    f = torch.ones(64, 3)
+    targets = routes[torch.arange(64) % 2]
+    adv = torch.zeros(64)
+    fitted = {}
+    for name, head in (("gaussian", GaussianSCP(3, d, (32,))), ("mixture", MixtureSCP(3, d, (32,), num_components=2))):
+        opt = torch.optim.Adam(head.parameters(), lr=1e-2)
+        for _ in range(400):
+            means, log_std, logits = head.components(f)
+            if name == "gaussian":
+                loss, _ = scp_awr_loss(means[:, 0], log_std, targets, adv)
+            else:
+                loss, _ = scp_awr_loss(means, log_std, targets, adv, logits=logits)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        fitted[name] = head(f[:1])[0][0].detach()
+    assert fitted["gaussian"].norm() < 0.3  # between the routes
+    nearest = (routes - fitted["mixture"]).norm(dim=-1).min()
+    assert nearest < 0.3, fitted["mixture"]  # on one route
 
 
 def test_categorical_policy_log_prob_and_greedy_action():

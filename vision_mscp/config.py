@@ -115,6 +115,10 @@ class NetworkConfig:
     """Number of value heads in the ensemble (the bootstrap takes the min of the target heads)."""
     scp_hidden_dims: tuple[int, ...] = (512, 512, 512)
     """Hidden sizes of the SCPs' Gaussian-mean MLPs."""
+    scp_components: int = 1
+    """Gaussians in each SCP's head. 1 is the paper's single Gaussian; more (not in the paper) make a mixture
+    fitted by Eq. 6's weighted likelihood, which keeps apart two routes the recordings take equally often where
+    one Gaussian's mean falls between them; acting takes the most probable component (docs/algorithm.md)."""
     policy_hidden_dims: tuple[int, ...] = (512, 512, 512)
     """Hidden sizes of the low-level policy MLP (online phase)."""
     log_std_min: float = -5.0
@@ -139,6 +143,8 @@ class NetworkConfig:
                      "policy_hidden_dims"):
             if any(d < 1 for d in getattr(self, name)):
                 raise ValueError(f"network.{name} must hold positive sizes, got {list(getattr(self, name))}")
+        if self.scp_components < 1:
+            raise ValueError(f"network.scp_components must be >= 1, got {self.scp_components}")
         if self.log_std_min > self.log_std_max:
             raise ValueError(f"network.log_std_min ({self.log_std_min}) must be <= network.log_std_max ({self.log_std_max})")
 

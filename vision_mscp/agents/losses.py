@@ -11,7 +11,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from vision_mscp.nets.heads import diag_gaussian_log_prob, length_normalize
+from vision_mscp.nets.heads import diag_gaussian_log_prob, length_normalize, mixture_log_prob
 
 
 def expectile_loss(diff: torch.Tensor, expectile: float, sign_of: torch.Tensor | None = None) -> torch.Tensor:
@@ -94,15 +94,21 @@ def scp_awr_loss(
     advantage: torch.Tensor,
     beta: float = 1.0,
     max_weight: float = 100.0,
+    logits: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """AWR extraction of a k-SCP (Eq. 6), as a loss to minimise.
 
     -mean_B[ min(exp(beta * A^(k)), max_weight) * log N(target; mean, exp(log_std)) ] with
     A^(k) = V(s_{t+k}, g) - V(s_t, g) (r and gamma absorbed into beta, as in HIQL) and
     target = phi([s_{t+k} ; s_t]). Target and advantage are stop-gradient. Returns (loss, weights).
+    With ``logits`` (B, K), ``mean`` is the (B, K, d) means of a mixture SCP
+    (:class:`~vision_mscp.nets.heads.MixtureSCP`) and the likelihood is the mixture's.
     """
     weights = awr_weight(advantage, beta, max_weight)
-    log_prob = diag_gaussian_log_prob(mean, log_std, target.detach())
+    if logits is None:
+        log_prob = diag_gaussian_log_prob(mean, log_std, target.detach())
+    else:
+        log_prob = mixture_log_prob(mean, log_std, logits, target.detach())
     return -(weights * log_prob).mean(), weights
 
 

@@ -41,8 +41,10 @@ from vision_mscp.nets.heads import (
     GaussianSCP,
     GoalConditionedValue,
     GoalRepresentation,
+    MixtureSCP,
     ValueEnsemble,
     length_normalize,
+    mixture_component,
 )
 from vision_mscp.runtime import resolve_device
 
@@ -59,16 +61,35 @@ def cpu_has_native_bf16() -> bool:
 
 
 class Planner(nn.Module):
-    """A k-step state-centric planner pi^(k)(latent | s, g): encoder of [g ; s], then a Gaussian head."""
+    """A k-step state-centric planner pi^(k)(latent | s, g): encoder of [g ; s], then a Gaussian head
+    (:class:`GaussianSCP`, the paper's) or a mixture of Gaussians (:class:`MixtureSCP`, ``network.scp_components``)."""
 
-    def __init__(self, encoder: nn.Module, head: GaussianSCP):
+    def __init__(self, encoder: nn.Module, head: GaussianSCP | MixtureSCP):
         super().__init__()
         self.encoder = encoder
         self.head = head
 
     def forward(self, goal_and_state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(mean (B, d), clipped log_std (d,)) of the latent subgoal."""
+        """(mean (B, d), clipped log_std (d,)) of the latent subgoal: a mixture's most probable component."""
         return self.head(self.encoder(goal_and_state))
+
+    def sample_mean(self, goal_and_state: torch.Tensor, temperature: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
+        """(mean (B, d), log_std (d,)): :meth:`forward`'s, or with ``temperature`` > 0 a mixture's component drawn
+        from its mixing weights (the Gaussian's own mean for one component)."""
+        means, log_std, logits = self.head.components(self.encoder(goal_and_state))
+        return mixture_component(means, logits, temperature), log_std
+
+    def awr_loss(self, goal_and_state: torch.Tensor, target: torch.Tensor, advantage: torch.Tensor, beta: float,
+                 max_weight: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Eq. 6's loss on this planner, with its likelihood (the Gaussian's, or the mixture's):
+        (loss, AWR weights (B,), the acting mean (B, d), log_std (d,)), float32."""
+        means, log_std, logits = self.head.components(self.encoder(goal_and_state))
+        means, log_std, logits = means.float(), log_std.float(), logits.float()
+        if means.shape[1] == 1:  # the paper's Gaussian
+            loss, weights = scp_awr_loss(means[:, 0], log_std, target, advantage, beta, max_weight)
+        else:
+            loss, weights = scp_awr_loss(means, log_std, target, advantage, beta, max_weight, logits=logits)
+        return loss, weights, mixture_component(means, logits), log_std
 
 
 @dataclass
@@ -239,7 +260,11 @@ class MSCPAgent(GuardedOptimizers, nn.Module):
         # One encoder of [g ; s] per planner (OGBench HIQL's high actor); the concatenation
         # already shows s, and a second CNN per planner would double its cost on CPU.
         enc = self.role_encoder(2, n.encoder_proj_dim, n.mlp_encoder_dims)
-        head = GaussianSCP(enc.out_dim, n.latent_dim, n.scp_hidden_dims, n.log_std_min, n.log_std_max)
+        if n.scp_components > 1:
+            head = MixtureSCP(enc.out_dim, n.latent_dim, n.scp_hidden_dims, n.log_std_min, n.log_std_max,
+                              n.scp_components)
+        else:
+            head = GaussianSCP(enc.out_dim, n.latent_dim, n.scp_hidden_dims, n.log_std_min, n.log_std_max)
         return Planner(enc, head)
 
     # ------------------------------------------------------------------ inputs
@@ -343,7 +368,7 @@ class MSCPAgent(GuardedOptimizers, nn.Module):
             raise ValueError(f"which must be 'slow' or 'fast', got {which!r}")
         s, g = self.as_tensor(s, "s"), self.as_tensor(g, "g")
         with self.autocast():
-            mean, log_std = planners[which](self.pair_input(g, s))
+            mean, log_std = planners[which].sample_mean(self.pair_input(g, s), temperature)
         mean, log_std = mean.float(), log_std.float()
         if temperature > 0.0:
             mean = mean + torch.randn_like(mean) * torch.exp(log_std) * temperature
@@ -495,9 +520,7 @@ class MSCPAgent(GuardedOptimizers, nn.Module):
                 ("slow", self.slow_scp, t["z_slow"], t["adv_slow"]),
                 ("fast", self.fast_scp, t["z_fast"], t["adv_fast"]),
             ):
-                mean, log_std = planner(gp_s)
-                mean, log_std = mean.float(), log_std.float()
-                loss, weights = scp_awr_loss(mean, log_std, z_k, adv, cfg.beta, cfg.awr_max_weight)
+                loss, weights, mean, log_std = planner.awr_loss(gp_s, z_k, adv, cfg.beta, cfg.awr_max_weight)
                 losses[f"{name}_scp_loss"] = loss
                 with torch.no_grad():
                     metrics[f"{name}_adv_mean"] = adv.mean()

@@ -46,7 +46,6 @@ from vision_mscp.agents.losses import (
     fast_value_loss,
     policy_awr_loss,
     polyak_update,
-    scp_awr_loss,
     value_loss,
 )
 from vision_mscp.agents.mscp import MSCPAgent, TorchBatch, gradient_norm
@@ -295,9 +294,7 @@ class OnlineMSCP(GuardedOptimizers, nn.Module):
         losses, info = {}, {}
         shared = {"z_fast": targets["fast"], "z_slow": targets["slow"]}
         for name, planner in (("slow", base.slow_scp), ("fast", base.fast_scp)):
-            mean, log_std = planner(gp_s)
-            mean, log_std = mean.float(), log_std.float()
-            loss, weights = scp_awr_loss(mean, log_std, targets[name], adv[name], cfg.beta, cfg.awr_max_weight)
+            loss, weights, mean, _ = planner.awr_loss(gp_s, targets[name], adv[name], cfg.beta, cfg.awr_max_weight)
             losses[f"{name}_scp_loss"] = loss
             info[f"{name}_scp_weight_mean"] = weights.mean().detach()
             if name == "fast":

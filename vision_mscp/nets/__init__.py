@@ -16,10 +16,13 @@ from vision_mscp.nets.heads import (
     GaussianSCP,
     GoalConditionedValue,
     GoalRepresentation,
+    MixtureSCP,
     TanhGaussianPolicy,
     ValueEnsemble,
     diag_gaussian_log_prob,
     length_normalize,
+    mixture_component,
+    mixture_log_prob,
 )
 
 __all__ = [
@@ -30,6 +33,7 @@ __all__ = [
     "GoalConditionedValue",
     "GoalRepresentation",
     "ImpalaCNN",
+    "MixtureSCP",
     "MLPEncoder",
     "ProjectedEncoder",
     "ResidualBlock",
@@ -38,6 +42,8 @@ __all__ = [
     "diag_gaussian_log_prob",
     "frames_to_input",
     "init_weights",
+    "mixture_component",
+    "mixture_log_prob",
     "length_normalize",
     "make_encoder",
 ]

@@ -151,9 +151,92 @@ class GaussianSCP(nn.Module):
         mean, log_std = self(features)
         return diag_gaussian_log_prob(mean, log_std, latent)
 
+    def components(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The head as a one-component mixture: (means (B, 1, d), log_std (d,), logits (B, 1))."""
+        mean, log_std = self(features)
+        return mean[:, None], log_std, mean.new_zeros(mean.shape[0], 1)
+
     def sample(self, features: torch.Tensor, temperature: float = 0.0) -> torch.Tensor:
         """The mean (temperature 0) or a draw with std scaled by ``temperature``; not re-normalised."""
         mean, log_std = self(features)
+        if temperature <= 0.0:
+            return mean
+        return mean + torch.randn_like(mean) * torch.exp(log_std) * temperature
+
+
+def mixture_log_prob(means: torch.Tensor, log_std: torch.Tensor, logits: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """log sum_k softmax(logits)_k N(x; means_k, diag(exp(log_std))^2): shape (B,).
+
+    ``means`` (B, K, d), ``log_std`` (d,) shared by the components, ``logits`` (B, K), ``x`` (B, d). With K = 1
+    it is :func:`diag_gaussian_log_prob`.
+    """
+    per_component = diag_gaussian_log_prob(means, log_std, x[:, None])  # (B, K)
+    return torch.logsumexp(F.log_softmax(logits, dim=-1) + per_component, dim=-1)
+
+
+def mixture_component(means: torch.Tensor, logits: torch.Tensor, temperature: float = 0.0) -> torch.Tensor:
+    """One component's mean per row, (B, d): the most probable one (temperature 0), else one drawn from
+    softmax(logits / temperature)."""
+    if temperature <= 0.0:
+        k = logits.argmax(dim=-1)
+    else:
+        k = torch.distributions.Categorical(logits=logits / temperature).sample()
+    return means[torch.arange(means.shape[0], device=means.device), k]
+
+
+class MixtureSCP(nn.Module):
+    """A state-centric planner head with ``num_components`` Gaussians over the d-dim latent (not in the paper).
+
+    Where the recordings leave a state by two routes equally good (two ways round a wall), the paper's single
+    Gaussian, fitted by Eq. 6's weighted likelihood, puts its mean between them: a latent that decodes to no
+    state on either route, often to the robot's own. A mixture keeps one component per route. One MLP gives
+    the K means and K mixing logits; the log-std is a learned vector shared by the components (as
+    :class:`GaussianSCP`'s). Acting takes the most probable component's mean.
+    """
+
+    def __init__(
+        self,
+        in_dim: int,
+        latent_dim: int = 10,
+        hidden_dims: Sequence[int] = (512, 512, 512),
+        log_std_min: float = -5.0,
+        log_std_max: float = 2.0,
+        num_components: int = 4,
+        layer_norm: bool = False,
+    ):
+        super().__init__()
+        if num_components < 2:
+            raise ValueError(f"MixtureSCP needs 2 or more components, got {num_components}; use GaussianSCP for 1")
+        self.num_components, self.latent_dim = int(num_components), latent_dim
+        self.mean_net = MLP(in_dim, hidden_dims, num_components * (latent_dim + 1), layer_norm)
+        self.log_std_param = nn.Parameter(torch.zeros(latent_dim))
+        self.log_std_min, self.log_std_max = float(log_std_min), float(log_std_max)
+
+    def log_std(self) -> torch.Tensor:
+        """The clipped log-std, shape (d,)."""
+        return self.log_std_param.clamp(self.log_std_min, self.log_std_max)
+
+    def components(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(means (B, K, d), log_std (d,), mixing logits (B, K))."""
+        out = self.mean_net(features)
+        k, d = self.num_components, self.latent_dim
+        return out[:, : k * d].reshape(-1, k, d), self.log_std(), out[:, k * d :]
+
+    def forward(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(the most probable component's mean (B, d), log_std (d,)): what acting and decoding read."""
+        means, log_std, logits = self.components(features)
+        return mixture_component(means, logits), log_std
+
+    def log_prob(self, features: torch.Tensor, latent: torch.Tensor) -> torch.Tensor:
+        """log pi(latent | features) under the mixture, shape (B,)."""
+        means, log_std, logits = self.components(features)
+        return mixture_log_prob(means, log_std, logits, latent)
+
+    def sample(self, features: torch.Tensor, temperature: float = 0.0) -> torch.Tensor:
+        """The most probable component's mean (temperature 0), or a component drawn from the mixing weights
+        (logits over ``temperature``) and a draw from it with std scaled by ``temperature``; not re-normalised."""
+        means, log_std, logits = self.components(features)
+        mean = mixture_component(means, logits, temperature)
         if temperature <= 0.0:
             return mean
         return mean + torch.randn_like(mean) * torch.exp(log_std) * temperature
