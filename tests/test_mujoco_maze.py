@@ -13,6 +13,7 @@ from gymnasium.utils.env_checker import check_env
 import vision_mscp.envs as envs
 from vision_mscp.envs import gl_backend
 from vision_mscp.envs import mujoco_maze as mm
+from vision_mscp.envs.mujoco_model import POINT_DAMPING, POINT_FRAME_SKIP, POINT_GEAR, POINT_TIMESTEP
 from vision_mscp.errors import UserError
 
 
@@ -154,6 +155,24 @@ def test_walls_block_the_point(make_env, push):
     position = env.agent_xy[axis]
     assert position < -1.3  # it did reach the wall
     assert position > -2.0 + mm.POINT_RADIUS - 0.05  # and did not pass into it
+
+
+def test_the_point_slides_along_a_wall_it_is_pushed_into_at_an_angle(make_env):
+    """The point's contacts are frictionless (its geom's friction 0 outranks the walls' default 1), so a push
+    at 45 degrees into a wall keeps its tangential part, as OGBench's point slides along walls; with the walls'
+    friction it would stick where it touches."""
+    env = make_env("point", "umaze", obs_type="state")
+    env.reset(seed=0, options={"start_xy": [0.0, 0.0], "goal_cell": (3, 1)})
+    # Cell (1, 1) is at the origin, the wall cell (0, 1) below it (face at y = -2), cells (1, 2), (1, 3) free.
+    for _ in range(20):
+        env.step(np.array([0.0, -1.0]))  # to the wall
+    x0 = env.agent_xy[0]
+    steps = 10
+    for _ in range(steps):
+        env.step(np.array([0.7, -0.7]))
+    terminal_speed = 0.7 * POINT_GEAR / POINT_DAMPING * POINT_TIMESTEP * POINT_FRAME_SKIP  # units a step
+    assert env.agent_xy[0] - x0 > 0.6 * steps * terminal_speed  # slid along the face
+    assert env.agent_xy[1] > -2.0 + mm.POINT_RADIUS - 0.05  # and stayed out of the wall
 
 
 # ----- success, truncation, info -----

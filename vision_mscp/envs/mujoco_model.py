@@ -43,13 +43,16 @@ ANT_LEG_DIRECTIONS = ((1, 1), (-1, 1), (-1, -1), (1, -1))  # front-left, front-r
 
 
 def _point_body_xml() -> tuple[str, str]:
+    # The point's contacts are frictionless: its friction 0 outranks the walls' default 1 by its geom priority
+    # (MuJoCo otherwise takes the larger friction of the two), so a push at an angle into a wall slides along it,
+    # as OGBench's point does, instead of sticking where it touches.
     body = f"""
     <body name="agent" pos="0 0 {POINT_RADIUS}">
       {_CAMERA_XML}
       <joint name="slide_x" type="slide" axis="1 0 0" damping="{POINT_DAMPING}" limited="false"/>
       <joint name="slide_y" type="slide" axis="0 1 0" damping="{POINT_DAMPING}" limited="false"/>
       <geom name="agent_geom" type="sphere" size="{POINT_RADIUS}" mass="{POINT_MASS}"
-            rgba=".95 .45 .1 1" contype="1" conaffinity="1" condim="3" friction="0 0 0"/>
+            rgba=".95 .45 .1 1" contype="1" conaffinity="1" condim="3" friction="0 0 0" priority="1"/>
     </body>"""
     actuators = f"""
     <motor name="force_x" joint="slide_x" gear="{POINT_GEAR}" ctrlrange="-1 1" ctrllimited="true"/>
