@@ -131,9 +131,11 @@ class GaussianSCP(nn.Module):
         log_std_min: float = -5.0,
         log_std_max: float = 2.0,
         layer_norm: bool = False,
+        mean_outputs: int | None = None,
     ):
+        """``mean_outputs``: the MLP's output width, ``latent_dim`` unless a subclass reads more from it."""
         super().__init__()
-        self.mean_net = MLP(in_dim, hidden_dims, latent_dim, layer_norm)
+        self.mean_net = MLP(in_dim, hidden_dims, mean_outputs or latent_dim, layer_norm)
         self.log_std_param = nn.Parameter(torch.zeros(latent_dim))
         self.log_std_min, self.log_std_max = float(log_std_min), float(log_std_max)
         self.latent_dim = latent_dim
@@ -184,7 +186,7 @@ def mixture_component(means: torch.Tensor, logits: torch.Tensor, temperature: fl
     return means[torch.arange(means.shape[0], device=means.device), k]
 
 
-class MixtureSCP(nn.Module):
+class MixtureSCP(GaussianSCP):
     """A state-centric planner head with ``num_components`` Gaussians over the d-dim latent (not in the paper).
 
     Where the recordings leave a state by two routes equally good (two ways round a wall), the paper's single
@@ -204,17 +206,11 @@ class MixtureSCP(nn.Module):
         num_components: int = 4,
         layer_norm: bool = False,
     ):
-        super().__init__()
         if num_components < 2:
             raise ValueError(f"MixtureSCP needs 2 or more components, got {num_components}; use GaussianSCP for 1")
-        self.num_components, self.latent_dim = int(num_components), latent_dim
-        self.mean_net = MLP(in_dim, hidden_dims, num_components * (latent_dim + 1), layer_norm)
-        self.log_std_param = nn.Parameter(torch.zeros(latent_dim))
-        self.log_std_min, self.log_std_max = float(log_std_min), float(log_std_max)
-
-    def log_std(self) -> torch.Tensor:
-        """The clipped log-std, shape (d,)."""
-        return self.log_std_param.clamp(self.log_std_min, self.log_std_max)
+        super().__init__(in_dim, latent_dim, hidden_dims, log_std_min, log_std_max, layer_norm,
+                         mean_outputs=num_components * (latent_dim + 1))
+        self.num_components = int(num_components)
 
     def components(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """(means (B, K, d), log_std (d,), mixing logits (B, K))."""
