@@ -512,8 +512,8 @@ def test_online_value_finetuning_passes_each_halfs_bounds(monkeypatch):
 def test_online_scp_finetuning_weights_with_beta_and_the_cap(monkeypatch):
     agent = online_agent(agent={"beta": 2.0, "awr_max_weight": 4.0})
     seen = []
-    real = online_module.scp_awr_loss
-    monkeypatch.setattr(online_module, "scp_awr_loss", lambda *a, **k: seen.append((a, k)) or real(*a, **k))
+    real = mscp_module.scp_awr_loss  # called by Planner.awr_loss in both phases
+    monkeypatch.setattr(mscp_module, "scp_awr_loss", lambda *a, **k: seen.append((a, k)) or real(*a, **k))
     agent.scp_finetune_losses(_tb(agent, np.random.default_rng(2), 6))
     assert [a[4:] for a, _ in seen] == [(2.0, 4.0), (2.0, 4.0)] and not any(k for _, k in seen)
 

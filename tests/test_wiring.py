@@ -294,7 +294,7 @@ def test_online_scp_finetuning_gives_each_scp_its_own_target_and_advantage(monke
         base.pretrain_update(batch)
     cfg = config_from_dict({"agent": {"slow_horizon": H}})
     agent = online_module.OnlineMSCP(base, online_module.ActionSpec("discrete", 3), method_spec("mscp"), cfg.online)
-    calls = scp_spy(monkeypatch, online_module)
+    calls = scp_spy(monkeypatch, mscp_module)  # each planner's Eq. 6 loss: Planner.awr_loss, in both phases
     agent.scp_finetune_losses(base.batch_to_torch(batch))
     adv = check_scp_calls(calls, base, batch, t, pg)
     assert (adv["slow"] > 0).float().mean() > 0.9
