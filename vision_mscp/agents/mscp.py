@@ -73,11 +73,10 @@ class Planner(nn.Module):
         """(mean (B, d), clipped log_std (d,)) of the latent subgoal: a mixture's most probable component."""
         return self.head(self.encoder(goal_and_state))
 
-    def sample_mean(self, goal_and_state: torch.Tensor, temperature: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
-        """(mean (B, d), log_std (d,)): :meth:`forward`'s, or with ``temperature`` > 0 a mixture's component drawn
-        from its mixing weights (the Gaussian's own mean for one component)."""
-        means, log_std, logits = self.head.components(self.encoder(goal_and_state))
-        return mixture_component(means, logits, temperature), log_std
+    def sample(self, goal_and_state: torch.Tensor, temperature: float = 0.0) -> torch.Tensor:
+        """A latent subgoal (B, d), float32, not re-normalised: :meth:`forward`'s mean at temperature 0, else a draw
+        (the head's :meth:`~vision_mscp.nets.heads.GaussianSCP.sample`)."""
+        return self.head.sample(self.encoder(goal_and_state), temperature)
 
     def awr_loss(self, goal_and_state: torch.Tensor, target: torch.Tensor, advantage: torch.Tensor, beta: float,
                  max_weight: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -368,11 +367,8 @@ class MSCPAgent(GuardedOptimizers, nn.Module):
             raise ValueError(f"which must be 'slow' or 'fast', got {which!r}")
         s, g = self.as_tensor(s, "s"), self.as_tensor(g, "g")
         with self.autocast():
-            mean, log_std = planners[which].sample_mean(self.pair_input(g, s), temperature)
-        mean, log_std = mean.float(), log_std.float()
-        if temperature > 0.0:
-            mean = mean + torch.randn_like(mean) * torch.exp(log_std) * temperature
-        return length_normalize(mean)
+            z = planners[which].sample(self.pair_input(g, s), temperature)
+        return length_normalize(z)
 
     # ------------------------------------------------------------------ the targets of Eqs. 5 and 6
 

@@ -159,8 +159,11 @@ class GaussianSCP(nn.Module):
         return mean[:, None], log_std, mean.new_zeros(mean.shape[0], 1)
 
     def sample(self, features: torch.Tensor, temperature: float = 0.0) -> torch.Tensor:
-        """The mean (temperature 0) or a draw with std scaled by ``temperature``; not re-normalised."""
-        mean, log_std = self(features)
+        """The mean (temperature 0) or a draw with std scaled by ``temperature``, float32, not re-normalised. A
+        mixture (:class:`MixtureSCP`) takes its most probable component's mean, or with ``temperature`` > 0 first
+        draws a component from its mixing weights (logits over ``temperature``)."""
+        means, log_std, logits = self.components(features)
+        mean, log_std = mixture_component(means, logits, temperature).float(), log_std.float()
         if temperature <= 0.0:
             return mean
         return mean + torch.randn_like(mean) * torch.exp(log_std) * temperature
@@ -227,15 +230,6 @@ class MixtureSCP(GaussianSCP):
         """log pi(latent | features) under the mixture, shape (B,)."""
         means, log_std, logits = self.components(features)
         return mixture_log_prob(means, log_std, logits, latent)
-
-    def sample(self, features: torch.Tensor, temperature: float = 0.0) -> torch.Tensor:
-        """The most probable component's mean (temperature 0), or a component drawn from the mixing weights
-        (logits over ``temperature``) and a draw from it with std scaled by ``temperature``; not re-normalised."""
-        means, log_std, logits = self.components(features)
-        mean = mixture_component(means, logits, temperature)
-        if temperature <= 0.0:
-            return mean
-        return mean + torch.randn_like(mean) * torch.exp(log_std) * temperature
 
 
 class CategoricalPolicy(nn.Module):
