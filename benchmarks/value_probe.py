@@ -106,7 +106,7 @@ def main() -> None:
     ds = open_dataset(args.data)
     distribution = collected_distribution(ds) or "easy"
     sampler = passive_goal_sampler(ds.frames, ds.episodes, cfg, seed=cfg.train.seed,
-                                   with_previous=cfg.agent.next_frame_coef > 0)
+                                   with_previous=cfg.agent.next_frame_coef > 0, augment=cfg.data.augment)
     agent = MSCPAgent.from_config(cfg, obs_shape=ds.frame_shape)
     train_seeds = np.unique(np.asarray(ds.sidecar("level_id")))[:10]
     splits = {

@@ -191,3 +191,8 @@ def test_seed_everything_makes_torch_draws_repeat():
     a = torch.rand(3)
     seed_everything(3)
     torch.testing.assert_close(torch.rand(3), a)
+
+
+def test_frame_symmetries_are_refused_on_state_observations():
+    with pytest.raises(UserError, match=r"data\.augment=d4 turns frames: it needs data\.observations=frames"):
+        load_config(None, ["data.augment=d4", "data.observations=state"])

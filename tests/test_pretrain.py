@@ -281,3 +281,22 @@ def test_a_corrupt_dataset_is_refused_before_the_run_and_no_verify_skips_the_sha
     assert not (tmp_path / "r1").exists()
     assert main([*args, "--out", str(tmp_path / "r2"), "--no-verify"]) == 0
     assert json.loads((tmp_path / "r2" / "summary.json").read_text())["finished"]
+
+
+def test_d4_pretraining_is_wired_in_and_resumes_exactly(dataset, tmp_path):
+    extra = ("train.steps=8", "data.augment=d4")
+    pretrain(tiny_cfg(dataset, *extra), tmp_path / "full", progress=False)
+    pretrain(tiny_cfg(dataset, *extra), tmp_path / "cut", progress=False, stop_after=5)
+    pretrain(tiny_cfg(dataset, *extra), tmp_path / "cut", resume=True, progress=False)
+    assert_same_state(params(tmp_path / "full"), params(tmp_path / "cut"))
+    pretrain(tiny_cfg(dataset, "train.steps=8"), tmp_path / "plain", progress=False)
+    turned, plain = params(tmp_path / "full"), params(tmp_path / "plain")
+    assert any(not torch.equal(turned[k], plain[k]) for k in plain), "data.augment=d4 changed nothing"
+
+
+def test_d4_pretraining_on_frames_that_are_not_square_is_a_user_error(tmp_path):
+    from vision_mscp.data import write_dataset
+    ds = write_dataset(tmp_path / "wide", [np.zeros((6, 16, 20, 3), np.uint8)])
+    with pytest.raises(UserError, match=r"data\.augment=d4 turns square frames, and these are 16x20"):
+        pretrain(tiny_cfg(ds.root, "train.steps=2", "data.augment=d4"), tmp_path / "run", progress=False)
+    assert not (tmp_path / "run").exists()

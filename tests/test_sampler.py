@@ -148,3 +148,48 @@ def test_n_step_target_of_the_true_value_is_the_true_value_on_a_chain(tmp_path):
 def test_rejects_a_non_positive_n_step(dataset):
     with pytest.raises(ValueError, match="value_n_step"):
         GoalSampler.from_dataset(dataset, value_n_step=0)
+
+
+def marked_frames(n: int, size: int = 8, start: int = 0) -> np.ndarray:
+    """:func:`index_frames` with one marker pixel at (0, 1), which each symmetry of the square moves elsewhere."""
+    frames = index_frames(n, size=size, start=start)
+    frames[:, 0, 1, 2] = 255
+    return frames
+
+
+def marker_position(frames: np.ndarray) -> np.ndarray:
+    """(B,) flat position of each frame's marker pixel."""
+    flat = (frames[..., 2] == 255).reshape(len(frames), -1)
+    assert np.all(flat.sum(1) == 1), "one marker a frame"
+    return flat.argmax(1)
+
+
+@pytest.mark.parametrize("n_step", [1, 3])
+def test_d4_turns_every_frame_of_a_sample_alike_and_keeps_the_indices(tmp_path, n_step):
+    eps, start = [], 0
+    for n in LENGTHS:
+        eps.append(marked_frames(n, start=start))
+        start += n
+    ds = write_dataset(tmp_path / "ds", eps)
+    plain = GoalSampler.from_dataset(ds, seed=5, with_previous=True, value_n_step=n_step).sample(2000, ks=(1, 3))
+    s = GoalSampler.from_dataset(ds, seed=5, with_previous=True, value_n_step=n_step, augment="d4")
+    b = s.sample(2000, ks=(1, 3))
+    np.testing.assert_array_equal(b.idx, plain.idx)  # the symmetry is drawn after the indices
+    fields = {"observations": b.idx, "next_observations": b.next_idx, "value_next_observations": b.value_next_idx,
+              "value_goals": b.value_goal_idx, "planner_goals": b.planner_goal_idx, "previous_observations":
+              b.previous_idx, "target 1": b.target_idx[1], "target 3": b.target_idx[3]}
+    frames = {name: getattr(b, name) if not name.startswith("target") else b.targets[int(name[-1])] for name in fields}
+    where = marker_position(b.observations)
+    for name, idx in fields.items():
+        np.testing.assert_array_equal(frame_index(frames[name]), idx, err_msg=name)  # the frames the indices name
+        np.testing.assert_array_equal(marker_position(frames[name]), where, err_msg=name)  # turned alike
+    counts = np.bincount(where, minlength=64)[np.unique(where)]
+    assert len(counts) == 8 and counts.min() > 2000 / 8 * 0.7  # all 8 symmetries, about equally often
+    assert np.all(marker_position(plain.observations) == 1)
+
+
+def test_d4_needs_square_frames():
+    with pytest.raises(ValueError, match="square frames"):
+        GoalSampler(np.zeros((10, 8, 6, 3), np.uint8), EpisodeIndex(np.array([0]), np.array([10])), augment="d4")
+    with pytest.raises(ValueError, match="augment must be one of"):
+        GoalSampler(np.zeros((10, 8, 8, 3), np.uint8), EpisodeIndex(np.array([0]), np.array([10])), augment="flip")

@@ -62,6 +62,12 @@ class DataConfig:
     """Value goals: where the random ones come from. "dataset" (the references'): any frame; "component" (not the
     references', needs ``data.frame_graph``): a frame joined to the state's by recorded paths, so far pairs of one scene
     are trained as often as the scene holds them."""
+    augment: Literal["none", "d4"] = "none"
+    """Pretraining only, not in the paper: "d4" turns every sample's frames (s_t, its successor and predecessor,
+    both goals, the SCP targets) by one of the square's 8 symmetries (quarter turns, mirror), the same one for all
+    of a sample's frames, drawn afresh each batch. Sound where distances do not change when the whole scene is
+    turned, as in top-down mazes; it multiplies the layouts the networks see (docs/algorithm.md). Frames must be
+    square. "none": the frames as recorded (the references')."""
     observations: str = "frames"
     """What the agent sees: "frames" (the passive pixels), or the name of a per-frame sidecar array
     such as "state" (position and velocity, recorded by data-tools collect in the MuJoCo mazes) for
@@ -76,6 +82,9 @@ class DataConfig:
             raise ValueError(f"data.p_current + data.p_future + data.p_random must be 1, got {total:g}")
         if not 0.0 <= self.frame_graph_tolerance <= 255.0:
             raise ValueError(f"data.frame_graph_tolerance must be in [0, 255], got {self.frame_graph_tolerance}")
+        if self.augment != "none" and self.observations != "frames":
+            raise ValueError(f"data.augment={self.augment} turns frames: it needs data.observations=frames, "
+                             f"got {self.observations!r}")
         if self.random_goals == "component" and not self.frame_graph:
             raise ValueError("data.random_goals=component draws goals from the frame graph: set data.frame_graph=true")
 

@@ -23,6 +23,9 @@ The scheme (docs/algorithm.md, "Goal relabelling"; paper Sec. 4 and Appendix C):
   is reached (reward 0, mask 0), and ``random_goals="component"`` draws the random value goals from the
   frames joined to s_t's.
 
+* ``augment="d4"`` (``data.augment``, pretraining only, not the paper's): each sample's frames are turned by
+  one of the square's 8 symmetries, the same one for all of that sample's frames (:func:`dihedral_transform`).
+
 Everything is vectorised over the batch (no Python loop per sample), reproducible from a seed,
 and never crosses an episode boundary (except the random value goals, by design).
 """
@@ -76,6 +79,21 @@ class GoalBatch:
 
 FUTURE_OFFSETS = ("clipped_geometric", "truncated_geometric")
 RANDOM_GOALS = ("dataset", "component")
+AUGMENTATIONS = ("none", "d4")
+
+
+def dihedral_transform(frames: np.ndarray, which: np.ndarray) -> np.ndarray:
+    """Frame i of square (B, S, S, C) ``frames`` turned by ``which[i] % 4`` quarter turns, then mirrored left to
+    right where ``which[i] >= 4``: the 8 symmetries of the square, one per frame. A new array."""
+    if frames.ndim != 4 or frames.shape[1] != frames.shape[2]:
+        raise ValueError(f"the square's symmetries need square frames (B, S, S, C), got {tuple(frames.shape)}")
+    out = np.empty_like(frames)
+    for k in range(8):
+        rows = np.flatnonzero(which == k)
+        if len(rows):
+            turned = np.rot90(frames[rows], k % 4, axes=(1, 2))
+            out[rows] = turned[:, :, ::-1] if k >= 4 else turned
+    return out
 
 
 def truncated_geometric(rng: np.random.Generator, p: float, limit: np.ndarray) -> np.ndarray:
@@ -110,6 +128,7 @@ class GoalSampler:
             recorded path, and success where the goal's frame equals the state's.
         random_goals: "dataset" (the references': any frame) or "component" (a frame of s_t's component
             of ``frame_graph``).
+        augment: "none", or "d4": every sample's frames turned by one random symmetry of the square.
     """
 
     def __init__(
@@ -126,7 +145,12 @@ class GoalSampler:
         with_previous: bool = False,
         frame_graph: FrameGraph | None = None,
         random_goals: str = "dataset",
+        augment: str = "none",
     ):
+        if augment not in AUGMENTATIONS:
+            raise ValueError(f"augment must be one of {AUGMENTATIONS}, got {augment!r}")
+        if augment == "d4" and (len(frames.shape) != 4 or frames.shape[1] != frames.shape[2]):
+            raise ValueError(f"augment='d4' turns square frames (N, S, S, C), got frames of shape {tuple(frames.shape)}")
         if random_goals not in RANDOM_GOALS:
             raise ValueError(f"random_goals must be one of {RANDOM_GOALS}, got {random_goals!r}")
         if random_goals == "component" and frame_graph is None:
@@ -143,6 +167,7 @@ class GoalSampler:
         self.frame_graph, self.random_goals = frame_graph, random_goals
         self.value_n_step = int(value_n_step)
         self.future_offset = future_offset
+        self.augment = augment
         self.with_previous = bool(with_previous)
         self.gamma = float(gamma)
         self.p_current, self.p_future, self.p_random = float(p_current), float(p_future), float(p_random)
@@ -263,13 +288,30 @@ class GoalSampler:
         if self.with_previous:
             b.previous_idx = np.maximum(b.idx - 1, self.first_of[b.idx])
             b.previous_observations = self.gather(b.previous_idx)
+        if self.augment == "d4":
+            self.turn_frames(b)
         return b
+
+    def turn_frames(self, b: GoalBatch) -> None:
+        """Turns every frame field of ``b`` in place by one symmetry of the square a sample, drawn here."""
+        which = self.rng.integers(8, size=len(b))
+        same_next = b.value_next_observations is b.next_observations
+        for name in ("observations", "next_observations", "value_next_observations", "value_goals", "planner_goals",
+                     "previous_observations"):
+            frames = getattr(b, name)
+            if frames is not None and not (name == "value_next_observations" and same_next):
+                setattr(b, name, dihedral_transform(frames, which))
+        if same_next:
+            b.value_next_observations = b.next_observations
+        b.targets = {k: dihedral_transform(v, which) for k, v in b.targets.items()}
 
 
 def passive_goal_sampler(frames, episodes: EpisodeIndex, cfg, seed: int | None,
-                         with_previous: bool = False) -> GoalSampler:
+                         with_previous: bool = False, augment: str = "none") -> GoalSampler:
     """The sampler of a run's passive data: ``cfg``'s (a RunConfig's) goal mixture, plus the frame graph and
-    its random goals when ``data.frame_graph`` is on (built here, once)."""
+    its random goals when ``data.frame_graph`` is on (built here, once). ``augment`` is pretraining's
+    ``data.augment``; the online phase's passive batches keep the frames as recorded."""
     graph = FrameGraph.build(frames, episodes, cfg.data.frame_graph_tolerance) if cfg.data.frame_graph else None
     return GoalSampler(frames, episodes, **cfg.goal_sampler_kwargs(), seed=seed, with_previous=with_previous,
-                       frame_graph=graph, random_goals=cfg.data.random_goals if graph is not None else "dataset")
+                       frame_graph=graph, random_goals=cfg.data.random_goals if graph is not None else "dataset",
+                       augment=augment)

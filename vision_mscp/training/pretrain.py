@@ -156,9 +156,12 @@ def pretrain(
 
     # ---- data, agent, optimisers (all of them built before RUN is written: a failure leaves nothing)
     seed_everything(cfg.train.seed + dinfo.rank)
+    if cfg.data.augment == "d4" and observations.shape[1] != observations.shape[2]:
+        raise UserError(f"{dataset.root}: data.augment=d4 turns square frames, and these are "
+                        f"{observations.shape[1]}x{observations.shape[2]}; set data.augment=none")
     try:
         sampler = passive_goal_sampler(observations, dataset.episodes, cfg, seed=cfg.train.seed * 1000 + dinfo.rank,
-                                       with_previous=cfg.agent.next_frame_coef > 0)
+                                       with_previous=cfg.agent.next_frame_coef > 0, augment=cfg.data.augment)
     except ValueError as exc:
         raise UserError(f"{dataset.root}: {exc}; pretraining needs episodes of two frames or more") from None
     if sampler.frame_graph is not None and progress and dinfo.is_main:
