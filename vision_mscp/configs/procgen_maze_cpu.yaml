@@ -10,6 +10,8 @@ data:
   p_random: 0.3           # value goal = a random dataset state
   future_offset: truncated_geometric  # not the references': a future goal's geometric offset is drawn inside the
                                   # episode instead of clipped to its last frame (63% of future goals, gamma 0.99, 100 steps)
+  augment: none                   # d4 (not the paper's): turn each sample's frames by one of the square's 8 symmetries; on one
+                                  # seed it lifted the held-out scores, inside the spread between seeds (docs/benchmarks.md)
 
 network:
   pixel_encoder: impala_small     # IMPALA (16, 32, 32) with 1 residual block a stack: ~2x cheaper
