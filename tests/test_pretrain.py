@@ -71,11 +71,15 @@ def test_resume_reaches_the_uninterrupted_state(dataset, tmp_path):
     assert cfg.train.steps == 12 and agent.obs_shape == (16, 16, 3)
 
 
-def test_resume_with_sparse_scp_updates_keeps_the_schedule_and_the_log(dataset, tmp_path):
-    extra = ("train.steps=10", "agent.scp_update_every=3")
+def pretrain_whole_and_interrupted(dataset, tmp_path, extra: tuple[str, ...], stop_after: int) -> None:
+    """RUN "full" in one go; RUN "cut" stopped after ``stop_after`` steps, then resumed to the end."""
     pretrain(tiny_cfg(dataset, *extra), tmp_path / "full", progress=False)
-    pretrain(tiny_cfg(dataset, *extra), tmp_path / "cut", progress=False, stop_after=5)
+    pretrain(tiny_cfg(dataset, *extra), tmp_path / "cut", progress=False, stop_after=stop_after)
     pretrain(tiny_cfg(dataset, *extra), tmp_path / "cut", resume=True, progress=False)
+
+
+def test_resume_with_sparse_scp_updates_keeps_the_schedule_and_the_log(dataset, tmp_path):
+    pretrain_whole_and_interrupted(dataset, tmp_path, ("train.steps=10", "agent.scp_update_every=3"), stop_after=5)
     assert_same_state(params(tmp_path / "full"), params(tmp_path / "cut"))
     def rows(run):  # every figure but the timings
         with open(tmp_path / run / "metrics.csv") as f:
@@ -284,10 +288,7 @@ def test_a_corrupt_dataset_is_refused_before_the_run_and_no_verify_skips_the_sha
 
 
 def test_d4_pretraining_is_wired_in_and_resumes_exactly(dataset, tmp_path):
-    extra = ("train.steps=8", "data.augment=d4")
-    pretrain(tiny_cfg(dataset, *extra), tmp_path / "full", progress=False)
-    pretrain(tiny_cfg(dataset, *extra), tmp_path / "cut", progress=False, stop_after=5)
-    pretrain(tiny_cfg(dataset, *extra), tmp_path / "cut", resume=True, progress=False)
+    pretrain_whole_and_interrupted(dataset, tmp_path, ("train.steps=8", "data.augment=d4"), stop_after=5)
     assert_same_state(params(tmp_path / "full"), params(tmp_path / "cut"))
     pretrain(tiny_cfg(dataset, "train.steps=8"), tmp_path / "plain", progress=False)
     turned, plain = params(tmp_path / "full"), params(tmp_path / "plain")

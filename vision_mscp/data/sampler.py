@@ -295,14 +295,13 @@ class GoalSampler:
     def turn_frames(self, b: GoalBatch) -> None:
         """Turns every frame field of ``b`` in place by one symmetry of the square a sample, drawn here."""
         which = self.rng.integers(8, size=len(b))
-        same_next = b.value_next_observations is b.next_observations
-        for name in ("observations", "next_observations", "value_next_observations", "value_goals", "planner_goals",
-                     "previous_observations"):
+        same_next = b.value_next_observations is b.next_observations  # one-step targets share s_{t+1}'s frames
+        for name in ("observations", "next_observations", "value_goals", "planner_goals", "previous_observations"):
             frames = getattr(b, name)
-            if frames is not None and not (name == "value_next_observations" and same_next):
+            if frames is not None:
                 setattr(b, name, dihedral_transform(frames, which))
-        if same_next:
-            b.value_next_observations = b.next_observations
+        b.value_next_observations = (b.next_observations if same_next
+                                     else dihedral_transform(b.value_next_observations, which))
         b.targets = {k: dihedral_transform(v, which) for k, v in b.targets.items()}
 
 
