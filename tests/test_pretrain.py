@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -301,3 +302,16 @@ def test_d4_pretraining_on_frames_that_are_not_square_is_a_user_error(tmp_path):
     with pytest.raises(UserError, match=r"data\.augment=d4 turns square frames, and these are 16x20"):
         pretrain(tiny_cfg(ds.root, "train.steps=2", "data.augment=d4"), tmp_path / "run", progress=False)
     assert not (tmp_path / "run").exists()
+
+
+def test_a_crop_that_hides_changing_pixels_is_warned_of_and_one_that_keeps_them_is_not(dataset, tmp_path, capsys):
+    # the 16 px small mazes change only in their central 9 tiles (pixels 4..12): a 10 px crop keeps them, a 6 px one
+    # cuts into the maze, as the 64 px recipe's crop would on frames collected at another size
+    pretrain(tiny_cfg(dataset, "train.steps=1", "network.frame_crop=10"), tmp_path / "kept", progress=False)
+    assert "warning" not in capsys.readouterr().err
+    pretrain(tiny_cfg(dataset, "train.steps=1", "network.frame_crop=6"), tmp_path / "cut", progress=False)
+    err = capsys.readouterr().err
+    assert f"network.frame_crop=6 hides pixels that change in {dataset.resolve()}" in err
+    share = re.search(r"\((\d+)% of the frames checked differ from the first outside the central 6x6\)", err)
+    assert share is not None and int(share.group(1)) >= 50, err  # at least every frame of the other level
+

@@ -27,6 +27,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 import torch.distributed as dist
 
@@ -109,6 +110,24 @@ def training_observations(dataset, name: str):
     return arr
 
 
+def share_changing_outside_crop(frames, crop: int, max_frames: int = 2048, tolerance: int = 24) -> float:
+    """The share of up to ``max_frames`` evenly spaced frames whose pixels outside the central ``crop`` x ``crop``
+    (where ``network.frame_crop`` cuts, :class:`~vision_mscp.nets.encoders.ImpalaCNN`) differ from the first frame's
+    by more than ``tolerance`` (of 255, in some channel: a video codec's noise stays below it).
+
+    0 when the crop keeps everything that changes, as it should; ``frames`` is (N, H, W, C), crops larger than
+    the frame count as keeping it all (building the network refuses them)."""
+    n, h, w = frames.shape[:3]
+    if crop <= 0 or crop >= min(h, w) or n == 0:
+        return 0.0
+    top, left = (h - crop) // 2, (w - crop) // 2
+    outside = np.ones((h, w), dtype=bool)
+    outside[top : top + crop, left : left + crop] = False
+    picked = np.asarray(frames[np.linspace(0, n - 1, min(n, max_frames)).astype(np.int64)])
+    border = picked[:, outside].astype(np.int16)
+    return float(np.mean(np.any(np.abs(border - border[:1]) > tolerance, axis=(1, 2))))
+
+
 def replica_divergence(model: torch.nn.Module) -> float:
     """Largest absolute difference between this rank's parameters and rank 0's, over all ranks."""
     flat = torch.cat([p.detach().reshape(-1).float() for p in model.parameters()])
@@ -159,6 +178,13 @@ def pretrain(
     if cfg.data.augment == "d4" and observations.shape[1] != observations.shape[2]:
         raise UserError(f"{dataset.root}: data.augment=d4 turns square frames, and these are "
                         f"{observations.shape[1]}x{observations.shape[2]}; set data.augment=none")
+    if cfg.network.frame_crop and observations.ndim == 4 and dinfo.is_main:
+        share = share_changing_outside_crop(observations, cfg.network.frame_crop)
+        if share > 0:
+            print(f"warning: network.frame_crop={cfg.network.frame_crop} hides pixels that change in {dataset.root} "
+                  f"({share:.0%} of the frames checked differ from the first outside the central "
+                  f"{cfg.network.frame_crop}x{cfg.network.frame_crop}); the networks will not see them. For frames "
+                  "collected at another size, set the crop to that size's (or 0)", file=sys.stderr)
     try:
         sampler = passive_goal_sampler(observations, dataset.episodes, cfg, seed=cfg.train.seed * 1000 + dinfo.rank,
                                        with_previous=cfg.agent.next_frame_coef > 0, augment=cfg.data.augment)
