@@ -315,3 +315,10 @@ def test_a_crop_that_hides_changing_pixels_is_warned_of_and_one_that_keeps_them_
     share = re.search(r"\((\d+)% of the frames checked differ from the first outside the central 6x6\)", err)
     assert share is not None and int(share.group(1)) >= 50, err  # at least every frame of the other level
 
+
+def test_lr_warmup_resumes_mid_ramp_exactly_and_changes_the_run(dataset, tmp_path):
+    pretrain_whole_and_interrupted(dataset, tmp_path, ("train.steps=8", "agent.lr_warmup_steps=6"), stop_after=3)
+    assert_same_state(params(tmp_path / "full"), params(tmp_path / "cut"))
+    pretrain(tiny_cfg(dataset, "train.steps=8"), tmp_path / "plain", progress=False)
+    warm, plain = params(tmp_path / "full"), params(tmp_path / "plain")
+    assert any(not torch.equal(warm[k], plain[k]) for k in plain), "agent.lr_warmup_steps changed nothing"

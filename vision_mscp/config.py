@@ -179,6 +179,9 @@ class AgentConfig:
     scp_lr: float = 0.0
     """Adam learning rate of the slow and fast SCPs (Eq. 6), pretraining and online; 0: ``lr``, as the paper (one
     rate for every network). The SCPs regress onto phi, which moves as the value learns."""
+    lr_warmup_steps: int = 0
+    """Pretraining, not in the paper: every network's Adam rate rises linearly from 0 to its value over the first N
+    gradient steps (0: the full rate from the first step, as the paper)."""
     scp_update_every: int = 1
     """Pretraining: the SCP losses (Eq. 6) on every k-th gradient step only, the value's (Eq. 5) on every step.
     1 is Algorithm 3; CPU configs use k > 1, as the two SCPs cost most of a step and need fewer updates."""
@@ -237,6 +240,8 @@ class AgentConfig:
             raise ValueError(f"agent.target_update_rate must be in (0, 1], got {self.target_update_rate}")
         if self.lr <= 0.0:
             raise ValueError(f"agent.lr must be > 0, got {self.lr}")
+        if self.lr_warmup_steps < 0:
+            raise ValueError(f"agent.lr_warmup_steps must be >= 0 (0: no warm-up), got {self.lr_warmup_steps}")
         if self.scp_lr < 0.0:
             raise ValueError(f"agent.scp_lr must be >= 0 (0: agent.lr), got {self.scp_lr}")
         if self.awr_max_weight <= 0.0:

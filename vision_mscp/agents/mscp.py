@@ -555,7 +555,10 @@ class MSCPAgent(GuardedOptimizers, nn.Module):
             return out
 
         self._clip_gradients(groups, out)
+        warmup = min(1.0, (self.num_updates + 1) / self.cfg.lr_warmup_steps) if self.cfg.lr_warmup_steps else 1.0
         for k in groups:
+            for group in self.optimizers[k].param_groups:
+                group["lr"] = warmup * self.learning_rate(k)  # agent.lr_warmup_steps
             self.optimizers[k].step()
         polyak_update(self.target_value_net, self.value_net, self.cfg.target_update_rate)  # Alg. 3, line 8
         self.nonfinite_streak = 0
