@@ -414,10 +414,10 @@ def test_batched_env_partial_reset_and_level_seed_options():
     assert info["elapsed_steps"].tolist() == [1, 0, 1]
 
 
-def test_small_mazes_change_only_the_central_40x40_pixels():
-    """configs/procgen_maze_cpu.yaml crops 64x64 frames to their central 40x40 (network.frame_crop):
-    outside it, every small-maze frame is wall."""
-    size, crop = 64, 40
+@pytest.mark.parametrize("size, crop", [(64, 40), (30, 18)])
+def test_small_mazes_change_only_the_central_crop(size, crop):
+    """configs/procgen_maze_cpu.yaml crops 30x30 frames to their central 18x18 (network.frame_crop; 64x64 frames
+    to 40x40): outside it, every small-maze frame is wall, and within it every free cell's frame is its own."""
     lo, hi = (size - crop) // 2, (size + crop) // 2
     outside = np.ones((size, size), bool)
     outside[lo:hi, lo:hi] = False
@@ -428,3 +428,5 @@ def test_small_mazes_change_only_the_central_40x40_pixels():
         for cell in cells[:: max(1, len(cells) // 6)]:
             frame = level.render_agent_at(cell, size)
             assert (frame[outside] == WALL_RGB).all()
+        inside = {level.render_agent_at(cell, size)[lo:hi, lo:hi].tobytes() for cell in cells}
+        assert len(inside) == len(cells)  # at 2 px a tile the agent still tells every cell apart

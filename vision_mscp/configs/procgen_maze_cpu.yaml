@@ -1,7 +1,8 @@
-# MSCP pretraining that finishes in 30 to 45 minutes on 2 CPU cores (no GPU), and still learns
-# the maze: small mazes (5..9 cells, --distribution small), 50 training levels, 64x64 frames.
+# MSCP pretraining that finishes in 20 to 25 minutes on one CPU core (no GPU), and still learns the maze:
+# small mazes (5..9 cells, --distribution small), 50 training levels, frames of 30x30 px (2 px a tile).
 # Data: data-tools collect --env vision_mscp/ProcgenMaze-v0 --distribution small --levels 50
-#       --episodes 500 --max-steps 100 --policy noisy-oracle --format dataset --out DATA
+#       --episodes 500 --max-steps 100 --policy noisy-oracle --format dataset --size 30 --out DATA
+# (For the paper's 64x64 frames collect without --size and add --set network.frame_crop=40.)
 # Keys not given keep the paper-scale defaults of vision_mscp/config.py (configs/procgen_maze_500.yaml).
 
 data:
@@ -15,8 +16,9 @@ data:
 
 network:
   pixel_encoder: impala_small     # IMPALA (16, 32, 32) with 1 residual block a stack: ~2x cheaper
-  frame_crop: 40                  # the small mazes fill only the central 40x40 px of the 64x64 frame (the rest is
-                                  # always wall, tests/test_procgen_maze.py): the CNNs see those, ~1.8x faster steps
+  frame_crop: 18                  # the small mazes fill only the central 18x18 px of a 30x30 frame (40x40 of 64x64; the
+                                  # rest is always wall, tests/test_procgen_maze.py): the CNNs see those. 30 px frames with
+                                  # this crop run ~4x the steps/s of 64 px ones with crop 40 (docs/benchmarks.md)
   encoder_proj_dim: 256           # dense layer after the CNN flatten (paper-scale: 512)
   channels_last: true             # NHWC convolutions, ~1.9x faster on these CPUs
   latent_dim: 10                  # phi in R^10, as the paper
@@ -33,6 +35,9 @@ agent:
   target_update_rate: 0.005       # Polyak rate (as the references)
   lr: 1.0e-3                      # above the paper's 3e-4: the run is 100x shorter. Value-only probes
                                   # (benchmarks/value_probe.py): 1e-3 learned the walls fastest of 5e-4, 1e-3, 2e-3
+  lr_warmup_steps: 1000           # not in the paper: the rates rise linearly over the first 1,000 steps. At 1e-3 from step 1,
+                                  # phi collapsed to one vector for every (g, s) within a few hundred steps in some seeds
+                                  # (goal_rep_std 0.2 -> 0.002), and the value then lost thousands of steps (docs/benchmarks.md)
   scp_update_every: 2             # the SCPs (Eq. 6) on every 2nd step, the value (Eq. 5) on every step: an SCP update
                                   # costs more than a value one. Every 8th step (8,000 steps, no contrast) left the slow SCP's
                                   # ceiling at 20%/8% train/test; this recipe's is 54%/34% (docs/benchmarks.md, Ceilings)
@@ -46,8 +51,8 @@ agent:
   fast_coef: 3.0                  # C_f (Table 6; online phase)
 
 train:
-  steps: 7000                     # 42 minutes at 2.8 steps/s (batch 64, 40x40 crop) on 2 AMD EPYC cores in fp32; 30 minutes
-                                  # on one core of an EPYC with bf16 (docs/benchmarks.md)
+  steps: 7000                     # 23.5 minutes at 5.0 steps/s (batch 64, 30x30 frames, 18x18 crop) on one core of an AMD EPYC
+                                  # in fp32 beside another job; 64x64 frames with crop 40 ran 4.3x slower (docs/benchmarks.md)
   batch_size: 64                  # 64 frames a step: ~4x cheaper than the paper's 256 on 2 cores
   seed: 0
   device: auto                    # cpu here; a GPU if present

@@ -1,5 +1,5 @@
-# The paper's Table 2 at CPU scale: small Procgen-style mazes (5..9 cells), 50 training levels, 64x64
-# frames; MSCP against passive HIQL, the "w/o Ã^l" and "w/o slow SCP" ablations (Table 3) and online-only RL.
+# The paper's Table 2 at CPU scale: small Procgen-style mazes (5..9 cells), 50 training levels, 30x30
+# frames (2 px a maze tile; the paper's are 64x64); MSCP against passive HIQL, the "w/o Ã^l" and "w/o slow SCP" ablations (Table 3) and online-only RL.
 #   vision-mscp experiment configs/experiments/table2_cpu.yaml --seeds 3 --out runs/table2_cpu
 # Rerun the same command to resume (finished jobs are skipped, interrupted ones continue from their
 # checkpoint). Relative paths here resolve against this file's folder. The report (results.md) puts the
@@ -11,7 +11,7 @@ dataset:                          # collected once and shared by every seed: the
   # arguments of `data-tools collect` (the runner adds --format dataset --out DIR/data); the command of
   # configs/procgen_maze_cpu.yaml's header. Instead of collect, `path: DIR` names an existing dataset.
   collect: [--env, vision_mscp/ProcgenMaze-v0, --distribution, small, --levels, "50", --episodes, "500",
-            --max-steps, "100", --policy, noisy-oracle]
+            --max-steps, "100", --policy, noisy-oracle, --size, "30"]
 
 pretrain:                         # Algorithm 3, once a seed, shared by the methods of that seed
   config: ../procgen_maze_cpu.yaml  # pretraining YAML (relative to this file)
