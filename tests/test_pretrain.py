@@ -288,12 +288,14 @@ def test_a_corrupt_dataset_is_refused_before_the_run_and_no_verify_skips_the_sha
     assert json.loads((tmp_path / "r2" / "summary.json").read_text())["finished"]
 
 
-def test_d4_pretraining_is_wired_in_and_resumes_exactly(dataset, tmp_path):
-    pretrain_whole_and_interrupted(dataset, tmp_path, ("train.steps=8", "data.augment=d4"), stop_after=5)
+@pytest.mark.parametrize("option, stop_after", [("data.augment=d4", 5), ("agent.lr_warmup_steps=6", 3)])
+def test_an_optional_setting_is_wired_in_and_resumes_exactly(dataset, tmp_path, option, stop_after):
+    # stopped mid-ramp for the warm-up: the rate of a resumed step must come from the restored update count
+    pretrain_whole_and_interrupted(dataset, tmp_path, ("train.steps=8", option), stop_after=stop_after)
     assert_same_state(params(tmp_path / "full"), params(tmp_path / "cut"))
     pretrain(tiny_cfg(dataset, "train.steps=8"), tmp_path / "plain", progress=False)
-    turned, plain = params(tmp_path / "full"), params(tmp_path / "plain")
-    assert any(not torch.equal(turned[k], plain[k]) for k in plain), "data.augment=d4 changed nothing"
+    changed, plain = params(tmp_path / "full"), params(tmp_path / "plain")
+    assert any(not torch.equal(changed[k], plain[k]) for k in plain), f"{option} changed nothing"
 
 
 def test_d4_pretraining_on_frames_that_are_not_square_is_a_user_error(tmp_path):
@@ -315,10 +317,3 @@ def test_a_crop_that_hides_changing_pixels_is_warned_of_and_one_that_keeps_them_
     share = re.search(r"\((\d+)% of the frames checked differ from the first outside the central 6x6\)", err)
     assert share is not None and int(share.group(1)) >= 50, err  # at least every frame of the other level
 
-
-def test_lr_warmup_resumes_mid_ramp_exactly_and_changes_the_run(dataset, tmp_path):
-    pretrain_whole_and_interrupted(dataset, tmp_path, ("train.steps=8", "agent.lr_warmup_steps=6"), stop_after=3)
-    assert_same_state(params(tmp_path / "full"), params(tmp_path / "cut"))
-    pretrain(tiny_cfg(dataset, "train.steps=8"), tmp_path / "plain", progress=False)
-    warm, plain = params(tmp_path / "full"), params(tmp_path / "plain")
-    assert any(not torch.equal(warm[k], plain[k]) for k in plain), "agent.lr_warmup_steps changed nothing"
