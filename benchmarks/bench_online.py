@@ -2,7 +2,7 @@
 
     .venv/bin/python benchmarks/bench_online.py [--config configs/online_procgen_maze_cpu.yaml] [--seconds 20]
 
-On a collected 64x64 small-maze dataset and a pretraining-sized agent of ``configs/procgen_maze_cpu.yaml``
+On a collected small-maze dataset (30x30 frames, the CPU recipe's; ``--size``) and a pretraining-sized agent of ``configs/procgen_maze_cpu.yaml``
 (untrained: speed does not depend on the weights), in one run and on the same threads:
 
 * **full**: ``OnlineMSCP.online_update`` on an online and an offline batch of ``--full-batch`` frames each
@@ -73,12 +73,13 @@ def main() -> None:
     ap.add_argument("--latent-batch", type=int, default=256)
     ap.add_argument("--loop-steps", type=int, default=0, help="env steps of each whole-loop run (0: skip)")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--size", type=int, default=30, help="frame size of the collected data (the CPU recipe's: 30)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     tmp = Path(tempfile.mkdtemp(prefix="bench-online-"))
     try:
         collect(CollectConfig(env="vision_mscp/ProcgenMaze-v0", levels=10, episodes=40, max_steps=100,
-                              distribution="small"), tmp / "data", fmt="dataset", progress=False)
+                              distribution="small", frame_size=args.size), tmp / "data", fmt="dataset", progress=False)
         ds = open_dataset(tmp / "data")
         online_yaml = read_yaml(ROOT / args.config) or {}
         pre_cfg = load_config(ROOT / args.pretrain_config, [f"data.path={tmp / 'data'}", "train.device=cpu"])
@@ -90,7 +91,7 @@ def main() -> None:
         sampler = GoalSampler.from_dataset(ds, **cfg.goal_sampler_kwargs(), seed=0)
         rng = np.random.default_rng(0)
         print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, {os.cpu_count()} cores, native bf16: "
-              f"{cpu_has_native_bf16()} (used: {base.use_cpu_bf16}); {args.pretrain_config} networks, 64x64 frames")
+              f"{cpu_has_native_bf16()} (used: {base.use_cpu_bf16}); {args.pretrain_config} networks, {args.size}x{args.size} frames")
 
         on = sampler.sample(args.full_batch, ks=base.target_offsets)
         off = sampler.sample(args.full_batch, ks=base.target_offsets)

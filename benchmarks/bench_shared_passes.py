@@ -81,7 +81,7 @@ def main() -> None:
     ap.add_argument("--config", default=str(CONFIG), help="pretraining YAML")
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     ap.add_argument("--rounds", type=int, default=10, help="timed rounds per variant (after one warm-up round)")
-    ap.add_argument("--size", type=int, default=64, help="frame height and width")
+    ap.add_argument("--size", type=int, default=30, help="frame height and width (the CPU recipe's: 30)")
     ap.add_argument("--online", action="store_true", help="time Algorithm 2's full online step instead")
     args = ap.parse_args()
     cfg = load_config(args.config, args.overrides)
