@@ -123,9 +123,13 @@ def share_changing_outside_crop(frames, crop: int, max_frames: int = 2048, toler
     top, left = (h - crop) // 2, (w - crop) // 2
     outside = np.ones((h, w), dtype=bool)
     outside[top : top + crop, left : left + crop] = False
-    picked = np.asarray(frames[np.linspace(0, n - 1, min(n, max_frames)).astype(np.int64)])
-    border = picked[:, outside].astype(np.int16)
-    return float(np.mean(np.any(np.abs(border - border[:1]) > tolerance, axis=(1, 2))))
+    picked = np.linspace(0, n - 1, min(n, max_frames)).astype(np.int64)
+    first = np.asarray(frames[picked[0]])[outside].astype(np.int16)
+    changed = 0
+    for chunk in np.array_split(picked, max(1, len(picked) // 128)):  # 128 frames in memory at a time
+        border = np.asarray(frames[chunk])[:, outside].astype(np.int16)
+        changed += int(np.any(np.abs(border - first) > tolerance, axis=(1, 2)).sum())
+    return changed / len(picked)
 
 
 def replica_divergence(model: torch.nn.Module) -> float:
