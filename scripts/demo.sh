@@ -3,8 +3,8 @@
 #   record frame-only maze videos -> ingest them into a passive dataset -> look at it ->
 #   pretrain MSCP (value + fast and slow SCPs) -> score it with ground truth -> online
 #   fine-tuning (Eq. 12) -> evaluate on training and held-out levels -> pictures -> theory.
-# Everything lands in demo_out/. Pass --quick for a smoke run of about a minute (default: about 15 minutes
-# after the set-up on 2 CPU cores). The demo is small: 10 maze levels, 3,000 pretraining steps of the CPU
+# Everything lands in demo_out/. Pass --quick for a smoke run of a few minutes (default: 32 minutes after the
+# set-up on one core beside two other jobs; not yet timed on 2 idle cores). The demo is small: 10 maze levels, 7,000 pretraining steps of the CPU
 # recipe (configs/procgen_maze_cpu.yaml) and 8,000 online env steps of the latent update
 # (configs/online_procgen_maze_cpu.yaml); docs/benchmarks.md has what it reached and the results of the
 # 50-level experiment.
@@ -14,17 +14,17 @@ bash scripts/setup.sh
 export MUJOCO_GL="${MUJOCO_GL:-egl}"
 PY=.venv/bin
 OUT=demo_out
-STEPS=3000; LEVELS=10; EPISODES=100; ONLINE_STEPS=8000; EVAL=50
+STEPS=7000; LEVELS=10; EPISODES=100; ONLINE_STEPS=8000; EVAL=50
 if [ "${1:-}" = "--quick" ]; then STEPS=150; LEVELS=5; EPISODES=10; ONLINE_STEPS=1600; EVAL=10; fi
 rm -rf "$OUT"; mkdir -p "$OUT"
 t0=$(date +%s)
 
-echo; echo "== 1. record: $EPISODES noisy-oracle episodes on $LEVELS small maze levels, frames only (mp4)"
+echo; echo "== 1. record: $EPISODES noisy-oracle episodes on $LEVELS small maze levels, 30x30 frames only (mp4)"
 $PY/data-tools collect --env vision_mscp/ProcgenMaze-v0 --distribution small --levels "$LEVELS" \
-  --episodes "$EPISODES" --max-steps 100 --policy noisy-oracle --format mp4 --out "$OUT/recordings"
+  --episodes "$EPISODES" --max-steps 100 --policy noisy-oracle --format mp4 --size 30 --out "$OUT/recordings"
 
 echo; echo "== 2. ingest the videos into a passive dataset (ground truth goes to a sidecar)"
-$PY/data-tools ingest "$OUT/recordings" --out "$OUT/dataset" --workers 2
+$PY/data-tools ingest "$OUT/recordings" --out "$OUT/dataset" --size 30 --workers 2
 $PY/data-tools check "$OUT/dataset"
 $PY/data-tools inspect "$OUT/dataset"
 $PY/data-tools preview "$OUT/dataset" --out "$OUT/dataset_preview.png"
