@@ -4,10 +4,10 @@
 #   pretrain MSCP (value + fast and slow SCPs) -> score it with ground truth -> online
 #   fine-tuning (Eq. 12) -> evaluate on training and held-out levels -> pictures -> theory.
 # Everything lands in demo_out/. Pass --quick for a smoke run of a few minutes (default: about 16 to 23
-# minutes after the set-up on 2 CPU cores, docs/benchmarks.md). The demo is small: 10 maze levels, 7,000 pretraining steps of the CPU
-# recipe (configs/procgen_maze_cpu.yaml) and 8,000 online env steps of the latent update
-# (configs/online_procgen_maze_cpu.yaml); docs/benchmarks.md has what it reached and the results of the
-# 50-level experiment.
+# minutes after the set-up on 2 CPU cores, docs/benchmarks.md). The demo is small: 10 maze levels, 7,000
+# pretraining steps of the CPU recipe (configs/procgen_maze_cpu.yaml) on 30x30 frames and 8,000 online env
+# steps of the latent update (configs/online_procgen_maze_cpu.yaml); docs/benchmarks.md has what it reached
+# and the results of the 50-level experiment.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
