@@ -248,18 +248,19 @@ def test_lr_warmup_raises_every_rate_linearly_then_holds_it_and_the_first_step_i
     batch, _, _ = chain_batch(one_hot)
     warm, cold = state_agent(lr=1e-3, scp_lr=1e-4, lr_warmup_steps=4), state_agent(lr=1e-3, scp_lr=1e-4)
     before = clone_params(warm)
-    seen = []
-    for _ in range(6):
+    rates = lambda: (warm.optimizers["value"].param_groups[0]["lr"], warm.optimizers["fast_scp"].param_groups[0]["lr"])  # noqa: E731
+    warm.pretrain_update(batch)
+    cold.pretrain_update(batch)
+    # Adam's first step moves a parameter by about its rate: a quarter of the rate, a quarter of the step
+    names = [n for n, _ in warm.named_parameters()]
+    for name, p0, a, b in zip(names, before, warm.parameters(), cold.parameters(), strict=True):
+        step_warm, step_cold = (a - p0).abs().max().item(), (b - p0).abs().max().item()
+        if name.startswith("value_net.") and step_cold > 0:
+            assert step_warm == pytest.approx(step_cold / 4, rel=0.05), name
+    seen = [rates()]
+    for _ in range(5):
         warm.pretrain_update(batch)
-        seen.append((warm.optimizers["value"].param_groups[0]["lr"], warm.optimizers["fast_scp"].param_groups[0]["lr"]))
-        if len(seen) == 1:
-            # Adam's first step moves a parameter by about its rate: a quarter of the rate, a quarter of the step
-            cold.pretrain_update(batch)
-            names = [n for n, _ in warm.named_parameters()]
-            for name, p0, a, b in zip(names, before, warm.parameters(), cold.parameters(), strict=True):
-                step_warm, step_cold = (a - p0).abs().max().item(), (b - p0).abs().max().item()
-                if name.startswith("value_net.") and step_cold > 0:
-                    assert step_warm == pytest.approx(step_cold / 4, rel=0.05), name
+        seen.append(rates())
     want = [(1e-3 * f, 1e-4 * f) for f in (0.25, 0.5, 0.75, 1.0, 1.0, 1.0)]
     for (v, f), (wv, wf) in zip(seen, want, strict=True):
         assert v == pytest.approx(wv) and f == pytest.approx(wf)

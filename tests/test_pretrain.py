@@ -316,4 +316,3 @@ def test_a_crop_that_hides_changing_pixels_is_warned_of_and_one_that_keeps_them_
     assert f"network.frame_crop=6 hides pixels that change in {dataset.resolve()}" in err
     share = re.search(r"\((\d+)% of the frames checked differ from the first outside the central 6x6\)", err)
     assert share is not None and int(share.group(1)) >= 50, err  # at least every frame of the other level
-

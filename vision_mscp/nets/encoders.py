@@ -50,6 +50,12 @@ def frames_to_input(frames: torch.Tensor, channels_last: bool = True) -> torch.T
     return x.contiguous(memory_format=fmt)
 
 
+def central_crop_origin(height: int, width: int, crop: int) -> tuple[int, int]:
+    """(top, left) of the central ``crop`` x ``crop`` window of a ``height`` x ``width`` image, where
+    ``network.frame_crop`` cuts (:class:`ImpalaCNN`; pretraining's check of what the crop hides uses the same)."""
+    return (height - crop) // 2, (width - crop) // 2
+
+
 class ResidualBlock(nn.Module):
     """relu -> conv3x3 -> relu -> conv3x3, plus the skip connection."""
 
@@ -120,7 +126,7 @@ class ImpalaCNN(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if self.input_crop:
-            top, left = (x.shape[-2] - self.input_crop) // 2, (x.shape[-1] - self.input_crop) // 2
+            top, left = central_crop_origin(x.shape[-2], x.shape[-1], self.input_crop)
             x = x[..., top : top + self.input_crop, left : left + self.input_crop]
         if self.input_pool > 1:
             x = F.avg_pool2d(x, self.input_pool)

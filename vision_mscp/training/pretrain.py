@@ -37,6 +37,7 @@ from vision_mscp.config import RunConfig, config_from_dict, config_to_dict, save
 from vision_mscp.data import GoalSampler, open_dataset
 from vision_mscp.data.sampler import passive_goal_sampler
 from vision_mscp.errors import UserError
+from vision_mscp.nets.encoders import central_crop_origin
 from vision_mscp.runtime import resolve_device, seed_everything
 from vision_mscp.training.checkpoint import (
     check_run_dir,
@@ -120,7 +121,7 @@ def share_changing_outside_crop(frames, crop: int, max_frames: int = 2048, toler
     n, h, w = frames.shape[:3]
     if crop <= 0 or crop >= min(h, w) or n == 0:
         return 0.0
-    top, left = (h - crop) // 2, (w - crop) // 2
+    top, left = central_crop_origin(h, w, crop)
     outside = np.ones((h, w), dtype=bool)
     outside[top : top + crop, left : left + crop] = False
     picked = np.linspace(0, n - 1, min(n, max_frames)).astype(np.int64)
