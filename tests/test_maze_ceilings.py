@@ -67,6 +67,23 @@ def test_the_value_scorer_asks_v_of_the_neighbours_at_rest_against_the_envs_goal
     assert np.all(goals == goals[0]) and np.all(goals[:, 2:] == 0)  # the env's goal, the same for each
 
 
+def test_pixel_ceilings_render_at_the_frame_size_the_agent_was_trained_on():
+    # an agent pretrained on 32 px frames must be scored on 32 px frames, not the env's default 64
+    shapes = []
+
+    def scorer(env, cells, goal):
+        frames = np.stack([env.render_at(env.maze.cell_to_xy(c)) for c in cells])
+        shapes.append((frames.shape[1:], np.asarray(goal).shape))
+        return exact_scorer(env, cells, goal)
+
+    r = lookahead_success(scorer, "vision_mscp/PointMaze-UMaze-v0", "pixels", episodes=1, max_steps=40, frame_size=32)
+    assert shapes and set(shapes) == {((32, 32, 3), (32, 32, 3))}
+    assert r["episodes"] == 1
+    shapes.clear()
+    cell_step_accuracy(scorer, "vision_mscp/PointMaze-UMaze-v0", "pixels", frame_size=24)
+    assert shapes and set(shapes) == {((24, 24, 3), (24, 24, 3))}
+
+
 def test_the_step_accuracy_names_the_cells_whose_best_neighbour_leaves_every_shortest_path():
     env_id = "vision_mscp/PointMaze-Medium-v0"
     exact = cell_step_accuracy(value_scorer(_GeodesicAgent("medium")), env_id, "state")

@@ -46,6 +46,17 @@ def _obs_at_xy(env: Any, xys: np.ndarray) -> np.ndarray:
     return np.stack([env.render_at(xy) for xy in xys])
 
 
+def _make_maze_env(env_id: str, obs_type: str, frame_size: int, **kwargs: Any) -> Any:
+    """``gym.make`` of a MuJoCo maze; frames are rendered at ``frame_size``, the size the agent was trained on."""
+    import gymnasium as gym
+
+    import vision_mscp.envs  # noqa: F401  (registers the ids)
+
+    if obs_type == "pixels":
+        kwargs["frame_size"] = int(frame_size)
+    return gym.make(env_id, obs_type=obs_type, **kwargs)
+
+
 def _candidate_latents(agent: Any, candidates: np.ndarray, states: np.ndarray, rows: int = 2048) -> np.ndarray:
     """phi([x ; s]) of every candidate observation x for every state s: (S, C, latent_dim), ``rows`` pairs a pass."""
     tile = (1,) * (candidates.ndim - 1)
@@ -107,24 +118,20 @@ def lookahead_success(
     seed: int = 0,
     max_steps: int | None = None,
     leg_steps: int = 100,
+    frame_size: int = 64,
 ) -> dict[str, Any]:
     """Success of the cell-by-cell walker that follows ``scorer`` on the fixed tasks 1..5 (in turn).
 
     ``max_steps``: the episode's time limit (None: the id's). ``leg_steps``: steps of walking toward one
     chosen cell before the walker decides again, so a controller that cannot reach it does not stall.
+    ``frame_size``: the side of the rendered frames when ``obs_type`` is "pixels" (the agent's input size).
     Returns ``success_rate``, ``episodes``, ``mean_steps`` of the successful episodes,
     ``task_success_rates`` (tasks 1..5) and ``seconds``.
     """
-    import gymnasium as gym
-
-    import vision_mscp.envs  # noqa: F401  (registers the ids)
     from vision_mscp.envs.waypoints import WaypointController
 
     t0 = time.perf_counter()
-    kwargs: dict[str, Any] = {"obs_type": obs_type}
-    if max_steps:
-        kwargs["max_episode_steps"] = max_steps
-    env = gym.make(env_id, **kwargs)
+    env = _make_maze_env(env_id, obs_type, frame_size, **({"max_episode_steps": max_steps} if max_steps else {}))
     base = env.unwrapped
     walker = WaypointController(base)
     steps_to_goal, per_task = [], np.zeros((2, 5), dtype=np.int64)  # per task: successes, episodes
@@ -162,7 +169,7 @@ def lookahead_success(
     }
 
 
-def cell_step_accuracy(scorer: CellScorer, env_id: str, obs_type: str) -> dict[str, Any]:
+def cell_step_accuracy(scorer: CellScorer, env_id: str, obs_type: str, frame_size: int = 64) -> dict[str, Any]:
     """Where following ``scorer`` goes wrong, without walking: for each fixed task's goal cell (goal at its
     centre) and every other free cell (the robot set down at rest at its centre), whether the neighbour
     with the best score lies on a shortest path.
@@ -174,11 +181,7 @@ def cell_step_accuracy(scorer: CellScorer, env_id: str, obs_type: str) -> dict[s
     those cells: its BFS steps to the goal, the neighbour chosen with its steps and score, and the best
     neighbour on a shortest path with its score).
     """
-    import gymnasium as gym
-
-    import vision_mscp.envs  # noqa: F401  (registers the ids)
-
-    env = gym.make(env_id, obs_type=obs_type)
+    env = _make_maze_env(env_id, obs_type, frame_size)
     base = env.unwrapped
     per_task, wrong_cells = [], []
     try:
@@ -211,7 +214,7 @@ def cell_step_accuracy(scorer: CellScorer, env_id: str, obs_type: str) -> dict[s
 
 
 def subgoal_line_of_sight(agent: Any, env_id: str, obs_type: str, states_per_cell: int = 20,
-                          candidates_per_side: int = 3, seed: int = 0) -> dict[str, Any]:
+                          candidates_per_side: int = 3, seed: int = 0, frame_size: int = 64) -> dict[str, Any]:
     """Whether the slow SCP's subgoals can be walked to in a straight line, from anywhere in the maze.
 
     A low-level policy trained on hindsight subgoals about h steps ahead mostly learns to head straight for its
@@ -229,12 +232,8 @@ def subgoal_line_of_sight(agent: Any, env_id: str, obs_type: str, states_per_cel
     positions in its start cell only), ``cell_usable`` (per task, {"i,j": share} for every free cell) and
     ``seconds``.
     """
-    import gymnasium as gym
-
-    import vision_mscp.envs  # noqa: F401  (registers the ids)
-
     t0 = time.perf_counter()
-    env = gym.make(env_id, obs_type=obs_type)
+    env = _make_maze_env(env_id, obs_type, frame_size)
     base, rng = env.unwrapped, np.random.default_rng(seed)
     maze = base.maze
     half = maze.unit / 2 - CLEARANCE
