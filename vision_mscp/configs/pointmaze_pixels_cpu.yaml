@@ -1,10 +1,11 @@
-# MSCP pretraining on 64x64 pixel PointMaze-Medium frames that finishes in about 30 minutes on
+# MSCP pretraining on 32x32 pixel PointMaze-Medium frames that finishes in about 30 minutes on
 # 2 CPU cores (no GPU): the IMPALA value of configs/procgen_maze_cpu.yaml on the MuJoCo maze's
-# frames, with the state PointMaze's goal mixture and horizon (configs/pointmaze_state.yaml).
-# Data: long wandering episodes (1,000 steps each, from one random goal to the next), e.g.
+# frames, with the state PointMaze's goal mixture, horizon, value start and path bound
+# (configs/pointmaze_state.yaml). Data: long wandering episodes (1,000 steps each, from one random
+# goal to the next), recorded at 32x32 px (a step costs ~4x less than at 64x64), e.g.
 #   data-tools collect --env vision_mscp/PointMaze-Medium-v0 --episodes 100 --policy navigate \
-#     --format dataset --out data/pointmaze_medium_navigate --workers 2
-# (100,100 frames, 1.2 GB memory-mapped). Score it with
+#     --format dataset --out data/pointmaze_medium_navigate32 --workers 2 --size 32
+# (100,100 frames, 300 MB memory-mapped; 64x64 frames need no flag change here). Score it with
 #   vision-mscp eval-pretrain --run RUN --env vision_mscp/PointMaze-Medium-v0
 # The same dataset serves configs/pointmaze_state.yaml (its "state" sidecar).
 # Keys not given keep the paper-scale defaults of vision_mscp/config.py.
@@ -14,8 +15,8 @@ data:
   p_current: 0.2                  # value goal = the current state (docs/algorithm.md)
   p_future: 0.5                   # value goal = a future state of the same episode, geometric offset
   p_random: 0.3                   # value goal = a random dataset state
-  future_offset: clipped_geometric  # the references' law: on 1,000-step episodes a geometric offset (gamma 0.99)
-                                  # rarely reaches the episode's end, so clipping it there changes few goals
+  future_offset: truncated_geometric  # not the references' law: future goals stay inside the episode (the references
+                                  # clip the offset to its last frame), as configs/pointmaze_state.yaml
 
 network:
   pixel_encoder: impala_small     # IMPALA (16, 32, 32) with 1 residual block a stack: ~2x cheaper
@@ -41,12 +42,17 @@ agent:
                                   # the point's dynamics are deterministic, so a recorded path bounds V from below
   next_frame_coef: 1.0            # not in the paper: the next-frame contrast on the value's state encoder and phi, as
                                   # configs/procgen_maze_cpu.yaml (there, without it every frame got the same features)
+  value_init: -100.0              # not in the paper: V starts at -1 / (1 - gamma), every goal unreachable (the
+                                  # references: 0), as configs/pointmaze_state.yaml
+  lr_warmup_steps: 1000           # not in the paper: the Adam rates rise linearly over the first 1,000 steps, as
+                                  # configs/procgen_maze_cpu.yaml (without it phi can collapse to one vector early on)
   max_grad_norm: 20.0             # clip each network's gradient norm, as configs/procgen_maze_cpu.yaml (its value blew up without)
   fast_coef: 7.0                  # C_f = 7 for the mazes of Tables 4-5 (online phase)
 
 train:
-  steps: 3000                     # 23 minutes on 2 cores of an EPYC with bf16 (2.2 steps/s; fp32 CPUs ~1.6x slower);
-                                  # a whole 64x64 frame, no crop. Its value is weak (docs/benchmarks.md, PointMaze)
+  steps: 7000                     # about 28 minutes on 2 cores of an AMD EPYC in fp32 (4.2 steps/s on 32x32 frames, whole
+                                  # frames, no crop); 44 minutes on one core beside another job. The value then ranks pairs by
+                                  # the geodesic at Spearman 0.94 (docs/benchmarks.md, "Pixels")
   batch_size: 64                  # as configs/procgen_maze_cpu.yaml
   seed: 0
   device: auto                    # cpu here; a GPU if present

@@ -1,4 +1,4 @@
-# MSCP pretraining that finishes in 20 to 25 minutes on one CPU core (no GPU), and still learns the maze:
+# MSCP pretraining that finishes in about 40 minutes on one CPU core (no GPU), and still learns the maze:
 # small mazes (5..9 cells, --distribution small), 50 training levels, frames of 30x30 px (2 px a tile).
 # Data: data-tools collect --env vision_mscp/ProcgenMaze-v0 --distribution small --levels 50
 #       --episodes 500 --max-steps 100 --policy noisy-oracle --format dataset --size 30 --out DATA
@@ -51,8 +51,10 @@ agent:
   fast_coef: 3.0                  # C_f (Table 6; online phase)
 
 train:
-  steps: 7000                     # 23.5 minutes at 5.0 steps/s (batch 64, 30x30 frames, 18x18 crop) on one core of an AMD EPYC
-                                  # in fp32 beside another job; 64x64 frames with crop 40 ran 4.3x slower (docs/benchmarks.md)
+  steps: 14000                    # 39-48 minutes at 5-6 steps/s (batch 64, 30x30 frames, 18x18 crop) on one core of an AMD
+                                  # EPYC in fp32 beside other jobs; 64x64 frames with crop 40 run 4.3x slower. Against 7,000
+                                  # steps, walking up V reached about twice the training goals, and MSCP 62% of them instead
+                                  # of 37% (docs/benchmarks.md, "Table 2 at CPU scale")
   batch_size: 64                  # 64 frames a step: ~4x cheaper than the paper's 256 on 2 cores
   seed: 0
   device: auto                    # cpu here; a GPU if present
