@@ -159,11 +159,13 @@ def test_the_wall_separation_is_one_for_the_exact_geodesic_and_about_zero_for_th
 @pytest.fixture(scope="module")
 def navigate_dataset(tmp_path_factory):
     out = tmp_path_factory.mktemp("navigate") / "ds"
-    collect(CollectConfig(env=MEDIUM, episodes=2, max_steps=60, policy="navigate"), out, fmt="dataset", progress=False)
+    # at the pixel config's 32x32 frames: eval-pretrain must render its walkers' frames at that size, not the env's 64
+    collect(CollectConfig(env=MEDIUM, episodes=2, max_steps=60, policy="navigate", frame_size=32), out, fmt="dataset",
+            progress=False)
     return out
 
 
-@pytest.mark.parametrize("config, obs_shape", [("pointmaze_pixels_cpu.yaml", (64, 64, 3)),
+@pytest.mark.parametrize("config, obs_shape", [("pointmaze_pixels_cpu.yaml", (32, 32, 3)),
                                                ("pointmaze_state.yaml", (4,))])
 def test_pointmaze_configs_pretrain_on_navigate_data(navigate_dataset, tmp_path, config, obs_shape, one_torch_thread):
     cfg = load_config(ROOT / "configs" / config, [f"data.path={navigate_dataset}", "train.steps=3", "train.batch_size=8",
