@@ -3,8 +3,8 @@
 #   record frame-only maze videos -> ingest them into a passive dataset -> look at it ->
 #   pretrain MSCP (value + fast and slow SCPs) -> score it with ground truth -> online
 #   fine-tuning (Eq. 12) -> evaluate on training and held-out levels -> pictures -> theory.
-# Everything lands in demo_out/. Pass --quick for a smoke run of a few minutes (default: about 16 to 23
-# minutes after the set-up on 2 CPU cores, docs/benchmarks.md). The demo is small: 10 maze levels, 7,000
+# Everything lands in demo_out/. Pass --quick for a smoke run of a few minutes (default: about 14 minutes
+# after the set-up on 2 CPU cores, docs/benchmarks.md). The demo is small: 10 maze levels, 6,000
 # pretraining steps of the CPU recipe (configs/procgen_maze_cpu.yaml) on 30x30 frames and 8,000 online env
 # steps of the latent update (configs/online_procgen_maze_cpu.yaml); docs/benchmarks.md has what it reached
 # and the results of the 50-level experiment.
@@ -14,7 +14,7 @@ bash scripts/setup.sh
 export MUJOCO_GL="${MUJOCO_GL:-egl}"
 PY=.venv/bin
 OUT=demo_out
-STEPS=7000; LEVELS=10; EPISODES=100; ONLINE_STEPS=8000; EVAL=50
+STEPS=6000; LEVELS=10; EPISODES=100; ONLINE_STEPS=8000; EVAL=50
 if [ "${1:-}" = "--quick" ]; then STEPS=150; LEVELS=5; EPISODES=10; ONLINE_STEPS=1600; EVAL=10; fi
 rm -rf "$OUT"; mkdir -p "$OUT"
 t0=$(date +%s)
