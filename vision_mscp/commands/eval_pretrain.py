@@ -82,24 +82,22 @@ def _cmd_eval_state_maze(args, agent: Any, cfg: Any) -> int:
             value_scorer,
         )
 
-        obs_type = "state" if cfg.data.observations == "state" else "pixels"
-        frame_size = int(agent.obs_shape[0])  # frames: render at the size the agent was trained on
+        obs_shape = tuple(agent.obs_shape)  # the envs give what the agent reads: states, or frames at its size
         scorers = {"value": value_scorer(agent), "slow": slow_subgoal_scorer(agent)}
         for part, scorer in scorers.items():
-            steps = cell_step_accuracy(scorer, args.env, obs_type, frame_size)
+            steps = cell_step_accuracy(scorer, args.env, obs_shape)
             report[f"{part}_step_accuracy"] = steps["step_accuracy"]
             report[f"{part}_task_step_accuracy"] = steps["task_step_accuracy"]
             report[f"{part}_wrong_cells"] = steps["wrong_cells"]
             report[f"{part}_wrong_steps"] = steps["wrong_steps"]
         for name, scorer in (("value_greedy", scorers["value"]), ("slow_greedy", scorers["slow"]),
                              ("exact_greedy", exact_scorer)):
-            r = lookahead_success(scorer, args.env, obs_type, args.episodes, seed=args.seed, max_steps=args.max_steps,
-                                  frame_size=frame_size)
+            r = lookahead_success(scorer, args.env, obs_shape, args.episodes, seed=args.seed, max_steps=args.max_steps)
             report[f"{name}_success"] = r["success_rate"]
             report[f"{name}_task_success"] = r["task_success_rates"]
         # on frames every (position, candidate) pair is a CNN pass: fewer positions, cell centres as candidates
-        sight = subgoal_line_of_sight(agent, args.env, obs_type, seed=args.seed, frame_size=frame_size,
-                                      **({} if obs_type == "state" else {"states_per_cell": 4, "candidates_per_side": 1}))
+        sight = subgoal_line_of_sight(agent, args.env, seed=args.seed,
+                                      **({} if len(obs_shape) == 1 else {"states_per_cell": 4, "candidates_per_side": 1}))
         for key in ("usable", "task_usable", "start_usable", "cell_usable"):
             report[f"slow_subgoal_{key}"] = sight[key]
         report["ceiling_protocol"] = {"episodes": args.episodes, "tasks": "1-5", "max_steps": args.max_steps or "the id's"}

@@ -6,7 +6,11 @@ MuJoCo is only imported when a MuJoCo maze is made).
 
 from __future__ import annotations
 
+from typing import Any
+
 import gymnasium as gym
+
+from vision_mscp.errors import UserError
 
 PROCGEN_MAZE_ID = "vision_mscp/ProcgenMaze-v0"
 MUJOCO_MAZE_LAYOUTS = ("UMaze", "Medium", "Large")
@@ -23,6 +27,20 @@ MUJOCO_MAZE_MAX_EPISODE_STEPS = {
     ("ant", "large"): 1000,
 }
 ALL_ENV_IDS = (PROCGEN_MAZE_ID, *POINT_MAZE_IDS, *ANT_MAZE_IDS)
+
+
+def mujoco_observation_kwargs(obs_shape: tuple[int, ...]) -> dict[str, Any]:
+    """``gym.make`` kwargs that give a MuJoCo maze the observations of an agent of ``obs_shape``.
+
+    A 1-d shape is the state vector (``obs_type="state"``); an (H, W, 3) shape is frames rendered at
+    H x H (``obs_type="pixels"``, ``frame_size=H``), the size the agent was trained on.
+    """
+    shape = tuple(int(n) for n in obs_shape)
+    if len(shape) == 1:
+        return {"obs_type": "state"}
+    if len(shape) == 3 and shape[0] == shape[1] and shape[2] == 3:
+        return {"obs_type": "pixels", "frame_size": shape[0]}
+    raise UserError(f"agent observations of shape {shape}: the MuJoCo mazes give state vectors or square RGB frames")
 
 
 def _register() -> None:

@@ -46,15 +46,14 @@ def _obs_at_xy(env: Any, xys: np.ndarray) -> np.ndarray:
     return np.stack([env.render_at(xy) for xy in xys])
 
 
-def _make_maze_env(env_id: str, obs_type: str, frame_size: int, **kwargs: Any) -> Any:
-    """``gym.make`` of a MuJoCo maze; frames are rendered at ``frame_size``, the size the agent was trained on."""
+def _make_maze_env(env_id: str, obs_shape: tuple[int, ...], **kwargs: Any) -> Any:
+    """``gym.make`` of a MuJoCo maze that gives the observations of an agent of ``obs_shape`` (state vectors, or
+    frames at the size the agent was trained on)."""
     import gymnasium as gym
 
-    import vision_mscp.envs  # noqa: F401  (registers the ids)
+    from vision_mscp.envs import mujoco_observation_kwargs
 
-    if obs_type == "pixels":
-        kwargs["frame_size"] = int(frame_size)
-    return gym.make(env_id, obs_type=obs_type, **kwargs)
+    return gym.make(env_id, **mujoco_observation_kwargs(obs_shape), **kwargs)
 
 
 def _candidate_latents(agent: Any, candidates: np.ndarray, states: np.ndarray, rows: int = 2048) -> np.ndarray:
@@ -113,25 +112,24 @@ def exact_scorer(env: Any, cells: list[Cell], goal_obs: np.ndarray) -> np.ndarra
 def lookahead_success(
     scorer: CellScorer,
     env_id: str,
-    obs_type: str,
+    obs_shape: tuple[int, ...],
     episodes: int = 50,
     seed: int = 0,
     max_steps: int | None = None,
     leg_steps: int = 100,
-    frame_size: int = 64,
 ) -> dict[str, Any]:
     """Success of the cell-by-cell walker that follows ``scorer`` on the fixed tasks 1..5 (in turn).
 
     ``max_steps``: the episode's time limit (None: the id's). ``leg_steps``: steps of walking toward one
     chosen cell before the walker decides again, so a controller that cannot reach it does not stall.
-    ``frame_size``: the side of the rendered frames when ``obs_type`` is "pixels" (the agent's input size).
+    ``obs_shape``: the observations the scorer reads, the agent's input (its ``obs_shape``).
     Returns ``success_rate``, ``episodes``, ``mean_steps`` of the successful episodes,
     ``task_success_rates`` (tasks 1..5) and ``seconds``.
     """
     from vision_mscp.envs.waypoints import WaypointController
 
     t0 = time.perf_counter()
-    env = _make_maze_env(env_id, obs_type, frame_size, **({"max_episode_steps": max_steps} if max_steps else {}))
+    env = _make_maze_env(env_id, obs_shape, **({"max_episode_steps": max_steps} if max_steps else {}))
     base = env.unwrapped
     walker = WaypointController(base)
     steps_to_goal, per_task = [], np.zeros((2, 5), dtype=np.int64)  # per task: successes, episodes
@@ -169,7 +167,7 @@ def lookahead_success(
     }
 
 
-def cell_step_accuracy(scorer: CellScorer, env_id: str, obs_type: str, frame_size: int = 64) -> dict[str, Any]:
+def cell_step_accuracy(scorer: CellScorer, env_id: str, obs_shape: tuple[int, ...]) -> dict[str, Any]:
     """Where following ``scorer`` goes wrong, without walking: for each fixed task's goal cell (goal at its
     centre) and every other free cell (the robot set down at rest at its centre), whether the neighbour
     with the best score lies on a shortest path.
@@ -181,7 +179,7 @@ def cell_step_accuracy(scorer: CellScorer, env_id: str, obs_type: str, frame_siz
     those cells: its BFS steps to the goal, the neighbour chosen with its steps and score, and the best
     neighbour on a shortest path with its score).
     """
-    env = _make_maze_env(env_id, obs_type, frame_size)
+    env = _make_maze_env(env_id, obs_shape)
     base = env.unwrapped
     per_task, wrong_cells = [], []
     try:
@@ -213,8 +211,8 @@ def cell_step_accuracy(scorer: CellScorer, env_id: str, obs_type: str, frame_siz
             "wrong_steps": wrong_cells}
 
 
-def subgoal_line_of_sight(agent: Any, env_id: str, obs_type: str, states_per_cell: int = 20,
-                          candidates_per_side: int = 3, seed: int = 0, frame_size: int = 64) -> dict[str, Any]:
+def subgoal_line_of_sight(agent: Any, env_id: str, states_per_cell: int = 20, candidates_per_side: int = 3,
+                          seed: int = 0) -> dict[str, Any]:
     """Whether the slow SCP's subgoals can be walked to in a straight line, from anywhere in the maze.
 
     A low-level policy trained on hindsight subgoals about h steps ahead mostly learns to head straight for its
@@ -233,7 +231,7 @@ def subgoal_line_of_sight(agent: Any, env_id: str, obs_type: str, states_per_cel
     ``seconds``.
     """
     t0 = time.perf_counter()
-    env = _make_maze_env(env_id, obs_type, frame_size)
+    env = _make_maze_env(env_id, tuple(agent.obs_shape))
     base, rng = env.unwrapped, np.random.default_rng(seed)
     maze = base.maze
     half = maze.unit / 2 - CLEARANCE

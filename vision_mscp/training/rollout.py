@@ -20,6 +20,7 @@ import torch
 from gymnasium.vector import AutoresetMode
 
 from vision_mscp.config import RunConfig
+from vision_mscp.envs import mujoco_observation_kwargs
 from vision_mscp.errors import UserError
 
 
@@ -43,9 +44,7 @@ def random_actions(space: Any, rng: np.random.Generator, n: int) -> np.ndarray:
 
 def mujoco_kwargs(cfg: RunConfig, obs_shape: tuple[int, ...], **extra: Any) -> dict[str, Any]:
     """gym.make kwargs of a MuJoCo maze for an agent of ``obs_shape`` (state vectors or frames)."""
-    kw: dict[str, Any] = {"obs_type": "state" if len(obs_shape) == 1 else "pixels"}
-    if len(obs_shape) == 3:
-        kw["frame_size"] = int(obs_shape[0])
+    kw = mujoco_observation_kwargs(obs_shape)
     if cfg.online.max_episode_steps:
         kw["max_episode_steps"] = int(cfg.online.max_episode_steps)
     kw.update(extra)
