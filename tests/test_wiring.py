@@ -300,6 +300,30 @@ def test_online_scp_finetuning_gives_each_scp_its_own_target_and_advantage(monke
     assert (adv["slow"] > 0).float().mean() > 0.9
 
 
+@pytest.mark.parametrize("fast_scp_beta", [0.0, 4.0])
+def test_the_fast_scp_gets_its_own_inverse_temperature_in_both_phases(monkeypatch, fast_scp_beta):
+    """agent.fast_scp_beta sets Eq. 6's beta of the fast SCP alone, in pretraining and online; 0 leaves it beta.
+
+    Catches: the fast temperature given to the slow SCP, or used in one phase only."""
+    batch, _, _ = chain()
+    net = NetworkConfig(goal_rep_mlp_dims=(64,), value_hidden_dims=(64, 64), scp_hidden_dims=(32,), latent_dim=4)
+    agent_cfg = AgentConfig(lr=3e-3, slow_horizon=H, beta=1.5, fast_scp_beta=fast_scp_beta)
+    base = MSCPAgent((N,), net, agent_cfg, seed=0)
+    online = online_module.OnlineMSCP(base, online_module.ActionSpec("discrete", 3), method_spec("mscp"),
+                                      OnlineConfig())
+    want = {"slow": 1.5, "fast": fast_scp_beta or 1.5}
+    calls = scp_spy(monkeypatch, mscp_module)
+    for phase in ("pretraining", "online"):
+        calls.clear()
+        tb = base.batch_to_torch(batch)
+        base.pretrain_losses(tb) if phase == "pretraining" else online.scp_finetune_losses(tb)
+        for name, planner in (("slow", base.slow_scp), ("fast", base.fast_scp)):
+            mine = [c for c in calls if close(c["mean"], planner_mean(planner, batch.observations, batch.planner_goals))]
+            assert [c["beta"] for c in mine] == [want[name]], f"{phase}, {name}"
+    with pytest.raises(ValueError, match="agent.fast_scp_beta"):
+        AgentConfig(fast_scp_beta=-1.0).validate()
+
+
 # ----------------------------------------------------------------------------- sampler: value goals stay in their episode
 
 

@@ -168,6 +168,10 @@ class AgentConfig:
     """tau of the offline value's expectile loss (Eq. 5)."""
     beta: float = 1.0
     """AWR inverse temperature for the SCPs (Eq. 6) and the low-level policy (Eq. 12)."""
+    fast_scp_beta: float = 0.0
+    """Not in the paper (one beta for all): the fast SCP's own Eq. 6 inverse temperature, pretraining and online;
+    0: ``beta``. Its advantage V(s_{t+1}, g) - V(s_t, g) is about +-1 a step, so at beta = 1 the weights of the
+    right and the wrong neighbour differ by a factor of ~7 only, and the Gaussian mean can settle between them."""
     awr_max_weight: float = 100.0
     """Clip of the exponentiated advantage in every AWR weight."""
     slow_horizon: int = 3
@@ -228,6 +232,10 @@ class AgentConfig:
     exploration_temperature: float = 1.0
     """Std scale of the slow SCP's and the policy's samples when acting online."""
 
+    def scp_beta(self, planner: str) -> float:
+        """Eq. 6's inverse temperature of the "slow" or the "fast" SCP."""
+        return self.fast_scp_beta if planner == "fast" and self.fast_scp_beta > 0 else self.beta
+
     def validate(self) -> None:
         if not 0.0 <= self.discount < 1.0:
             raise ValueError(f"agent.discount must be in [0, 1), got {self.discount}")
@@ -242,6 +250,8 @@ class AgentConfig:
             raise ValueError(f"agent.lr must be > 0, got {self.lr}")
         if self.lr_warmup_steps < 0:
             raise ValueError(f"agent.lr_warmup_steps must be >= 0 (0: no warm-up), got {self.lr_warmup_steps}")
+        if self.fast_scp_beta < 0.0:
+            raise ValueError(f"agent.fast_scp_beta must be >= 0 (0: agent.beta), got {self.fast_scp_beta}")
         if self.scp_lr < 0.0:
             raise ValueError(f"agent.scp_lr must be >= 0 (0: agent.lr), got {self.scp_lr}")
         if self.awr_max_weight <= 0.0:

@@ -516,7 +516,7 @@ class MSCPAgent(GuardedOptimizers, nn.Module):
                 ("slow", self.slow_scp, t["z_slow"], t["adv_slow"]),
                 ("fast", self.fast_scp, t["z_fast"], t["adv_fast"]),
             ):
-                loss, weights, mean, log_std = planner.awr_loss(gp_s, z_k, adv, cfg.beta, cfg.awr_max_weight)
+                loss, weights, mean, log_std = planner.awr_loss(gp_s, z_k, adv, cfg.scp_beta(name), cfg.awr_max_weight)
                 losses[f"{name}_scp_loss"] = loss
                 with torch.no_grad():
                     metrics[f"{name}_adv_mean"] = adv.mean()
