@@ -11,7 +11,7 @@
 # Keys not given keep the paper-scale defaults of vision_mscp/config.py.
 
 data:
-  observations: frames            # learn from the 64x64 frames (the default), not the state sidecar
+  observations: frames            # learn from the frames (at the size they were recorded), not the state sidecar
   p_current: 0.2                  # value goal = the current state (docs/algorithm.md)
   p_future: 0.5                   # value goal = a future state of the same episode, geometric offset
   p_random: 0.3                   # value goal = a random dataset state
@@ -37,7 +37,8 @@ agent:
                                   # the ball crosses a 4-unit cell in ~16 steps, so the Procgen maze's h = 3 is under a cell
   target_update_rate: 0.005       # Polyak rate (as the references)
   lr: 1.0e-3                      # configs/procgen_maze_cpu.yaml's: above the paper's 3e-4, for a run ~100x shorter
-  scp_update_every: 2             # the SCPs (Eq. 6) on every 2nd step, the value (Eq. 5) on every step: an SCP update costs more
+  scp_update_every: 4             # the SCPs (Eq. 6) on every 4th step, the value (Eq. 5) on every step: ~1.3x the steps/s of every
+                                  # 2nd step, and the value comes out the same (its scores at steps 2,000-5,000 equal to 3 decimals)
   trajectory_value_bound: true    # not in the paper: V(s, g) >= the recorded path's discounted length (docs/algorithm.md);
                                   # the point's dynamics are deterministic, so a recorded path bounds V from below
   next_frame_coef: 1.0            # not in the paper: the next-frame contrast on the value's state encoder and phi, as
@@ -50,9 +51,9 @@ agent:
   fast_coef: 7.0                  # C_f = 7 for the mazes of Tables 4-5 (online phase)
 
 train:
-  steps: 7000                     # about 28 minutes on 2 cores of an AMD EPYC in fp32 (4.2 steps/s on 32x32 frames, whole
-                                  # frames, no crop); 44 minutes on one core beside another job. The value then ranks pairs by
-                                  # the geodesic at Spearman 0.94 (docs/benchmarks.md, "Pixels")
+  steps: 9000                     # about 28 minutes on 2 cores of an AMD EPYC in fp32 (32x32 frames, whole frames, no crop;
+                                  # docs/benchmarks.md, "Pixels"). The value then ranks pairs by the geodesic at Spearman 0.945
+                                  # and scores 0.34 on the wall-aware score (0.28 at 7,000 steps)
   batch_size: 64                  # as configs/procgen_maze_cpu.yaml
   seed: 0
   device: auto                    # cpu here; a GPU if present
