@@ -1,4 +1,4 @@
-# MSCP pretraining on 32x32 pixel PointMaze-Medium frames that finishes in about 30 minutes on
+# MSCP pretraining on 32x32 pixel PointMaze-Medium frames that finishes in about 40 minutes on
 # 2 CPU cores (no GPU): the IMPALA value of configs/procgen_maze_cpu.yaml on the MuJoCo maze's
 # frames, with the state PointMaze's goal mixture, horizon, value start and path bound
 # (configs/pointmaze_state.yaml). Data: long wandering episodes (1,000 steps each, from one random
@@ -51,9 +51,9 @@ agent:
   fast_coef: 7.0                  # C_f = 7 for the mazes of Tables 4-5 (online phase)
 
 train:
-  steps: 9000                     # about 28 minutes on 2 cores of an AMD EPYC in fp32 (32x32 frames, whole frames, no crop;
+  steps: 9000                     # 38 minutes on 2 cores of an AMD EPYC in fp32 (32x32 frames, whole frames, no crop;
                                   # docs/benchmarks.md, "Pixels"). The value then ranks pairs by the geodesic at Spearman 0.945
-                                  # and scores 0.34 on the wall-aware score (0.28 at 7,000 steps)
+                                  # and scores 0.33-0.34 on the wall-aware score (0.28 at 7,000 steps)
   batch_size: 64                  # as configs/procgen_maze_cpu.yaml
   seed: 0
   device: auto                    # cpu here; a GPU if present
