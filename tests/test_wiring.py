@@ -238,9 +238,10 @@ def chain(h: int = H):
     return batch, t, pg
 
 
-def chain_agent(seed: int = 0) -> MSCPAgent:
+def chain_agent(seed: int = 0, **agent_kw) -> MSCPAgent:
     net = NetworkConfig(goal_rep_mlp_dims=(64,), value_hidden_dims=(64, 64), scp_hidden_dims=(32,), latent_dim=4)
-    return MSCPAgent((N,), net, AgentConfig(lr=3e-3, target_update_rate=0.05, slow_horizon=H), seed=seed)
+    kw = {"lr": 3e-3, "target_update_rate": 0.05, "slow_horizon": H} | agent_kw
+    return MSCPAgent((N,), net, AgentConfig(**kw), seed=seed)
 
 
 def scp_spy(monkeypatch, module):
@@ -306,9 +307,7 @@ def test_the_fast_scp_gets_its_own_inverse_temperature_in_both_phases(monkeypatc
 
     Catches: the fast temperature given to the slow SCP, or used in one phase only."""
     batch, _, _ = chain()
-    net = NetworkConfig(goal_rep_mlp_dims=(64,), value_hidden_dims=(64, 64), scp_hidden_dims=(32,), latent_dim=4)
-    agent_cfg = AgentConfig(lr=3e-3, slow_horizon=H, beta=1.5, fast_scp_beta=fast_scp_beta)
-    base = MSCPAgent((N,), net, agent_cfg, seed=0)
+    base = chain_agent(beta=1.5, fast_scp_beta=fast_scp_beta)
     online = online_module.OnlineMSCP(base, online_module.ActionSpec("discrete", 3), method_spec("mscp"),
                                       OnlineConfig())
     want = {"slow": 1.5, "fast": fast_scp_beta or 1.5}

@@ -40,7 +40,8 @@ def mujoco_observation_kwargs(obs_shape: tuple[int, ...]) -> dict[str, Any]:
         return {"obs_type": "state"}
     if len(shape) == 3 and shape[0] == shape[1] and shape[2] == 3:
         return {"obs_type": "pixels", "frame_size": shape[0]}
-    raise UserError(f"agent observations of shape {shape}: the MuJoCo mazes give state vectors or square RGB frames; pretrain on one of those")
+    raise UserError(f"agent observations of shape {shape}: the MuJoCo mazes give state vectors or square RGB frames; "
+                    "pretrain on one of those")
 
 
 def _register() -> None:
