@@ -60,14 +60,14 @@ def _full_batch(frames: np.ndarray, goal_preset: bool):
 
 
 @pytest.mark.parametrize("method, encoder", [("mscp", "value"), ("hiql", "value"), ("mscp_no_Al", "value"),
-                                             ("mscp_no_slow", "value"), ("mscp", "own")])
+                                             ("mscp_no_slow", "value"), ("gcivl", "value"), ("mscp", "own")])
 def test_a_cached_update_equals_the_full_update_of_the_same_frozen_networks(method, encoder):
     """Same networks, same transitions: the cached rows give the full path's losses and gradients (with pi_l's own
     encoder, its gradients too)."""
     frames, actions = _episode()
     full, cached = _agent(method, policy_encoder=encoder), _agent(method, update="latent", policy_encoder=encoder)
     cached.load_state_dict(full.state_dict())
-    tb = full.base.batch_to_torch(_full_batch(frames, method == "mscp_no_slow"))
+    tb = full.base.batch_to_torch(_full_batch(frames, method in ("mscp_no_slow", "gcivl")))
     losses_full, metrics_full = full.online_losses(tb, None, torch.as_tensor(actions))
     rows = cached.episode_latents(frames)
     rows["actions"] = actions

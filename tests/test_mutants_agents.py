@@ -140,7 +140,7 @@ def test_update_mode_follows_the_config_unless_the_preset_forces_one():
 
 def test_an_unknown_method_lists_the_methods():
     with pytest.raises(UserError, match=r"^online.method 'sac': unknown method; choose one of mscp, hiql, mscp_no_Al, "
-                                        r"mscp_no_slow, mscp_no_scp_tuning, oracle_hiql, online_only$"):
+                                        r"mscp_no_slow, gcivl, mscp_no_scp_tuning, oracle_hiql, online_only$"):
         method_spec("sac")
 
 

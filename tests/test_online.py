@@ -123,6 +123,8 @@ def test_presets_set_the_switches_of_eq12():
     assert method_spec("hiql").fast_guidance is False and method_spec("mscp").fast_guidance is True
     assert method_spec("mscp_no_Al").slow_guidance is False and method_spec("mscp_no_Al").policy_goal == "subgoal"
     assert method_spec("mscp_no_slow").policy_goal == "goal"
+    gcivl = method_spec("gcivl")  # the final goal, A_l from V alone
+    assert gcivl.policy_goal == "goal" and gcivl.slow_guidance and not gcivl.fast_guidance
     assert method_spec("oracle_hiql").policy_data == "offline" and not method_spec("oracle_hiql").collect_online
     assert all(method_spec(m).policy_data == "online" for m in PRESETS if m != "oracle_hiql")
     with pytest.raises(UserError, match="unknown method"):

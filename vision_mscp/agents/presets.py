@@ -53,6 +53,9 @@ PRESETS: dict[str, dict] = {
     "mscp_no_Al": {"slow_guidance": False},
     # Table 3 "w/o slow SCP" (AF-Guide-like): policy on the final goal, fast guidance only.
     "mscp_no_slow": {"policy_goal": "goal", "slow_guidance": False},
+    # Not in the paper: a flat policy on the final goal guided by the value alone, A = V(s', g) - V(s, g)
+    # (OGBench's GCIVL): no SCP acts or guides, so it shows what the pretrained value gives a policy by itself.
+    "gcivl": {"policy_goal": "goal", "fast_guidance": False},
     # Table 8: the pretrained SCPs stay frozen online.
     "mscp_no_scp_tuning": {"tune_scps": False},
     # Offline HIQL with the dataset's TRUE actions (Table 2's oracle): no env interaction, the policy

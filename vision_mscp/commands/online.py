@@ -52,7 +52,7 @@ def register(subparsers) -> None:
             "Online phase of MSCP: roll out the slow SCP's subgoals and the low-level policy in num_envs "
             "workers, store frames in a replay buffer relabelled like the passive data, fine-tune V (half "
             "online, half offline), learn V_f (Eq. 11) and the policy (Eq. 12, online data only), "
-            "optionally the SCPs. Methods (online.method): mscp, hiql, mscp_no_Al, mscp_no_slow, "
+            "optionally the SCPs. Methods (online.method): mscp, hiql, mscp_no_Al, mscp_no_slow, gcivl, "
             "mscp_no_scp_tuning, oracle_hiql, online_only. Evaluates periodically (eval.csv) and at the end."
         ),
     )

@@ -32,6 +32,7 @@ METHOD_LABELS: dict[str, str] = {
     "mscp_no_Al": "w/o Ã^l",
     "mscp_no_slow": "w/o slow SCP",
     "mscp_no_scp_tuning": "w/o SCP fine-tuning",
+    "gcivl": "GCIVL (flat, value-guided; not in the paper)",
 }
 METHOD_ORDER: tuple[str, ...] = tuple(METHOD_LABELS)
 #: Columns of Table 3 (paper: MSCP | w/o fast SCP | w/o Ã^l | w/o slow SCP); HIQL is "w/o fast SCP".
