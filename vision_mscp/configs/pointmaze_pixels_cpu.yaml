@@ -1,4 +1,4 @@
-# MSCP pretraining on 32x32 pixel PointMaze-Medium frames that finishes in about 40 minutes on
+# MSCP pretraining on 32x32 pixel PointMaze-Medium frames that finishes in about 26 minutes on
 # 2 CPU cores (no GPU): the IMPALA value of configs/procgen_maze_cpu.yaml on the MuJoCo maze's
 # frames, with the state PointMaze's goal mixture, horizon, value start and path bound
 # (configs/pointmaze_state.yaml). Data: long wandering episodes (1,000 steps each, from one random
@@ -41,8 +41,9 @@ agent:
                                   # 2nd step, and the value comes out the same (its scores at steps 2,000-5,000 equal to 3 decimals)
   trajectory_value_bound: true    # not in the paper: V(s, g) >= the recorded path's discounted length (docs/algorithm.md);
                                   # the point's dynamics are deterministic, so a recorded path bounds V from below
-  next_frame_coef: 1.0            # not in the paper: the next-frame contrast on the value's state encoder and phi, as
-                                  # configs/procgen_maze_cpu.yaml (there, without it every frame got the same features)
+  next_frame_coef: 0.0            # no next-frame contrast (configs/procgen_maze_cpu.yaml needs one): without its extra
+                                  # encoder passes a step runs 1.69x as fast (benchmarks/bench_pretrain_variants.py), and the
+                                  # value scores as well at equal steps (0.948 / 0.338 against 0.945 / 0.340 at 9,000; docs/benchmarks.md)
   value_init: -100.0              # not in the paper: V starts at -1 / (1 - gamma), every goal unreachable (the
                                   # references: 0), as configs/pointmaze_state.yaml
   lr_warmup_steps: 1000           # not in the paper: the Adam rates rise linearly over the first 1,000 steps, as
@@ -51,9 +52,9 @@ agent:
   fast_coef: 7.0                  # C_f = 7 for the mazes of Tables 4-5 (online phase)
 
 train:
-  steps: 9000                     # 38 minutes on 2 cores of an AMD EPYC in fp32 (32x32 frames, whole frames, no crop;
-                                  # docs/benchmarks.md, "Pixels"). The value then ranks pairs by the geodesic at Spearman 0.945
-                                  # and scores 0.33-0.34 on the wall-aware score (0.28 at 7,000 steps)
+  steps: 10000                    # 26 minutes on 2 idle cores of an AMD EPYC in fp32 (32x32 frames, whole frames, no crop;
+                                  # docs/benchmarks.md, "Pixels"). The value then ranks pairs by the geodesic at Spearman 0.947
+                                  # and scores 0.33 on the wall-aware score (0.31 at 9,000 steps, 0.26 at 7,000)
   batch_size: 64                  # as configs/procgen_maze_cpu.yaml
   seed: 0
   device: auto                    # cpu here; a GPU if present
