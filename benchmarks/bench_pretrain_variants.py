@@ -6,8 +6,8 @@
 
 A small dataset of the env is collected into a temporary folder (or ``--data DIR`` names one). Each variant
 is the config with its ``KEY=VALUE`` overrides (``--variant NAME=KEY=VALUE[,KEY=VALUE...]``, repeatable;
-default: the next-frame contrast on, the SCPs on every 8th step, batch 48). One step is
-``MSCPAgent.pretrain_update`` on a batch of the variant's size, fp32; a round times 8 steps of each variant
+default: the next-frame contrast on, the SCPs on every 8th step, batch 48). One timed step samples a batch of
+the variant's size and runs ``MSCPAgent.pretrain_update`` on it, fp32; a round times 8 steps of each variant
 in turn (a multiple of every SCP schedule here), so a load that drifts hits them all alike. The figure
 to read is the ratio to the config's steps/s.
 """
@@ -49,6 +49,7 @@ def main() -> None:
     ap.add_argument("--size", type=int, default=32, help="frame size of the temporary dataset")
     ap.add_argument("--episodes", type=int, default=4)
     ap.add_argument("--max-steps", type=int, default=300)
+    ap.add_argument("--distribution", default="small", help="maze distribution (the Procgen maze only)")
     ap.add_argument("--data", help="an existing dataset instead of a temporary one")
     ap.add_argument("--variant", action="append", default=None, metavar="NAME=KEY=VALUE[,KEY=VALUE]")
     ap.add_argument("--rounds", type=int, default=5, help=f"timed rounds of {STEPS_A_ROUND} steps a variant")
@@ -61,7 +62,7 @@ def main() -> None:
         data = Path(args.data) if args.data else Path(tmp) / "data"
         if not args.data:
             collect(CollectConfig(env=args.env, episodes=args.episodes, max_steps=args.max_steps, policy=args.policy,
-                                  frame_size=args.size, distribution="small"), data, fmt="dataset", progress=False)
+                                  frame_size=args.size, distribution=args.distribution), data, fmt="dataset", progress=False)
         ds = open_dataset(data)
         agents, samplers, batch_sizes = {}, {}, {}
         for name, sets in variants.items():

@@ -313,7 +313,8 @@ class OnlineConfig:
     method: str = "mscp"
     """Method preset, a key of ``vision_mscp.agents.presets.PRESETS`` (validate checks it): mscp (full), hiql
     (C_f = 0), mscp_no_Al (no A_l), mscp_no_slow (final-goal policy, fast guidance only), gcivl (final-goal
-    policy, value guidance only; not in the paper), mscp_no_scp_tuning, oracle_hiql (offline, true actions), online_only (no pretraining, no offline data)."""
+    policy, value guidance only; not in the paper), mscp_no_scp_tuning, oracle_hiql (offline, true actions),
+    online_only (no pretraining, no offline data)."""
     env_id: str = "vision_mscp/ProcgenMaze-v0"
     """Gymnasium id of the environment (the Procgen maze or a vision_mscp MuJoCo maze)."""
     num_levels: int = 500
