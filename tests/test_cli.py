@@ -314,3 +314,10 @@ def test_no_progress_lines_on_a_terminal_where_the_bar_shows(monkeypatch):
     text = term.getvalue()
     assert "fake:" in text and "5/5" in text  # tqdm's bar
     assert not any(LINE.match(line) for line in re.split(r"[\r\n]", text))
+
+
+def test_the_online_help_lists_every_method_preset():
+    from vision_mscp.agents.presets import PRESETS
+
+    text = " ".join(_help(["online"]).split())
+    assert f"Methods (online.method): {', '.join(PRESETS)}." in text

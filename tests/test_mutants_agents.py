@@ -139,8 +139,9 @@ def test_update_mode_follows_the_config_unless_the_preset_forces_one():
 
 
 def test_an_unknown_method_lists_the_methods():
-    with pytest.raises(UserError, match=r"^online.method 'sac': unknown method; choose one of mscp, hiql, mscp_no_Al, "
-                                        r"mscp_no_slow, gcivl, mscp_no_scp_tuning, oracle_hiql, online_only$"):
+    names = ", ".join(presets.PRESETS)
+    assert names.startswith("mscp, hiql, ") and "online_only" in names
+    with pytest.raises(UserError, match=rf"^online.method 'sac': unknown method; choose one of {names}$"):
         method_spec("sac")
 
 

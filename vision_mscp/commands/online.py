@@ -44,6 +44,8 @@ def cmd_online(args) -> int:
 
 
 def register(subparsers) -> None:
+    from vision_mscp.agents.presets import PRESETS  # no torch: the method table only
+
     p = subparsers.add_parser(
         "online",
         help="online RL from a pretrained MSCP agent (Algorithm 2), or any baseline preset",
@@ -52,8 +54,8 @@ def register(subparsers) -> None:
             "Online phase of MSCP: roll out the slow SCP's subgoals and the low-level policy in num_envs "
             "workers, store frames in a replay buffer relabelled like the passive data, fine-tune V (half "
             "online, half offline), learn V_f (Eq. 11) and the policy (Eq. 12, online data only), "
-            "optionally the SCPs. Methods (online.method): mscp, hiql, mscp_no_Al, mscp_no_slow, gcivl, "
-            "mscp_no_scp_tuning, oracle_hiql, online_only. Evaluates periodically (eval.csv) and at the end."
+            f"optionally the SCPs. Methods (online.method): {', '.join(PRESETS)}. Evaluates periodically "
+            "(eval.csv) and at the end."
         ),
     )
     p.add_argument("--config", help="online YAML (see configs/online_*.yaml); applied on top of the pretrained config")
