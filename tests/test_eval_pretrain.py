@@ -25,7 +25,7 @@ def test_rankdata_and_spearman_match_definitions():
 class OracleAgent:
     """Knows the maze: V = -distance, phi = a one-hot of the goal cell, plans the true subgoal."""
 
-    def __init__(self, levels: list[LevelStates], sabotage: bool = False):
+    def __init__(self, levels: list[LevelStates], sabotage: bool = False, hedge: bool = False):
         self.obs_shape = levels[0].frames.shape[1:]
         self.lookup = {}
         for li, lv in enumerate(levels):
@@ -33,6 +33,7 @@ class OracleAgent:
                 self.lookup[f.tobytes()] = (li, ci)
         self.levels = levels
         self.sabotage = sabotage
+        self.hedge = hedge
         self.dim = max(len(lv.cells) for lv in levels)
 
     def _ids(self, frames):
@@ -45,10 +46,10 @@ class OracleAgent:
     def goal_rep(self, g, s):
         z = torch.zeros(len(g), self.dim)
         for r, (_, ci) in enumerate(self._ids(g)):
-            z[r, ci] = 1.0
+            z[r, ci] = self.dim**0.5  # length sqrt(d), as phi's
         return z
 
-    def plan(self, s, g, which):
+    def plan(self, s, g, which, normalize=True):
         k = H if which == "slow" else 1
         z = torch.zeros(len(s), self.dim)
         for r, (a, b) in enumerate(zip(self._ids(s), self._ids(g), strict=True)):
@@ -59,8 +60,12 @@ class OracleAgent:
             x = on_path[0]
             if self.sabotage:  # a planner that always proposes staying put
                 x = a[1]
-            z[r, x] = 1.0
-        return z
+            z[r, x] = self.dim**0.5
+            if self.hedge:  # the mean of every cell that far from s, toward the goal or not
+                z[r] = 0.0
+                ring = np.flatnonzero(d[a[1]] == want)
+                z[r, ring] = self.dim**0.5 / len(ring)
+        return z if not normalize or not self.hedge else z * self.dim**0.5 / z.norm(dim=1, keepdim=True)
 
 
 def test_oracle_scores_perfectly_and_sabotage_scores_badly(monkeypatch):
@@ -82,10 +87,15 @@ def test_oracle_scores_perfectly_and_sabotage_scores_badly(monkeypatch):
     assert r["value_manhattan_spearman_test"] == pytest.approx(r["manhattan_spearman_test"])
     assert r["subgoal_progress_test"] == pytest.approx(1.0)
     assert r["subgoal_any_progress_test"] == 1.0 and r["fast_scp_next_state_acc_test"] == 1.0
+    assert r["slow_subgoal_length_test"] == pytest.approx(1.0)  # one latent, not a mean of several
     bad = evaluate_pretraining(OracleAgent(all_levels, sabotage=True), H, seeds, "small", test_levels=3,
                                value_pairs=500, scp_pairs=60)
     assert bad["subgoal_progress_test"] == 0.0 and bad["subgoal_any_progress_test"] == 0.0
     assert bad["fast_scp_next_state_acc_test"] == 0.0
+    hedged = evaluate_pretraining(OracleAgent(all_levels, hedge=True), H, seeds, "small", test_levels=3,
+                                  value_pairs=200, scp_pairs=60)
+    # a mean over n one-hot latents has length 1 / sqrt(n) of theirs: below 1 wherever a ring has two cells or more
+    assert 0.3 < hedged["slow_subgoal_length_test"] < 0.9
 
 
 class WallBlindAgent(OracleAgent):

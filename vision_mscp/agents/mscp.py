@@ -357,10 +357,11 @@ class MSCPAgent(GuardedOptimizers, nn.Module):
         return z.float()
 
     @torch.no_grad()
-    def plan(self, s: Any, g: Any, which: str = "slow", temperature: float = 0.0) -> torch.Tensor:
+    def plan(self, s: Any, g: Any, which: str = "slow", temperature: float = 0.0, normalize: bool = True) -> torch.Tensor:
         """A latent subgoal from the slow (k = h) or fast (k = 1) SCP, re-normalised to length sqrt(d).
 
-        ``temperature`` 0 takes the mean; otherwise a sample with the std scaled by it.
+        ``temperature`` 0 takes the mean; otherwise a sample with the std scaled by it. ``normalize=False`` returns
+        it as the head gives it: a mean much shorter than sqrt(d) averages latents that point apart.
         """
         planners = {"slow": self.slow_scp, "fast": self.fast_scp}
         if which not in planners:
@@ -368,7 +369,7 @@ class MSCPAgent(GuardedOptimizers, nn.Module):
         s, g = self.as_tensor(s, "s"), self.as_tensor(g, "g")
         with self.autocast():
             z = planners[which].sample(self.pair_input(g, s), temperature)
-        return length_normalize(z)
+        return length_normalize(z) if normalize else z.float()
 
     # ------------------------------------------------------------------ the targets of Eqs. 5 and 6
 

@@ -10,7 +10,9 @@ cell of maze levels and reports:
 * ``subgoal_progress_test``: the slow SCP's latent subgoal is decoded to the candidate state x of
   the level (all free cells) whose phi([x ; s]) is nearest; the mean reduction of the true
   distance to the goal, relative to min(h, distance), and ``subgoal_any_progress_test``, the
-  fraction of decoded subgoals that are closer to the goal than s;
+  fraction of decoded subgoals that are closer to the goal than s; ``slow_subgoal_length_test``, the
+  length of the slow SCP's mean before it is re-normalised, over sqrt(d): near 1 where the planner
+  commits to one latent, well under 1 where its mean averages futures whose latents point apart;
 * ``fast_scp_next_state_acc_test``: the same decoding for the fast SCP: the fraction that lands
   on a neighbour of s that is closer to g.
 
@@ -166,7 +168,7 @@ def wall_separation(v: np.ndarray, clear: np.ndarray, walled: np.ndarray, wall_b
 def scp_metrics(agent: MSCPAgent, levels: list[LevelStates], pairs: int, rng: np.random.Generator,
                 horizon: int) -> dict[str, float]:
     """Decode both SCPs' predictions to the nearest candidate state and score them with the truth."""
-    progress, any_progress, fast_ok = [], [], []
+    progress, any_progress, fast_ok, slow_length = [], [], [], []
     which = rng.integers(len(levels), size=pairs)
     for li, lv in enumerate(levels):
         n = int((which == li).sum())
@@ -180,6 +182,8 @@ def scp_metrics(agent: MSCPAgent, levels: list[LevelStates], pairs: int, rng: np
         if len(i) == 0:
             continue
         s, g = lv.frames[i], lv.frames[j]
+        raw_slow = _batched(lambda a, b: agent.plan(a, b, "slow", normalize=False), s, g)
+        slow_length.append(np.linalg.norm(raw_slow, axis=1) / np.sqrt(raw_slow.shape[1]))
         w_slow = _batched(lambda a, b: agent.plan(a, b, "slow"), s, g)
         w_fast = _batched(lambda a, b: agent.plan(a, b, "fast"), s, g)
         for p in range(len(i)):
@@ -196,6 +200,9 @@ def scp_metrics(agent: MSCPAgent, levels: list[LevelStates], pairs: int, rng: np
         "subgoal_progress": float(np.mean(progress)),
         "subgoal_any_progress": float(np.mean(any_progress)),
         "fast_scp_next_state_acc": float(np.mean(fast_ok)),
+        # the slow SCP's mean before re-normalisation, over sqrt(d): 1 where it commits to one latent, about
+        # 1/sqrt(n) where it averages n futures whose latents point apart (its subgoal then decodes to none of them)
+        "slow_subgoal_length": float(np.mean(np.concatenate(slow_length))),
         "scp_pairs": len(progress),
     }
 
@@ -402,7 +409,8 @@ def format_report(r: dict[str, Any]) -> str:
         f"{r['value_wall_spearman_test']:.3f} (0 wall-blind, 1 exact); V vs -Manhattan: test "
         f"{r['value_manhattan_spearman_test']:.3f}",
         f"slow SCP subgoal progress (test): {r['subgoal_progress_test']:.3f} of min(h, d); "
-        f"{100 * r['subgoal_any_progress_test']:.1f}% make progress",
+        f"{100 * r['subgoal_any_progress_test']:.1f}% make progress; its mean's length "
+        f"{r['slow_subgoal_length_test']:.2f} of sqrt(d) (under 1: it averages futures)",
         f"fast SCP next-state accuracy (test): {100 * r['fast_scp_next_state_acc_test']:.1f}%",
     ]
     if "value_step_accuracy_test" in r:
