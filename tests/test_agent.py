@@ -224,6 +224,44 @@ def test_scp_update_every_k_steps_the_planners_only_every_kth_update():
         AgentConfig(scp_update_every=0).validate()
 
 
+def test_scp_start_step_holds_the_planners_back_until_that_step():
+    batch, _, _ = chain_batch(one_hot)
+    agent = state_agent(scp_start_step=3, scp_update_every=2)
+    changed = []
+    for _ in range(7):
+        before = clone_params(agent.slow_scp)
+        out = agent.pretrain_update(batch)
+        changed.append(any(not torch.equal(a, b) for a, b in zip(before, agent.slow_scp.parameters(), strict=True)))
+        assert ("slow_scp_loss" in out) == changed[-1] == ("slow_feature_std" in out)
+    assert changed == [False, False, False, False, True, False, True]  # steps 4 and 6: from 3 on, every 2nd
+    with pytest.raises(ValueError, match=r"^agent.scp_start_step must be >= 0"):
+        AgentConfig(scp_start_step=-1).validate()
+
+
+def test_the_planners_feature_spread_is_the_encoders_std_over_the_batch():
+    """slow_feature_std: 0 where the encoder gives every (g, s) the same features (a collapsed planner)."""
+    batch, _, _ = chain_batch(one_hot)
+    agent = state_agent()
+    out = agent.pretrain_update(batch)
+    tb = agent.batch_to_torch(batch)
+    with torch.no_grad():
+        features = agent.slow_scp.encoder(agent.pair_input(tb.planner_goals, tb.observations))
+    assert out["slow_feature_std"] > 0.01
+
+    class SameFeatures(torch.nn.Module):  # an encoder whose output no longer depends on its input
+        def __init__(self, dim: int):
+            super().__init__()
+            self.value = torch.nn.Parameter(torch.ones(dim))
+
+        def forward(self, x: torch.Tensor) -> torch.Tensor:
+            return self.value.expand(len(x), -1)
+
+    agent.slow_scp.encoder = SameFeatures(features.shape[1])
+    collapsed = agent.pretrain_update(batch)
+    assert collapsed["slow_feature_std"] == pytest.approx(0.0, abs=1e-6) and collapsed["fast_feature_std"] > 0.01
+    assert features.std(dim=0).mean().item() == pytest.approx(out["slow_feature_std"], rel=1e-4)
+
+
 def test_scp_lr_sets_the_planners_adam_rate_and_leaves_the_value_at_lr():
     batch, _, _ = chain_batch(one_hot)
     same, slower = state_agent(lr=1e-3), state_agent(lr=1e-3, scp_lr=1e-4)

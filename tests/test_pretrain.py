@@ -316,3 +316,35 @@ def test_a_crop_that_hides_changing_pixels_is_warned_of_and_one_that_keeps_them_
     assert f"network.frame_crop=6 hides pixels that change in {dataset.resolve()}" in err
     share = re.search(r"\((\d+)% of the frames checked differ from the first outside the central 6x6\)", err)
     assert share is not None and int(share.group(1)) >= 50, err  # at least every frame of the other level
+
+
+def test_a_planner_whose_encoder_stopped_depending_on_its_input_is_warned_of_once(dataset, tmp_path, monkeypatch,
+                                                                                   capsys):
+    import vision_mscp.agents.mscp as mscp_module
+
+    class Flat(torch.nn.Module):  # wraps an encoder: the same features for every input
+        def __init__(self, enc):
+            super().__init__()
+            self.enc, self.out_dim = enc, enc.out_dim
+
+        def forward(self, x):
+            f = self.enc(x)
+            return f.mean(dim=0, keepdim=True).expand_as(f)
+
+    build = mscp_module.MSCPAgent._build_planner
+    calls = []
+
+    def flat_slow(self):
+        planner = build(self)
+        calls.append(1)
+        if len(calls) % 2 == 1:  # each agent builds the slow SCP first, then the fast one
+            planner.encoder = Flat(planner.encoder)
+        return planner
+
+    monkeypatch.setattr(mscp_module.MSCPAgent, "_build_planner", flat_slow)
+    pretrain(tiny_cfg(dataset, "train.steps=6"), tmp_path / "run", progress=False)
+    err = capsys.readouterr().err
+    assert err.count("SCP's encoder gives every (g, s) nearly the same features") == 1
+    assert "warning: step 2: the slow SCP's encoder" in err and "the fast SCP" not in err
+    rows = list(csv.DictReader(open(tmp_path / "run" / "metrics.csv")))
+    assert all(float(r["slow_feature_std"]) < 1e-6 < float(r["fast_feature_std"]) for r in rows)

@@ -189,6 +189,11 @@ class AgentConfig:
     scp_update_every: int = 1
     """Pretraining: the SCP losses (Eq. 6) on every k-th gradient step only, the value's (Eq. 5) on every step.
     1 is Algorithm 3; CPU configs use k > 1, as the two SCPs cost most of a step and need fewer updates."""
+    scp_start_step: int = 0
+    """Pretraining, not in the paper: the SCPs (Eq. 6) learn from this gradient step on, the value from the first (0:
+    from the first, as Algorithm 3). While phi is still collapsed early in a run, the SCPs' targets phi([s_{t+k} ; s_t])
+    are one vector; fitting it, a planner's encoder can learn to give every (g, s) the same features and not recover
+    once phi spreads (``slow_feature_std`` near 0 in metrics.csv; docs/benchmarks.md, "Demo and test suite")."""
     max_grad_norm: float = 0.0
     """Clip each network's gradient to this L2 norm before its optimiser step (0: no clipping, as the
     paper). The logged ``grad_norm_*`` figures are the norms before clipping."""
@@ -258,6 +263,8 @@ class AgentConfig:
             raise ValueError(f"agent.awr_max_weight must be > 0, got {self.awr_max_weight}")
         if self.scp_update_every < 1:
             raise ValueError(f"agent.scp_update_every must be >= 1, got {self.scp_update_every}")
+        if self.scp_start_step < 0:
+            raise ValueError(f"agent.scp_start_step must be >= 0 (0: from the first step), got {self.scp_start_step}")
         if self.max_grad_norm < 0:
             raise ValueError(f"agent.max_grad_norm must be >= 0, got {self.max_grad_norm}")
         if self.value_n_step < 1:

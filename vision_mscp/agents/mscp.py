@@ -79,16 +79,21 @@ class Planner(nn.Module):
         return self.head.sample(self.encoder(goal_and_state), temperature)
 
     def awr_loss(self, goal_and_state: torch.Tensor, target: torch.Tensor, advantage: torch.Tensor, beta: float,
-                 max_weight: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+                 max_weight: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """Eq. 6's loss on this planner, with its likelihood (the Gaussian's, or the mixture's):
-        (loss, AWR weights (B,), the acting mean (B, d), log_std (d,)), float32."""
-        means, log_std, logits = self.head.components(self.encoder(goal_and_state))
+        (loss, AWR weights (B,), the acting mean (B, d), log_std (d,), feature spread ()), float32.
+
+        The feature spread is the encoder's per-dimension std over the batch, averaged (no gradient): near 0 when
+        the encoder gives every (g, s) the same features, and the planner's mean then no longer depends on them."""
+        features = self.encoder(goal_and_state)
+        means, log_std, logits = self.head.components(features)
         means, log_std, logits = means.float(), log_std.float(), logits.float()
         if means.shape[1] == 1:  # the paper's Gaussian
             loss, weights = scp_awr_loss(means[:, 0], log_std, target, advantage, beta, max_weight)
         else:
             loss, weights = scp_awr_loss(means, log_std, target, advantage, beta, max_weight, logits=logits)
-        return loss, weights, mixture_component(means, logits), log_std
+        spread = features.detach().float().std(dim=0).mean()
+        return loss, weights, mixture_component(means, logits), log_std, spread
 
 
 @dataclass
@@ -517,12 +522,14 @@ class MSCPAgent(GuardedOptimizers, nn.Module):
                 ("slow", self.slow_scp, t["z_slow"], t["adv_slow"]),
                 ("fast", self.fast_scp, t["z_fast"], t["adv_fast"]),
             ):
-                loss, weights, mean, log_std = planner.awr_loss(gp_s, z_k, adv, cfg.scp_beta(name), cfg.awr_max_weight)
+                loss, weights, mean, log_std, spread = planner.awr_loss(gp_s, z_k, adv, cfg.scp_beta(name),
+                                                                        cfg.awr_max_weight)
                 losses[f"{name}_scp_loss"] = loss
                 with torch.no_grad():
                     metrics[f"{name}_adv_mean"] = adv.mean()
                     metrics[f"{name}_weight_mean"] = weights.mean()
                     metrics[f"{name}_log_std_mean"] = log_std.mean()
+                    metrics[f"{name}_feature_std"] = spread  # near 0: the planner's encoder has collapsed
                     # squared distance of the re-normalised mean to the target latent
                     metrics[f"{name}_latent_mse"] = (length_normalize(mean) - z_k).pow(2).sum(-1).mean()
         return losses, metrics
@@ -535,13 +542,15 @@ class MSCPAgent(GuardedOptimizers, nn.Module):
         losses, diagnostics, per-network gradient norms and ``skipped`` (1.0 when the step was
         dropped because a loss or gradient was NaN/Inf). Raises NonFiniteLossError after
         ``agent.max_consecutive_nonfinite`` dropped steps in a row. With ``agent.scp_update_every``
-        k > 1 the SCPs are updated (and report their figures) on every k-th step only.
+        k > 1 the SCPs are updated (and report their figures) on every k-th step only, and with
+        ``agent.scp_start_step`` N from step N on.
         """
         tb = self.batch_to_torch(batch)
         self.train()
         for opt in self.optimizers.values():
             opt.zero_grad(set_to_none=True)
-        with_scps = self.num_updates % self.cfg.scp_update_every == 0  # the same on every DDP rank
+        # the same on every DDP rank; agent.scp_start_step holds the SCPs back while phi spreads
+        with_scps = self.num_updates >= self.cfg.scp_start_step and self.num_updates % self.cfg.scp_update_every == 0
         losses, metrics = self.pretrain_losses(tb, with_scps)
         # backward even on a non-finite loss: the gradients then carry the NaN, so a
         # data-parallel grad_sync makes every rank skip the same step

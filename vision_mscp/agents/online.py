@@ -294,8 +294,8 @@ class OnlineMSCP(GuardedOptimizers, nn.Module):
         losses, info = {}, {}
         shared = {"z_fast": targets["fast"], "z_slow": targets["slow"]}
         for name, planner in (("slow", base.slow_scp), ("fast", base.fast_scp)):
-            loss, weights, mean, _ = planner.awr_loss(gp_s, targets[name], adv[name], cfg.scp_beta(name),
-                                                  cfg.awr_max_weight)
+            loss, weights, mean, _, _ = planner.awr_loss(gp_s, targets[name], adv[name], cfg.scp_beta(name),
+                                                     cfg.awr_max_weight)
             losses[f"{name}_scp_loss"] = loss
             info[f"{name}_scp_weight_mean"] = weights.mean().detach()
             if name == "fast":

@@ -60,6 +60,9 @@ CONFIG_FILE = "config.yaml"
 MODEL_FILE = "model.pt"
 SUMMARY_FILE = "summary.json"
 BAR_KEYS = ["value_loss", "slow_scp_loss", "fast_scp_loss", "goal_rep_std"]
+#: a planner whose encoder's features spread less than this over a batch (``{slow,fast}_feature_std``) gives every
+#: (g, s) nearly the same features: its subgoals no longer depend on where the agent is (a trained one: 0.2-0.6)
+COLLAPSED_FEATURE_STD = 0.01
 
 
 @dataclass
@@ -262,6 +265,7 @@ class PretrainRun:
         self.metrics: dict[str, float] = {}  # the last log row's figures
         self._last_log_step = 0
         self.logger: RunLogger | None = None
+        self.collapse_warned: set[str] = set()
 
     def restore(self, ckpt_path: Path) -> None:
         """Networks, optimisers, RNGs, the step and the figures since the last log row, from a checkpoint."""
@@ -296,7 +300,21 @@ class PretrainRun:
         self.metrics = metrics
         if self.logger is not None:
             self.logger.log(self.step_count, metrics)
+        self.warn_collapsed_planners(metrics)
         return format_metrics(metrics, BAR_KEYS + ["steps_per_s"])
+
+    def warn_collapsed_planners(self, metrics: dict[str, float]) -> None:
+        """One warning a run for each SCP whose encoder's features have stopped depending on (g, s)."""
+        for name in ("slow", "fast"):
+            spread = metrics.get(f"{name}_feature_std")
+            if spread is None or spread >= COLLAPSED_FEATURE_STD or name in self.collapse_warned:
+                continue
+            self.collapse_warned.add(name)
+            if self.dinfo.is_main:
+                print(f"warning: step {self.step_count}: the {name} SCP's encoder gives every (g, s) nearly the same "
+                      f"features ({name}_feature_std {spread:.4f}), so its subgoals no longer depend on the state and "
+                      "it may not recover; start again with a later agent.scp_start_step (the SCPs then begin once "
+                      "phi has spread: goal_rep_std near 1)", file=sys.stderr)
 
     def evaluate(self) -> str:  # pretraining has no learning-curve evaluation (eval-pretrain scores a run)
         return ""
