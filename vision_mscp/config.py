@@ -191,9 +191,10 @@ class AgentConfig:
     1 is Algorithm 3; CPU configs use k > 1, as the two SCPs cost most of a step and need fewer updates."""
     scp_start_step: int = 0
     """Pretraining, not in the paper: the SCPs (Eq. 6) learn from this gradient step on, the value from the first (0:
-    from the first, as Algorithm 3). While phi is still collapsed early in a run, the SCPs' targets phi([s_{t+k} ; s_t])
-    are one vector; fitting it, a planner's encoder can learn to give every (g, s) the same features and not recover
-    once phi spreads (``slow_feature_std`` near 0 in metrics.csv; docs/benchmarks.md, "Demo and test suite")."""
+    from the first, as Algorithm 3). Early in a run phi is nearly one vector, and so are the SCPs' targets
+    phi([s_{t+k} ; s_t]); when phi spreads they jump apart, and there a planner's encoder can stop depending on (g, s)
+    and not recover (``slow_feature_std`` near 0 in metrics.csv; docs/benchmarks.md, "Planners whose encoder went
+    constant"). Starting the SCPs after phi has spread avoids that jump."""
     max_grad_norm: float = 0.0
     """Clip each network's gradient to this L2 norm before its optimiser step (0: no clipping, as the
     paper). The logged ``grad_norm_*`` figures are the norms before clipping."""
