@@ -98,6 +98,8 @@ def main() -> None:
     args = ap.parse_args()
     if args.out.resolve() == args.run.resolve():
         raise SystemExit(f"--out {args.out}: is the run itself; name a new folder")
+    if args.out.exists() and any(args.out.iterdir()):
+        raise SystemExit(f"--out {args.out}: exists and is not empty; name a new folder")
     if not (args.run / MODEL_FILE).exists():
         raise SystemExit(f"{args.run}: no {MODEL_FILE}; refit a finished pretraining run")
     torch.set_num_threads(args.threads)
