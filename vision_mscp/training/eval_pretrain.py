@@ -47,11 +47,13 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
 from vision_mscp.agents.mscp import MSCPAgent
 from vision_mscp.config import RunConfig
 from vision_mscp.envs.maze_core import MazeLevel, generate_level, get_renderer, level_seeds
 from vision_mscp.errors import UserError
+from vision_mscp.nets.heads import length_normalize
 from vision_mscp.training.ceilings import (
     CEILING_AGENTS,
     ceiling_success,
@@ -182,9 +184,9 @@ def scp_metrics(agent: MSCPAgent, levels: list[LevelStates], pairs: int, rng: np
         if len(i) == 0:
             continue
         s, g = lv.frames[i], lv.frames[j]
-        raw_slow = _batched(lambda a, b: agent.plan(a, b, "slow", normalize=False), s, g)
+        raw_slow = _batched(lambda a, b: agent.plan(a, b, "slow", normalize=False), s, g)  # one pass for both
         slow_length.append(np.linalg.norm(raw_slow, axis=1) / np.sqrt(raw_slow.shape[1]))
-        w_slow = _batched(lambda a, b: agent.plan(a, b, "slow"), s, g)
+        w_slow = length_normalize(torch.from_numpy(raw_slow)).numpy()  # what plan() returns by default
         w_fast = _batched(lambda a, b: agent.plan(a, b, "fast"), s, g)
         for p in range(len(i)):
             # phi([x ; s]) for every candidate x of the level, with s fixed
