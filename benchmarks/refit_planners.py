@@ -26,6 +26,7 @@ import numpy as np
 import torch
 
 from vision_mscp.agents import MSCPAgent
+from vision_mscp.agents.mscp import gradient_norm
 from vision_mscp.data import open_dataset
 from vision_mscp.data.sampler import passive_goal_sampler
 from vision_mscp.nets.heads import length_normalize
@@ -48,9 +49,6 @@ def refit(run: Path, out: Path, steps: int, keep_own: bool, seed: int) -> dict[s
         agent.value_net.load_state_dict(trained.value_net.state_dict())
         agent.target_value_net.load_state_dict(trained.target_value_net.state_dict())
     planners = {name: getattr(agent, f"{name}_scp") for name in PLANNERS}
-    optimizers = {name: torch.optim.Adam(p.parameters(), lr=agent.learning_rate(f"{name}_scp"))
-                  for name, p in planners.items()}
-    clip = cfg.agent.scp_max_grad_norm if cfg.agent.scp_max_grad_norm >= 0 else cfg.agent.max_grad_norm
     errors: dict[str, list[float]] = {name: [] for name in PLANNERS}
     spreads: dict[str, list[float]] = {name: [] for name in PLANNERS}
     t0 = time.perf_counter()
@@ -62,11 +60,12 @@ def refit(run: Path, out: Path, steps: int, keep_own: bool, seed: int) -> dict[s
         for name, planner in planners.items():
             loss, _, mean, _, spread = planner.awr_loss(goal_and_state, targets[f"z_{name}"], targets[f"adv_{name}"],
                                                         cfg.agent.scp_beta(name), cfg.agent.awr_max_weight)
-            optimizers[name].zero_grad(set_to_none=True)
+            group = f"{name}_scp"  # the agent's own Adam (fresh state) and clip rule for this planner
+            agent.optimizers[group].zero_grad(set_to_none=True)
             loss.backward()
-            if clip > 0:
-                torch.nn.utils.clip_grad_norm_(planner.parameters(), clip)
-            optimizers[name].step()
+            params = agent.param_groups[group]
+            agent._clip_gradients({group: params}, {f"grad_norm_{group}": float(gradient_norm(params))})
+            agent.optimizers[group].step()
             errors[name].append(float((length_normalize(mean.detach()) - targets[f"z_{name}"]).pow(2).sum(-1).mean()))
             spreads[name].append(float(spread))
         if step % 250 == 0 or step == steps:
