@@ -282,6 +282,31 @@ def test_scp_lr_sets_the_planners_adam_rate_and_leaves_the_value_at_lr():
         AgentConfig(scp_lr=-1.0).validate()
 
 
+def test_fast_scp_lr_sets_the_fast_planners_rate_alone():
+    batch, _, _ = chain_batch(one_hot)
+    both, fast_slower = state_agent(lr=1e-3), state_agent(lr=1e-3, fast_scp_lr=1e-4)
+    before = clone_params(both)
+    for agent in (both, fast_slower):
+        agent.pretrain_update(batch)
+    names = [n for n, _ in both.named_parameters()]
+    moved = 0
+    for name, p0, a, b in zip(names, before, both.parameters(), fast_slower.parameters(), strict=True):
+        step_both, step_slower = (a - p0).abs().max().item(), (b - p0).abs().max().item()
+        if name.startswith("fast_scp.") and step_both > 0:
+            assert step_slower == pytest.approx(step_both / 10, rel=0.05), name
+            moved += 1
+        elif name.startswith(("value_net.", "slow_scp.")):
+            assert torch.equal(a, b), name  # the value and the slow SCP keep agent.lr, step for step
+    assert moved > 0
+    assert [fast_slower.optimizers[k].param_groups[0]["lr"] for k in ("value", "slow_scp", "fast_scp")] == [
+        1e-3, 1e-3, 1e-4]
+    # beside agent.scp_lr: the slow SCP takes scp_lr, the fast one its own rate
+    mixed = state_agent(lr=1e-3, scp_lr=3e-4, fast_scp_lr=1e-4)
+    assert [mixed.learning_rate(k) for k in ("value", "slow_scp", "fast_scp")] == [1e-3, 3e-4, 1e-4]
+    with pytest.raises(ValueError, match="fast_scp_lr"):
+        AgentConfig(fast_scp_lr=-1.0).validate()
+
+
 def test_lr_warmup_raises_every_rate_linearly_then_holds_it_and_the_first_step_is_smaller():
     batch, _, _ = chain_batch(one_hot)
     warm, cold = state_agent(lr=1e-3, scp_lr=1e-4, lr_warmup_steps=4), state_agent(lr=1e-3, scp_lr=1e-4)

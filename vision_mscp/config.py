@@ -183,6 +183,10 @@ class AgentConfig:
     scp_lr: float = 0.0
     """Adam learning rate of the slow and fast SCPs (Eq. 6), pretraining and online; 0: ``lr``, as the paper (one
     rate for every network). The SCPs regress onto phi, which moves as the value learns."""
+    fast_scp_lr: float = 0.0
+    """Adam learning rate of the fast SCP alone, pretraining and online; 0: the slow SCP's (``scp_lr``, else ``lr``).
+    Not in the paper: on the CPU recipe the fast SCP's encoder went constant at 1e-3 while the slow SCP did best
+    there (docs/benchmarks.md, "A rate for each planner")."""
     lr_warmup_steps: int = 0
     """Pretraining, not in the paper: every network's Adam rate rises linearly from 0 to its value over the first N
     gradient steps (0: the full rate from the first step, as the paper)."""
@@ -260,6 +264,8 @@ class AgentConfig:
             raise ValueError(f"agent.fast_scp_beta must be >= 0 (0: agent.beta), got {self.fast_scp_beta}")
         if self.scp_lr < 0.0:
             raise ValueError(f"agent.scp_lr must be >= 0 (0: agent.lr), got {self.scp_lr}")
+        if self.fast_scp_lr < 0.0:
+            raise ValueError(f"agent.fast_scp_lr must be >= 0 (0: the slow SCP's rate), got {self.fast_scp_lr}")
         if self.awr_max_weight <= 0.0:
             raise ValueError(f"agent.awr_max_weight must be > 0, got {self.awr_max_weight}")
         if self.scp_update_every < 1:

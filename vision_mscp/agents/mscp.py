@@ -220,7 +220,10 @@ class MSCPAgent(GuardedOptimizers, nn.Module):
         }
 
     def learning_rate(self, group: str) -> float:
-        """Adam's rate for a parameter group: ``agent.scp_lr`` for the SCPs where it is set, else ``agent.lr``."""
+        """Adam's rate for a parameter group: ``agent.fast_scp_lr`` for the fast SCP and ``agent.scp_lr`` for
+        both SCPs where they are set, else ``agent.lr``."""
+        if group == "fast_scp" and self.cfg.fast_scp_lr > 0:
+            return self.cfg.fast_scp_lr
         return self.cfg.scp_lr if group in SCP_GROUPS and self.cfg.scp_lr > 0 else self.cfg.lr
 
     @classmethod
