@@ -262,49 +262,37 @@ def test_the_planners_feature_spread_is_the_encoders_std_over_the_batch():
     assert features.std(dim=0).mean().item() == pytest.approx(out["slow_feature_std"], rel=1e-4)
 
 
-def test_scp_lr_sets_the_planners_adam_rate_and_leaves_the_value_at_lr():
+@pytest.mark.parametrize("rates, expected", [
+    ({"scp_lr": 1e-4}, (1e-3, 1e-4, 1e-4)),
+    ({"fast_scp_lr": 1e-4}, (1e-3, 1e-3, 1e-4)),
+    ({"scp_lr": 3e-4, "fast_scp_lr": 1e-4}, (1e-3, 3e-4, 1e-4)),
+])
+def test_scp_rates_set_each_planners_adam_rate_and_leave_the_value_at_lr(rates, expected):
     batch, _, _ = chain_batch(one_hot)
-    same, slower = state_agent(lr=1e-3), state_agent(lr=1e-3, scp_lr=1e-4)
+    same, other = state_agent(lr=1e-3), state_agent(lr=1e-3, **rates)
+    groups = ("value", "slow_scp", "fast_scp")
+    assert [other.optimizers[k].param_groups[0]["lr"] for k in groups] == list(expected)
     before = clone_params(same)
-    for agent in (same, slower):
+    for agent in (same, other):
         agent.pretrain_update(batch)
     names = [n for n, _ in same.named_parameters()]
-    for name, p0, a, b in zip(names, before, same.parameters(), slower.parameters(), strict=True):
-        step_same, step_slower = (a - p0).abs().max().item(), (b - p0).abs().max().item()
-        if name.startswith(("slow_scp.", "fast_scp.")) and step_same > 0:
+    scaled = set()
+    for name, p0, a, b in zip(names, before, same.parameters(), other.parameters(), strict=True):
+        group = "value" if name.startswith("value_net.") else name.split(".")[0]
+        if group not in groups:
+            continue
+        ratio = expected[groups.index(group)] / 1e-3
+        step_same, step_other = (a - p0).abs().max().item(), (b - p0).abs().max().item()
+        if ratio == 1:
+            assert torch.equal(a, b), name  # a group at agent.lr steps as it does without the other rates
+        elif step_same > 0:
             # Adam's first step moves a parameter by about its rate: a tenth of the rate, a tenth of the step
-            assert step_slower == pytest.approx(step_same / 10, rel=0.05), name
-        elif name.startswith("value_net."):
-            assert torch.equal(a, b), name  # the value keeps agent.lr
-    assert slower.optimizers["slow_scp"].param_groups[0]["lr"] == 1e-4
-    assert slower.optimizers["value"].param_groups[0]["lr"] == 1e-3
-    with pytest.raises(ValueError, match="scp_lr"):
-        AgentConfig(scp_lr=-1.0).validate()
-
-
-def test_fast_scp_lr_sets_the_fast_planners_rate_alone():
-    batch, _, _ = chain_batch(one_hot)
-    both, fast_slower = state_agent(lr=1e-3), state_agent(lr=1e-3, fast_scp_lr=1e-4)
-    before = clone_params(both)
-    for agent in (both, fast_slower):
-        agent.pretrain_update(batch)
-    names = [n for n, _ in both.named_parameters()]
-    moved = 0
-    for name, p0, a, b in zip(names, before, both.parameters(), fast_slower.parameters(), strict=True):
-        step_both, step_slower = (a - p0).abs().max().item(), (b - p0).abs().max().item()
-        if name.startswith("fast_scp.") and step_both > 0:
-            assert step_slower == pytest.approx(step_both / 10, rel=0.05), name
-            moved += 1
-        elif name.startswith(("value_net.", "slow_scp.")):
-            assert torch.equal(a, b), name  # the value and the slow SCP keep agent.lr, step for step
-    assert moved > 0
-    assert [fast_slower.optimizers[k].param_groups[0]["lr"] for k in ("value", "slow_scp", "fast_scp")] == [
-        1e-3, 1e-3, 1e-4]
-    # beside agent.scp_lr: the slow SCP takes scp_lr, the fast one its own rate
-    mixed = state_agent(lr=1e-3, scp_lr=3e-4, fast_scp_lr=1e-4)
-    assert [mixed.learning_rate(k) for k in ("value", "slow_scp", "fast_scp")] == [1e-3, 3e-4, 1e-4]
-    with pytest.raises(ValueError, match="fast_scp_lr"):
-        AgentConfig(fast_scp_lr=-1.0).validate()
+            assert step_other == pytest.approx(step_same * ratio, rel=0.05), name
+            scaled.add(group)
+    assert scaled == {g for g, r in zip(groups, expected, strict=True) if r != 1e-3}
+    for key in rates:
+        with pytest.raises(ValueError, match=key):
+            AgentConfig(**{key: -1.0}).validate()
 
 
 def test_lr_warmup_raises_every_rate_linearly_then_holds_it_and_the_first_step_is_smaller():
