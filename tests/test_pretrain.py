@@ -318,8 +318,10 @@ def test_a_crop_that_hides_changing_pixels_is_warned_of_and_one_that_keeps_them_
     assert share is not None and int(share.group(1)) >= 50, err  # at least every frame of the other level
 
 
+@pytest.mark.parametrize("flat, other, rate_key", [("slow", "fast", "agent.scp_lr"),
+                                                     ("fast", "slow", "agent.fast_scp_lr")])
 def test_a_planner_whose_encoder_stopped_depending_on_its_input_is_warned_of_once(dataset, tmp_path, monkeypatch,
-                                                                                   capsys):
+                                                                                   capsys, flat, other, rate_key):
     import vision_mscp.agents.mscp as mscp_module
 
     class Flat(torch.nn.Module):  # wraps an encoder: the same features for every input
@@ -337,7 +339,7 @@ def test_a_planner_whose_encoder_stopped_depending_on_its_input_is_warned_of_onc
     def flat_slow(self):
         planner = build(self)
         calls.append(1)
-        if len(calls) % 2 == 1:  # each agent builds the slow SCP first, then the fast one
+        if len(calls) % 2 == (1 if flat == "slow" else 0):  # each agent builds the slow SCP first, then the fast one
             planner.encoder = Flat(planner.encoder)
         return planner
 
@@ -345,6 +347,7 @@ def test_a_planner_whose_encoder_stopped_depending_on_its_input_is_warned_of_onc
     pretrain(tiny_cfg(dataset, "train.steps=6"), tmp_path / "run", progress=False)
     err = capsys.readouterr().err
     assert err.count("SCP's encoder gives every (g, s) nearly the same features") == 1
-    assert "warning: step 2: the slow SCP's encoder" in err and "the fast SCP" not in err
+    assert f"warning: step 2: the {flat} SCP's encoder" in err and f"the {other} SCP" not in err
+    assert err.rstrip().endswith(f"or a lower {rate_key}")  # the rate of the planner that collapsed
     rows = list(csv.DictReader(open(tmp_path / "run" / "metrics.csv")))
-    assert all(float(r["slow_feature_std"]) < 1e-6 < float(r["fast_feature_std"]) for r in rows)
+    assert all(float(r[f"{flat}_feature_std"]) < 1e-6 < float(r[f"{other}_feature_std"]) for r in rows)

@@ -314,7 +314,8 @@ class PretrainRun:
                 print(f"warning: step {self.step_count}: the {name} SCP's encoder gives every (g, s) nearly the same "
                       f"features ({name}_feature_std {spread:.4f}), so its subgoals no longer depend on the state and "
                       "it may not recover; start again with a later agent.scp_start_step (after goal_rep_std has risen "
-                      "near 1) or a lower agent.scp_lr", file=sys.stderr)
+                      f"near 1) or a lower {'agent.fast_scp_lr' if name == 'fast' else 'agent.scp_lr'}",
+                      file=sys.stderr)
 
     def evaluate(self) -> str:  # pretraining has no learning-curve evaluation (eval-pretrain scores a run)
         return ""
