@@ -33,9 +33,9 @@ import torch
 
 from data_tools.collect import CollectConfig, collect
 from vision_mscp.agents import MSCPAgent
-from vision_mscp.agents.mscp import cpu_has_native_bf16
 from vision_mscp.config import load_config
 from vision_mscp.data import GoalSampler, open_dataset
+from vision_mscp.runtime import cpu_has_native_bf16
 from vision_mscp.training.pretrain import pretrain
 
 PEER = {("impala_small", 256): 0.24, ("impala_small", 64): 1.16, ("impala", 256): 0.21, ("impala", 64): 0.97}

@@ -9,9 +9,16 @@ import pytest
 import torch
 import yaml
 
+import vision_mscp.runtime as runtime_module
 from vision_mscp.config import RunConfig, config_to_dict, load_config, parse_override, save_config
 from vision_mscp.errors import UserError
-from vision_mscp.runtime import resolve_device, seed_everything
+from vision_mscp.runtime import (
+    cpu_has_native_bf16,
+    cpu_model,
+    machine_summary,
+    resolve_device,
+    seed_everything,
+)
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 
@@ -196,3 +203,15 @@ def test_seed_everything_makes_torch_draws_repeat():
 def test_frame_symmetries_are_refused_on_state_observations():
     with pytest.raises(UserError, match=r"data\.augment=d4 turns frames: it needs data\.observations=frames"):
         load_config(None, ["data.augment=d4", "data.observations=state"])
+
+
+@pytest.mark.parametrize(("flags", "native"), [("fpu sse avx2", False), ("fpu avx512f avx512_bf16", True),
+                                                ("fpu amx_bf16 amx_tile", True)])
+def test_the_machine_summary_reads_the_cpu_model_and_its_bf16_from_cpuinfo(monkeypatch, flags, native):
+    info = f"processor\t: 0\nmodel name\t: AMD EPYC 9999 Test\nflags\t\t: {flags}\n\nprocessor\t: 1\n"
+    monkeypatch.setattr(runtime_module, "read_cpuinfo", lambda: info)
+    assert cpu_model() == "AMD EPYC 9999 Test"
+    assert cpu_has_native_bf16() is native
+    summary = machine_summary()
+    assert summary.startswith("AMD EPYC 9999 Test, ")
+    assert ("no native bf16" in summary) is not native and f"torch {torch.__version__}" in summary

@@ -344,6 +344,19 @@ def test_resume_skips_finished_resumes_checkpoints_and_restarts_partial_runs(tmp
     assert len(records["sessions"]) == 3
 
 
+def test_each_run_of_the_command_records_its_machine_and_the_report_names_them(tmp_path, monkeypatch):
+    import vision_mscp.experiments.runner as runner_module
+
+    path, out = write_experiment(tmp_path), tmp_path / "out"
+    for machine, seeds in (("CPU A, 2 cores", [0]), ("CPU B, 2 cores", [0, 1]), ("CPU A, 2 cores", [0, 1])):
+        monkeypatch.setattr(runner_module, "machine_summary", lambda m=machine: m)
+        assert run_experiment(load_experiment(path), out, seeds, runner=FakeRunner(), cores=2, progress=False) == 0
+    records = json.loads((out / "jobs.json").read_text())
+    assert [s["machine"] for s in records["sessions"]] == ["CPU A, 2 cores", "CPU B, 2 cores", "CPU A, 2 cores"]
+    write_report(load_experiment(path), out)
+    assert "Machines: CPU A, 2 cores; CPU B, 2 cores." in (out / "results.md").read_text()  # each once, in order
+
+
 def test_failed_dependency_skips_dependents_and_exits_non_zero(tmp_path, capsys):
     exp = load_experiment(write_experiment(tmp_path))
     fake = FakeRunner(fail={"pretrain/seed_0"}, no_output={"online/online_only/seed_1"})

@@ -1,11 +1,16 @@
-"""Where and how a run computes: the torch device a ``train.device`` name means, and the global seeds.
+"""Where and how a run computes: the torch device a ``train.device`` name means, the machine, and the global seeds.
 
 torch is imported inside the functions: the config and data layers import this module without it.
 """
 
 from __future__ import annotations
 
+import os
+import platform
 import random
+import sys
+from importlib import metadata
+from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -42,6 +47,52 @@ def resolve_device(name: str = "auto") -> torch.device:
     if dev.index is not None and dev.index >= torch.cuda.device_count():
         raise UserError(f"train.device: {name} requested but only {torch.cuda.device_count()} CUDA device(s) exist")
     return dev
+
+
+def read_cpuinfo() -> str:
+    """The text of ``/proc/cpuinfo`` ("" where there is none: not Linux)."""
+    try:
+        return Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return ""
+
+
+def cpu_has_native_bf16() -> bool:
+    """True where the CPU computes bf16 natively (AVX512-BF16 or AMX), so bf16 autocast is faster."""
+    flags = read_cpuinfo()
+    return "avx512_bf16" in flags or "amx_bf16" in flags
+
+
+def cpu_model() -> str:
+    """The CPU's model name as the OS reports it (``/proc/cpuinfo``), else what ``platform`` knows."""
+    for line in read_cpuinfo().splitlines():
+        key, _, value = line.partition(":")
+        if key.strip() == "model name" and value.strip():
+            return value.strip()
+    return platform.processor() or platform.machine() or "unknown CPU"
+
+
+def usable_cores() -> int:
+    """The cores this process may run on (its affinity mask on Linux, else the CPU count)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
+
+
+def machine_summary() -> str:
+    """One line naming the machine a run computed on: CPU model, usable cores, native bf16, torch, Python.
+
+    Experiments record it a session, so a table's figures say which machine made them (timings and bf16
+    rounding differ between machines)."""
+    cores = usable_cores()
+    try:
+        torch_version = metadata.version("torch")
+    except metadata.PackageNotFoundError:
+        torch_version = "not installed"
+    bf16 = "native bf16" if cpu_has_native_bf16() else "no native bf16"
+    return (f"{cpu_model()}, {cores} core{'s' if cores != 1 else ''}, {bf16}, torch {torch_version}, "
+            f"Python {sys.version.split()[0]}")
 
 
 def seed_everything(seed: int) -> None:

@@ -24,7 +24,6 @@ import copy
 import functools
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -46,19 +45,10 @@ from vision_mscp.nets.heads import (
     length_normalize,
     mixture_component,
 )
-from vision_mscp.runtime import resolve_device
+from vision_mscp.runtime import cpu_has_native_bf16, resolve_device
 
 
 @functools.lru_cache(maxsize=1)
-def cpu_has_native_bf16() -> bool:
-    """True where the CPU computes bf16 natively (AVX512-BF16 or AMX), so bf16 autocast is faster."""
-    try:
-        flags = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return False
-    return "avx512_bf16" in flags or "amx_bf16" in flags
-
-
 
 class Planner(nn.Module):
     """A k-step state-centric planner pi^(k)(latent | s, g): encoder of [g ; s], then a Gaussian head

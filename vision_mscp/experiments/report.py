@@ -432,9 +432,11 @@ def _timing_text(out: Path) -> str:
     for j in jobs.values():
         states[j.get("state", "?")] = states.get(j.get("state", "?"), 0) + 1
     counts = ", ".join(f"{v} {k}" for k, v in sorted(states.items()))
+    machines = list(dict.fromkeys(s["machine"] for s in rec["sessions"] if s.get("machine")))
+    on = f" Machine{'s' if len(machines) > 1 else ''}: {'; '.join(machines)}." if machines else ""
     return (f"Jobs: {counts}. Runner wall time {wall_s / 3600:.2f} h over {len(rec['sessions'])} run(s) of the command "
             f"(jobs parallel: {', '.join(str(s.get('jobs')) for s in rec['sessions'])}); "
-            f"sum of job times {job_s / 3600:.2f} h (see {JOBS_FILE}).")
+            f"sum of job times {job_s / 3600:.2f} h (see {JOBS_FILE}).{on}")
 
 
 def write_report(exp: Experiment, out: Path, expected: Sequence[Job] = ()) -> list[Path]:

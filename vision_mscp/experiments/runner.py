@@ -51,6 +51,7 @@ from vision_mscp.experiments.spec import (
     first_difference,
     plan_jobs,
 )
+from vision_mscp.runtime import machine_summary, usable_cores
 from vision_mscp.training.checkpoint import latest_checkpoint
 
 # ----------------------------------------------------------------------------- the experiment folder
@@ -282,13 +283,6 @@ class _Terminated(Exception):
     """SIGTERM reached the runner."""
 
 
-def _cores() -> int:
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # not Linux
-        return os.cpu_count() or 1
-
-
 def job_environment(threads: int, base: dict[str, str] | None = None) -> dict[str, str]:
     """The children's environment: ``threads`` OpenMP/MKL threads each (torch reads them at start-up)."""
     env = dict(os.environ if base is None else base)
@@ -327,8 +321,9 @@ class _Schedule:
         self.max_parallel, self.echo, self.on_finished = max_parallel, echo, on_finished
         self.by_name = {j.name: j for j in jobs}
         self.records = _load_records(out)
-        # jobs.json keeps one entry a run_jobs call under "sessions": its times and --jobs
-        self.call: dict[str, Any] = {"started": _now(), "ended": None, "seconds": 0.0, "jobs": max_parallel}
+        # jobs.json keeps one entry a run_jobs call under "sessions": its times, --jobs and the machine
+        self.call: dict[str, Any] = {"started": _now(), "ended": None, "seconds": 0.0, "jobs": max_parallel,
+                                     "machine": machine_summary()}
         self.records["sessions"].append(self.call)
         self.t_call = time.perf_counter()
         self.state: dict[str, str] = {}
@@ -492,7 +487,7 @@ def run_jobs(
     """
     out = Path(out)
     runner = runner or SubprocessRunner()
-    cores = cores or _cores()
+    cores = cores or usable_cores()
     max_parallel = max(1, max_parallel or cores)
     env = job_environment(max(1, cores // max_parallel))
     schedule = _Schedule(jobs, out, runner, env, max_parallel, echo or (lambda s: tqdm.write(s)), on_finished)
