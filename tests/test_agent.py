@@ -295,6 +295,20 @@ def test_scp_rates_set_each_planners_adam_rate_and_leave_the_value_at_lr(rates, 
             AgentConfig(**{key: -1.0}).validate()
 
 
+def test_planners_held_back_warm_up_from_their_own_first_step():
+    batch, _, _ = chain_batch(one_hot)
+    agent = state_agent(lr=1e-3, lr_warmup_steps=4, scp_start_step=6)
+    rates = []
+    for _ in range(10):
+        agent.pretrain_update(batch)
+        rates.append((agent.optimizers["value"].param_groups[0]["lr"],
+                      agent.optimizers["slow_scp"].param_groups[0]["lr"]))
+    assert [v for v, _ in rates] == pytest.approx([1e-3 * f for f in (0.25, 0.5, 0.75, 1, 1, 1, 1, 1, 1, 1)])
+    # the SCPs first step at update 6, at a quarter of their rate, and reach it at update 9 (before 6: untouched)
+    assert [s for _, s in rates[6:]] == pytest.approx([1e-3 * f for f in (0.25, 0.5, 0.75, 1.0)])
+    assert agent.optimizers["slow_scp"].state_dict()["state"][0]["step"] == 4
+
+
 def test_lr_warmup_raises_every_rate_linearly_then_holds_it_and_the_first_step_is_smaller():
     batch, _, _ = chain_batch(one_hot)
     warm, cold = state_agent(lr=1e-3, scp_lr=1e-4, lr_warmup_steps=4), state_agent(lr=1e-3, scp_lr=1e-4)

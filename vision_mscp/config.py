@@ -188,8 +188,8 @@ class AgentConfig:
     Not in the paper: on the CPU recipe the fast SCP's encoder went constant at 1e-3 while the slow SCP did best
     there (docs/benchmarks.md, "A rate for each planner")."""
     lr_warmup_steps: int = 0
-    """Pretraining, not in the paper: every network's Adam rate rises linearly from 0 to its value over the first N
-    gradient steps (0: the full rate from the first step, as the paper)."""
+    """Pretraining, not in the paper: every network's Adam rate rises linearly from 0 to its value over its first N
+    gradient steps, the SCPs' counted from ``scp_start_step`` (0: the full rate from the first step, as the paper)."""
     scp_update_every: int = 1
     """Pretraining: the SCP losses (Eq. 6) on every k-th gradient step only, the value's (Eq. 5) on every step.
     1 is Algorithm 3; CPU configs use k > 1, as the two SCPs cost most of a step and need fewer updates."""

@@ -216,6 +216,15 @@ class MSCPAgent(GuardedOptimizers, nn.Module):
             return self.cfg.fast_scp_lr
         return self.cfg.scp_lr if group in SCP_GROUPS and self.cfg.scp_lr > 0 else self.cfg.lr
 
+    def warmup_factor(self, group: str) -> float:
+        """The share of its rate a parameter group steps at in pretraining update ``num_updates``: it rises
+        linearly over ``agent.lr_warmup_steps`` steps counted from the group's first update, which for the
+        SCPs is ``agent.scp_start_step``, so planners held back still start gently (1.0 without a warm-up)."""
+        if not self.cfg.lr_warmup_steps:
+            return 1.0
+        first = self.cfg.scp_start_step if group in SCP_GROUPS else 0
+        return min(1.0, max(self.num_updates - first + 1, 1) / self.cfg.lr_warmup_steps)
+
     @classmethod
     def from_config(
         cls, cfg: RunConfig, obs_shape: Sequence[int], device: str | torch.device | None = None
@@ -558,10 +567,9 @@ class MSCPAgent(GuardedOptimizers, nn.Module):
             return out
 
         self._clip_gradients(groups, out)
-        warmup = min(1.0, (self.num_updates + 1) / self.cfg.lr_warmup_steps) if self.cfg.lr_warmup_steps else 1.0
         for k in groups:
             for group in self.optimizers[k].param_groups:
-                group["lr"] = warmup * self.learning_rate(k)  # agent.lr_warmup_steps
+                group["lr"] = self.warmup_factor(k) * self.learning_rate(k)  # agent.lr_warmup_steps
             self.optimizers[k].step()
         polyak_update(self.target_value_net, self.value_net, self.cfg.target_update_rate)  # Alg. 3, line 8
         self.nonfinite_streak = 0
