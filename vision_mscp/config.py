@@ -186,7 +186,7 @@ class AgentConfig:
     fast_scp_lr: float = 0.0
     """Adam learning rate of the fast SCP alone, pretraining and online; 0: the slow SCP's (``scp_lr``, else ``lr``).
     Not in the paper: on the CPU recipe the fast SCP's encoder went constant at 1e-3 while the slow SCP did best
-    there (docs/benchmarks.md, "A rate for each planner")."""
+    there (docs/benchmarks.md, "Planners held back")."""
     lr_warmup_steps: int = 0
     """Pretraining, not in the paper: every network's Adam rate rises linearly from 0 to its value over its first N
     gradient steps, the SCPs' counted from ``scp_start_step`` (0: the full rate from the first step, as the paper)."""
