@@ -14,6 +14,7 @@ import torch
 from scipy.stats import spearmanr
 
 from vision_mscp.agents import MSCPAgent, NonFiniteLossError
+from vision_mscp.agents.mscp import Planner
 from vision_mscp.config import AgentConfig, NetworkConfig, load_config
 from vision_mscp.errors import UserError
 
@@ -242,6 +243,7 @@ def test_the_planners_feature_spread_is_the_encoders_std_over_the_batch():
     """slow_feature_std: 0 where the encoder gives every (g, s) the same features (a collapsed planner)."""
     batch, _, _ = chain_batch(one_hot)
     agent = state_agent()
+    assert isinstance(agent.slow_scp, Planner) and isinstance(agent.fast_scp, Planner)  # the class, not a wrapper
     out = agent.pretrain_update(batch)
     tb = agent.batch_to_torch(batch)
     with torch.no_grad():

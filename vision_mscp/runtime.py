@@ -5,6 +5,7 @@ torch is imported inside the functions: the config and data layers import this m
 
 from __future__ import annotations
 
+import functools
 import os
 import platform
 import random
@@ -49,8 +50,9 @@ def resolve_device(name: str = "auto") -> torch.device:
     return dev
 
 
+@functools.lru_cache(maxsize=1)
 def read_cpuinfo() -> str:
-    """The text of ``/proc/cpuinfo`` ("" where there is none: not Linux)."""
+    """The text of ``/proc/cpuinfo`` ("" where there is none: not Linux), read once a process."""
     try:
         return Path("/proc/cpuinfo").read_text()
     except OSError:

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import contextlib
 import copy
-import functools
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -47,8 +46,6 @@ from vision_mscp.nets.heads import (
 )
 from vision_mscp.runtime import cpu_has_native_bf16, resolve_device
 
-
-@functools.lru_cache(maxsize=1)
 
 class Planner(nn.Module):
     """A k-step state-centric planner pi^(k)(latent | s, g): encoder of [g ; s], then a Gaussian head
