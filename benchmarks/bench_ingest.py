@@ -45,9 +45,10 @@ from synthetic import smooth_frames, write_video  # noqa: E402
 
 import data_tools.ingest as ingest_mod  # noqa: E402
 from data_tools.frames import process_frame  # noqa: E402
-from data_tools.ingest import available_cpus, ingest  # noqa: E402
+from data_tools.ingest import ingest  # noqa: E402
 from data_tools.readers import decode_source  # noqa: E402
 from data_tools.sources import DecodeOptions, Source  # noqa: E402
+from vision_mscp.runtime import available_cpus  # noqa: E402
 
 
 def decode_only(paths: list[Path]) -> int:

@@ -31,13 +31,14 @@ import numpy as np
 import torch
 
 from data_tools.collect import CollectConfig, collect
-from vision_mscp.agents.mscp import MSCPAgent, cpu_has_native_bf16
+from vision_mscp.agents.mscp import MSCPAgent
 from vision_mscp.agents.online import ActionSpec, OnlineMSCP
 from vision_mscp.agents.presets import method_spec
 from vision_mscp.config import config_to_dict, deep_merge, load_config
 from vision_mscp.config_files import read_yaml
 from vision_mscp.data import GoalSampler, open_dataset
 from vision_mscp.data.latent_replay import LatentReplay
+from vision_mscp.runtime import cpu_has_native_bf16
 from vision_mscp.training.online import build_online_config, online
 from vision_mscp.training.pretrain import pretrain
 

@@ -29,6 +29,7 @@ from vision_mscp.atomic import make_temp_dir_beside
 from vision_mscp.data import DatasetWriter, PassiveDataset, open_dataset
 from vision_mscp.data.checks import check_replaceable_dataset
 from vision_mscp.errors import UserError
+from vision_mscp.runtime import available_cpus
 
 
 @dataclass
@@ -79,14 +80,6 @@ class IngestSummary:
             "seconds": round(self.seconds, 3),
             "frames_per_second": round(self.frames_per_second, 1),
         }
-
-
-def available_cpus() -> int:
-    """CPUs this process may run on (its affinity mask where the OS has one)."""
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except AttributeError:  # not on Linux
-        return max(1, os.cpu_count() or 1)
 
 
 def decoder_threads(workers: int, cpus: int) -> int:

@@ -74,12 +74,12 @@ def cpu_model() -> str:
     return platform.processor() or platform.machine() or "unknown CPU"
 
 
-def usable_cores() -> int:
-    """The cores this process may run on (its affinity mask on Linux, else the CPU count)."""
+def available_cpus() -> int:
+    """CPUs this process may run on (its affinity mask where the OS has one)."""
     try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # not Linux
-        return os.cpu_count() or 1
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on Linux
+        return max(1, os.cpu_count() or 1)
 
 
 def machine_summary() -> str:
@@ -87,7 +87,7 @@ def machine_summary() -> str:
 
     Experiments record it a session, so a table's figures say which machine made them (timings and bf16
     rounding differ between machines)."""
-    cores = usable_cores()
+    cores = available_cpus()
     try:
         torch_version = metadata.version("torch")
     except metadata.PackageNotFoundError:

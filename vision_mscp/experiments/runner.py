@@ -51,7 +51,7 @@ from vision_mscp.experiments.spec import (
     first_difference,
     plan_jobs,
 )
-from vision_mscp.runtime import machine_summary, usable_cores
+from vision_mscp.runtime import available_cpus, machine_summary
 from vision_mscp.training.checkpoint import latest_checkpoint
 
 # ----------------------------------------------------------------------------- the experiment folder
@@ -487,7 +487,7 @@ def run_jobs(
     """
     out = Path(out)
     runner = runner or SubprocessRunner()
-    cores = cores or usable_cores()
+    cores = cores or available_cpus()
     max_parallel = max(1, max_parallel or cores)
     env = job_environment(max(1, cores // max_parallel))
     schedule = _Schedule(jobs, out, runner, env, max_parallel, echo or (lambda s: tqdm.write(s)), on_finished)
