@@ -264,6 +264,44 @@ def test_the_planners_feature_spread_is_the_encoders_std_over_the_batch():
     assert features.std(dim=0).mean().item() == pytest.approx(out["slow_feature_std"], rel=1e-4)
 
 
+@pytest.mark.parametrize("pixels", [False, True])
+def test_scp_batch_norm_is_in_both_planners_only_and_its_statistics_travel_with_the_weights(pixels):
+    """network.scp_batch_norm: the planners' encoders learn batch statistics; acting uses the running ones."""
+    if pixels:
+        batch, _, _ = chain_batch(render)
+        net = NetworkConfig(pixel_encoder="impala_small", encoder_proj_dim=32, value_hidden_dims=(64, 64),
+                            scp_hidden_dims=(32,), latent_dim=10, scp_batch_norm=True)
+        shape = (SIZE, SIZE, 3)
+    else:
+        batch, _, _ = chain_batch(one_hot)
+        net = NetworkConfig(goal_rep_mlp_dims=(64,), value_hidden_dims=(64, 64), scp_hidden_dims=(32,), latent_dim=4,
+                            mlp_encoder_dims=(16,), scp_batch_norm=True)
+        shape = (N,)
+    agent = MSCPAgent(shape, net, AgentConfig(lr=1e-3, slow_horizon=H), seed=0)
+
+    def norms(module: torch.nn.Module) -> list[torch.nn.BatchNorm1d]:
+        return [m for m in module.modules() if isinstance(m, torch.nn.BatchNorm1d)]
+
+    assert len(norms(agent.slow_scp.encoder)) == len(norms(agent.fast_scp.encoder)) == 1
+    assert not norms(agent.value_net) and not norms(agent.slow_scp.head)
+    bn = norms(agent.slow_scp.encoder)[0]
+    before = bn.running_mean.clone()
+    out = agent.pretrain_update(batch)
+    assert out["slow_feature_std"] > 0.5  # standardised pre-activations: the features vary with (g, s)
+    assert not torch.equal(bn.running_mean, before) and int(bn.num_batches_tracked) == 1
+    agent.eval()
+    tb = agent.batch_to_torch(batch)
+    one = agent.plan(tb.observations[:1], tb.planner_goals[:1])  # one state at a time, as when acting
+    torch.testing.assert_close(agent.plan(tb.observations[:3], tb.planner_goals[:3])[:1], one)
+    twin = MSCPAgent(shape, net, AgentConfig(lr=1e-3, slow_horizon=H), seed=1)
+    buf = io.BytesIO()  # through torch.save, as a model file would
+    torch.save(agent.state_dict(), buf)
+    buf.seek(0)
+    twin.load_state_dict(torch.load(buf, weights_only=True))
+    twin.eval()
+    torch.testing.assert_close(twin.plan(tb.observations[:1], tb.planner_goals[:1]), one)
+
+
 @pytest.mark.parametrize("rates, expected", [
     ({"scp_lr": 1e-4}, (1e-3, 1e-4, 1e-4)),
     ({"fast_scp_lr": 1e-4}, (1e-3, 1e-3, 1e-4)),

@@ -16,6 +16,7 @@ from vision_mscp.nets import (
     ImpalaCNN,
     MixtureSCP,
     MLPEncoder,
+    ProjectedEncoder,
     ResidualBlock,
     TanhGaussianPolicy,
     ValueEnsemble,
@@ -129,6 +130,42 @@ def test_mlp_encoder_identity_without_hidden_dims_and_layernorm_with():
     y = enc(x)
     assert enc.out_dim == 16
     torch.testing.assert_close(y.mean(-1), torch.zeros(3), atol=1e-5, rtol=0)  # LayerNorm output
+
+
+class PatternTrunk(torch.nn.Module):
+    """A trunk whose features are one large input-independent pattern plus a small part that varies with x[:, 0]."""
+
+    def __init__(self, dim: int = 64, scale: float = 100.0):
+        super().__init__()
+        self.out_dim = dim
+        self.register_buffer("pattern", scale * torch.rand(dim))
+        self.register_buffer("direction", torch.randn(dim))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.pattern + x[:, :1] * self.direction
+
+
+def test_batch_norm_keeps_what_varies_between_inputs_that_a_large_pattern_hides_from_layer_norm():
+    """network.scp_batch_norm: the pattern that made planners predict one latent everywhere is subtracted."""
+    x = torch.randn(128, 3)
+    plain, normed = ProjectedEncoder(PatternTrunk(), 32), ProjectedEncoder(PatternTrunk(), 32, batch_norm=True)
+    normed.trunk.load_state_dict(plain.trunk.state_dict())
+    assert [type(m).__name__ for m in normed.proj] == ["Linear", "BatchNorm1d", "GELU", "LayerNorm"]
+    assert [type(m).__name__ for m in plain.proj] == ["Linear", "GELU", "LayerNorm"]
+    spread_plain = plain(x).std(dim=0).mean().item()
+    spread_normed = normed(x).std(dim=0).mean().item()
+    assert spread_plain < 0.05 < 0.5 < spread_normed
+    normed.eval()  # acting: running statistics, one input at a time
+    one = normed(x[:1])
+    assert one.shape == (1, 32) and torch.isfinite(one).all()
+    torch.testing.assert_close(normed(x[:2])[:1], one)  # no longer depends on the rest of the batch
+
+
+def test_mlp_encoder_batch_norm_sits_before_each_gelu():
+    enc = MLPEncoder(5, (16, 8), batch_norm=True)
+    assert [type(m).__name__ for m in enc.net] == ["Linear", "BatchNorm1d", "GELU", "LayerNorm"] * 2
+    assert enc(torch.randn(4, 5)).shape == (4, 8)
+    assert not any(isinstance(m, torch.nn.BatchNorm1d) for m in make_encoder((5,), mlp_dims=(16,)).modules())
 
 
 @pytest.mark.parametrize("obs_shape", [(16, 16, 3), (7,)])

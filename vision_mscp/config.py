@@ -128,6 +128,14 @@ class NetworkConfig:
     """Gaussians in each SCP's head. 1 is the paper's single Gaussian; more (not in the paper) make a mixture
     fitted by Eq. 6's weighted likelihood, which keeps apart two routes the recordings take equally often where
     one Gaussian's mean falls between them; acting takes the most probable component (docs/algorithm.md)."""
+    scp_batch_norm: bool = False
+    """Not in the paper: the SCPs' encoders standardise each pre-activation of their dense layers over the batch
+    (Linear -> BatchNorm -> GELU -> LayerNorm; running statistics when acting). Without it a planner's CNN can grow one
+    input-independent pattern that outweighs what varies with (g, s): the LayerNorm after it then divides that
+    variation, and its gradient, by the pattern's size, and the planner predicts one latent everywhere
+    (``slow_feature_std`` near 0; docs/benchmarks.md, "Planners whose encoder went constant"). The batch statistics
+    subtract any such pattern; ``*_feature_std`` then stays near 1 by construction. With several processes each keeps
+    its own running statistics, and rank 0's are saved. False is the references' network."""
     policy_hidden_dims: tuple[int, ...] = (512, 512, 512)
     """Hidden sizes of the low-level policy MLP (online phase)."""
     log_std_min: float = -5.0

@@ -236,7 +236,8 @@ class MSCPAgent(GuardedOptimizers, nn.Module):
 
     # ------------------------------------------------------------------ construction
 
-    def role_encoder(self, num_inputs: int, proj_dim: int, mlp_dims: Sequence[int], full_state: bool = False) -> nn.Module:
+    def role_encoder(self, num_inputs: int, proj_dim: int, mlp_dims: Sequence[int], full_state: bool = False,
+                     batch_norm: bool = False) -> nn.Module:
         """A fresh encoder of ``num_inputs`` observations concatenated, as this agent's roles have (the network
         config's CNN or MLP, crop and pool). On state vectors the value's, phi's and the planners' encoders
         see the first ``network.value_state_dims`` entries of each state; ``full_state`` (the policy's) all of them."""
@@ -244,7 +245,7 @@ class MSCPAgent(GuardedOptimizers, nn.Module):
         return make_encoder(
             self.obs_shape, num_inputs=num_inputs, pixel_encoder=n.pixel_encoder, proj_dim=proj_dim,
             mlp_dims=mlp_dims, input_pool=n.frame_pool, input_crop=n.frame_crop,
-            state_keep_dims=0 if full_state else n.value_state_dims,
+            state_keep_dims=0 if full_state else n.value_state_dims, batch_norm=batch_norm,
         )
 
     def _build_value(self) -> GoalConditionedValue:
@@ -262,7 +263,8 @@ class MSCPAgent(GuardedOptimizers, nn.Module):
         n = self.net_cfg
         # One encoder of [g ; s] per planner (OGBench HIQL's high actor); the concatenation
         # already shows s, and a second CNN per planner would double its cost on CPU.
-        enc = self.role_encoder(2, n.encoder_proj_dim, n.mlp_encoder_dims)
+        # network.scp_batch_norm, not in the paper: batch statistics keep the features varying with (g, s)
+        enc = self.role_encoder(2, n.encoder_proj_dim, n.mlp_encoder_dims, batch_norm=n.scp_batch_norm)
         if n.scp_components > 1:
             head = MixtureSCP(enc.out_dim, n.latent_dim, n.scp_hidden_dims, n.log_std_min, n.log_std_max,
                               n.scp_components)

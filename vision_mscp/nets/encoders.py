@@ -136,12 +136,13 @@ class ImpalaCNN(nn.Module):
         return x.flatten(1)
 
 
-def mlp_layers(in_dim: int, hidden_dims: Sequence[int], layer_norm: bool) -> tuple[list[nn.Module], int]:
-    """Linear -> GELU (-> LayerNorm) for each hidden size; returns the layers and the output width."""
+def mlp_layers(in_dim: int, hidden_dims: Sequence[int], layer_norm: bool,
+               batch_norm: bool = False) -> tuple[list[nn.Module], int]:
+    """Linear (-> BatchNorm) -> GELU (-> LayerNorm) for each hidden size; returns the layers and the output width."""
     layers: list[nn.Module] = []
     d = in_dim
     for h in hidden_dims:
-        layers += [nn.Linear(d, h), nn.GELU()]
+        layers += [nn.Linear(d, h), *([nn.BatchNorm1d(h)] if batch_norm else []), nn.GELU()]
         if layer_norm:
             layers.append(nn.LayerNorm(h))
         d = h
@@ -168,17 +169,18 @@ class StateFeatures(nn.Module):
 
 
 class MLPEncoder(nn.Module):
-    """An encoder for state vectors: :class:`StateFeatures`, then Linear -> GELU -> LayerNorm per hidden size.
+    """An encoder for state vectors: :class:`StateFeatures`, then Linear -> GELU -> LayerNorm per hidden size
+    (with ``batch_norm``, Linear -> BatchNorm -> GELU -> LayerNorm).
 
     With no hidden sizes and every entry kept it is the identity (``out_dim`` = ``in_dim``), which is what
     the state-based references do for the value's state input and the planners.
     """
 
     def __init__(self, in_dim: int, hidden_dims: Sequence[int] = (512, 512), layer_norm: bool = True,
-                 features: StateFeatures | None = None):
+                 features: StateFeatures | None = None, batch_norm: bool = False):
         super().__init__()
         self.features = features if features is not None else StateFeatures(in_dim)
-        layers, self.out_dim = mlp_layers(self.features.out_dim, hidden_dims, layer_norm)
+        layers, self.out_dim = mlp_layers(self.features.out_dim, hidden_dims, layer_norm, batch_norm)
         self.net = nn.Sequential(*layers)
         self.in_dim = in_dim
         init_weights(self.net)
@@ -191,13 +193,16 @@ class ProjectedEncoder(nn.Module):
     """A trunk (CNN) followed by Linear -> GELU -> LayerNorm to ``proj_dim`` features.
 
     The references put a 512-wide dense layer after the IMPALA flatten for every encoder except
-    the goal representation (which maps the flatten straight to the latent).
+    the goal representation (which maps the flatten straight to the latent). With ``batch_norm`` (not in the
+    references) the dense layer's pre-activations are standardised over the batch first, Linear -> BatchNorm ->
+    GELU -> LayerNorm, so no input-independent pattern of the trunk's can outweigh what varies between inputs.
     """
 
-    def __init__(self, trunk: nn.Module, proj_dim: int):
+    def __init__(self, trunk: nn.Module, proj_dim: int, batch_norm: bool = False):
         super().__init__()
         self.trunk = trunk
-        self.proj = nn.Sequential(nn.Linear(trunk.out_dim, proj_dim), nn.GELU(), nn.LayerNorm(proj_dim))
+        norm = [nn.BatchNorm1d(proj_dim)] if batch_norm else []
+        self.proj = nn.Sequential(nn.Linear(trunk.out_dim, proj_dim), *norm, nn.GELU(), nn.LayerNorm(proj_dim))
         self.out_dim = proj_dim
         init_weights(self.proj)
 
@@ -215,6 +220,7 @@ def make_encoder(
     input_pool: int = 1,
     input_crop: int = 0,
     state_keep_dims: int = 0,
+    batch_norm: bool = False,
 ) -> nn.Module:
     """Build one role's encoder for ``num_inputs`` observations concatenated on the last axis.
 
@@ -227,6 +233,8 @@ def make_encoder(
         input_pool: average-pool frames by this factor before the CNN (frames only; 1 = none).
         input_crop: keep the central c x c pixels before the CNN (frames only; 0 = whole frame).
         state_keep_dims: state vectors only, the entries of each kept (:class:`StateFeatures`; 0 = all).
+        batch_norm: BatchNorm before each dense layer's GELU (:class:`ProjectedEncoder`, :class:`MLPEncoder`;
+            ``network.scp_batch_norm``); nothing where the encoder has no dense layer.
 
     The result has an ``out_dim`` attribute.
     """
@@ -236,8 +244,8 @@ def make_encoder(
         h, w, c = obs_shape
         trunk = ImpalaCNN(c * num_inputs, (h, w), **IMPALA_VARIANTS[pixel_encoder], input_pool=input_pool,
                          input_crop=input_crop)
-        return ProjectedEncoder(trunk, proj_dim) if proj_dim > 0 else trunk
+        return ProjectedEncoder(trunk, proj_dim, batch_norm) if proj_dim > 0 else trunk
     if len(obs_shape) == 1:
         features = StateFeatures(obs_shape[0], num_inputs, state_keep_dims)
-        return MLPEncoder(obs_shape[0] * num_inputs, mlp_dims, features=features)
+        return MLPEncoder(obs_shape[0] * num_inputs, mlp_dims, features=features, batch_norm=batch_norm)
     raise ValueError(f"observations must be (H, W, C) frames or (D,) vectors, got shape {tuple(obs_shape)}")
