@@ -54,3 +54,26 @@ def test_fresh_planners_start_from_a_new_initialisation_and_continued_ones_from_
         load_pretrained(path)[0].slow_scp.state_dict().values(), before.slow_scp.state_dict().values(),
         strict=True)) for name, path in (("fresh", fresh), ("own", own))}
     assert drift["own"] < drift["fresh"]  # one step from the run's planner, against a new draw of every weight
+
+
+def test_planner_layers_reads_each_layer_and_its_output_spread_is_the_feature_std(run):
+    """benchmarks/planner_layers.py: the encoder's output row is what pretraining logs as *_feature_std."""
+    layers = load_benchmark("planner_layers")
+    figures = layers.layer_figures(run, batch=16)
+    agent, cfg = load_pretrained(run)
+    from vision_mscp.data import open_dataset
+    from vision_mscp.data.sampler import passive_goal_sampler
+    from vision_mscp.training.pretrain import training_observations
+
+    ds = open_dataset(cfg.data.path)
+    sampler = passive_goal_sampler(training_observations(ds, cfg.data.observations), ds.episodes, cfg, seed=0)
+    tb = agent.batch_to_torch(sampler.sample(16, ks=agent.target_offsets))
+    t = agent.scp_targets(tb)
+    for name in ("slow", "fast"):
+        rows = figures[name]
+        assert [r["layer"] for r in rows] == ["CNN output", "proj.0 (pre-activation)", "output"]
+        _, _, _, _, spread = getattr(agent, f"{name}_scp").awr_loss(
+            agent.pair_input(tb.planner_goals, tb.observations), t[f"z_{name}"], t[f"adv_{name}"], 1.0, 100.0)
+        assert rows[-1]["spread"] == pytest.approx(float(spread), rel=1e-4)
+        assert rows[-1]["across"] == pytest.approx(1.0, abs=0.05)  # a LayerNorm's rows
+        assert rows[0]["mean"] >= 0  # after the CNN's ReLU
