@@ -5,8 +5,9 @@
 For the slow and the fast SCP of a pretraining run (its ``model.pt``, or with ``--step`` its checkpoint of that
 step) it encodes a batch of the run's own sampler and prints, for the CNN's output (frames only), each dense
 layer's pre-activations and the encoder's output: the mean over the batch and features, the spread over the
-batch (per feature, then averaged) and the spread across features (per row, then averaged). The output's spread is metrics.csv's ``*_feature_std``. A collapsed
-planner shows a large mean beside a small spread before its LayerNorm, and a tiny spread after it
+batch (per feature, then averaged) and the spread across features (per row, then averaged). The output's
+spread over the batch is metrics.csv's ``*_feature_std``. A collapsed planner shows a spread across features
+far above the spread over the batch before its LayerNorm, and a tiny spread over the batch after it
 (docs/benchmarks.md, "Why a planner's encoder goes constant, and batch statistics"). One thread, fp32.
 """
 
@@ -28,8 +29,8 @@ PLANNERS = ("slow", "fast")
 
 
 def spreads(y: torch.Tensor) -> dict[str, float]:
-    """Mean; spread over the batch (per feature, averaged); spread across features (per row, averaged: what a
-    LayerNorm after the layer divides each row by)."""
+    """Mean; spread over the batch (per feature, averaged); spread across features (per row, averaged: where a
+    pattern common to every row dominates it, a LayerNorm downstream divides what varies between rows by it)."""
     y = y.flatten(1)
     return {"mean": float(y.mean()), "spread": float(y.std(dim=0).mean()), "across": float(y.std(dim=1).mean())}
 
@@ -55,7 +56,7 @@ def layer_figures(run: Path, step: int | None = None, batch: int = 256, seed: in
         finally:
             for h in hooks:
                 h.remove()
-        rows = [{"layer": ("CNN output" if "trunk" == label else f"{label} (pre-activation)"),
+        rows = [{"layer": ("CNN output" if label == "trunk" else f"{label} (pre-activation)"),
                  **spreads(y)} for label, y in seen]
         rows.append({"layer": "output", **spreads(features)})
         out[name] = rows
