@@ -43,13 +43,14 @@ def _episode(n: int = 12, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     return frames, rng.uniform(-0.9, 0.9, size=(n, 2)).astype(np.float32)
 
 
-def _full_batch(frames: np.ndarray, goal_preset: bool):
-    """The sampler's batch of every transition of one episode, with the planner goal at its last frame."""
+def _full_batch(frames: np.ndarray, goal_index: np.ndarray | None = None):
+    """The sampler's batch of every transition of one episode, with the planner goal at its last frame (or, with
+    ``goal_index`` (K, T), K rows a transition toward those frames, k-major as :meth:`episode_latents` orders them)."""
     from vision_mscp.data.sampler import GoalBatch
 
     n = len(frames) - 1
-    t = np.arange(n)
-    last = np.full(n, n)
+    last = np.full(n, n) if goal_index is None else np.asarray(goal_index).reshape(-1)
+    t = np.tile(np.arange(n), len(last) // n)
     b = GoalBatch(idx=t, next_idx=t + 1, value_goal_idx=last, planner_goal_idx=last,
                   target_idx={1: np.minimum(t + 1, last), H: np.minimum(t + H, last)},
                   rewards=-np.ones(n, np.float32), masks=np.ones(n, np.float32))
@@ -59,17 +60,26 @@ def _full_batch(frames: np.ndarray, goal_preset: bool):
     return b
 
 
-@pytest.mark.parametrize("method, encoder", [("mscp", "value"), ("hiql", "value"), ("mscp_no_Al", "value"),
-                                             ("mscp_no_slow", "value"), ("gcivl", "value"), ("mscp", "own")])
-def test_a_cached_update_equals_the_full_update_of_the_same_frozen_networks(method, encoder):
+@pytest.mark.parametrize("method, encoder, goals", [
+    ("mscp", "value", 0), ("hiql", "value", 0), ("mscp_no_Al", "value", 0), ("mscp_no_slow", "value", 0),
+    ("gcivl", "value", 0), ("mscp", "own", 0), ("mscp", "value", 3), ("gcivl", "value", 3), ("mscp", "own", 2)])
+def test_a_cached_update_equals_the_full_update_of_the_same_frozen_networks(method, encoder, goals):
     """Same networks, same transitions: the cached rows give the full path's losses and gradients (with pi_l's own
-    encoder, its gradients too)."""
+    encoder, its gradients too), toward the episode's last frame or toward ``goals`` future frames a transition."""
     frames, actions = _episode()
+    n = len(actions)
     full, cached = _agent(method, policy_encoder=encoder), _agent(method, update="latent", policy_encoder=encoder)
     cached.load_state_dict(full.state_dict())
-    tb = full.base.batch_to_torch(_full_batch(frames, method in ("mscp_no_slow", "gcivl")))
+    goal_index = None
+    if goals:  # near goals too, so that s_{min(t+h, j)} differs from s_{t+h} on some rows
+        t = np.arange(n)
+        goal_index = np.stack([np.minimum(t + 1 + k, n) for k in range(goals)])
+        goal_index[-1] = n
+    tb = full.base.batch_to_torch(_full_batch(frames, goal_index))
+    actions = np.tile(actions, (max(goals, 1), 1))
     losses_full, metrics_full = full.online_losses(tb, None, torch.as_tensor(actions))
-    rows = cached.episode_latents(frames)
+    rows = cached.episode_latents(frames, goal_index)
+    assert len(rows["goal_latent"]) == len(actions)
     rows["actions"] = actions
     losses_cached, metrics_cached = cached.latent_losses({k: torch.as_tensor(v) for k, v in rows.items()})
     assert set(losses_full) == {"fast_value_loss", "policy_loss"} == set(losses_cached)
@@ -83,7 +93,7 @@ def test_a_cached_update_equals_the_full_update_of_the_same_frozen_networks(meth
         torch.testing.assert_close(b.grad, a.grad, rtol=1e-4, atol=1e-7, msg=name)
     assert ("observations" in rows) == (encoder == "own")
     if encoder == "own":
-        np.testing.assert_array_equal(rows["observations"], frames[:-1])
+        np.testing.assert_array_equal(rows["observations"], np.tile(frames[:-1], (max(goals, 1), 1)))
         for (name, a), b in zip(full.policy_encoder.named_parameters(), cached.policy_encoder.parameters(),
                                 strict=True):
             torch.testing.assert_close(b.grad, a.grad, rtol=1e-4, atol=1e-7, msg=name)
@@ -218,8 +228,44 @@ def test_a_wall_clock_budget_ends_the_run_finished_evaluated_and_with_exit_statu
     assert "Traceback" not in capsys.readouterr().err
 
 
-def test_an_interrupted_latent_run_resumes_to_the_uninterrupted_one(pretrained, tmp_path):
-    cfg = build_online_config(ROOT / "configs/online_procgen_maze_cpu.yaml", pretrained, MAZE_ONLINE)
+def test_latent_goals_caches_k_rows_a_transition_toward_frames_of_its_future(pretrained, tmp_path, monkeypatch):
+    seen = []
+    original = online_module.OnlineMSCP.episode_latents
+
+    def spy(self, frames, goal_index=None, chunk=256):
+        rows = original(self, frames, goal_index, chunk)
+        seen.append((len(frames) - 1, goal_index, len(rows["goal_latent"])))
+        return rows
+
+    monkeypatch.setattr(online_module.OnlineMSCP, "episode_latents", spy)
+    cfg = build_online_config(ROOT / "configs/online_procgen_maze_cpu.yaml", pretrained,
+                              [*MAZE_ONLINE, "online.latent_goals=3"])
+    online(cfg, tmp_path / "run", pretrained=pretrained, progress=False)
+    assert len(seen) > 3
+    draws = []
+    for n, goal_index, rows in seen:
+        assert goal_index.shape == (3, n) and rows == 3 * n
+        t = np.arange(n)
+        assert np.all(goal_index > t) and np.all(goal_index <= n)
+        draws.append((goal_index - t) / (n - t))  # where in the future each goal fell, in (0, 1]
+    draws = np.concatenate([d.reshape(-1) for d in draws])
+    assert draws.min() < 0.5 < draws.max()  # not always the last frame: spread over the future
+    replay = LatentReplay.load(max((tmp_path / "run/checkpoints").glob("latents_*")))
+    assert replay.num_transitions > 0 and replay.num_transitions % 3 == 0  # whole episodes of 3 rows a transition
+
+
+def test_a_goal_index_outside_a_transitions_future_is_refused():
+    agent = _agent(update="latent")
+    frames, _ = _episode(n=5)
+    for bad in (np.arange(5), np.full(5, 6), np.full((2, 4), 5)):  # j = t, j > T, the wrong length
+        with pytest.raises(ValueError):
+            agent.episode_latents(frames, bad)
+
+
+@pytest.mark.parametrize("goals", [0, 2])
+def test_an_interrupted_latent_run_resumes_to_the_uninterrupted_one(pretrained, tmp_path, goals):
+    cfg = build_online_config(ROOT / "configs/online_procgen_maze_cpu.yaml", pretrained,
+                              [*MAZE_ONLINE, f"online.latent_goals={goals}"])
     online(cfg, tmp_path / "a", pretrained=pretrained, progress=False)
     online(cfg, tmp_path / "b", pretrained=pretrained, progress=False, stop_after=10)  # past the checkpoint at 16
     online(cfg, tmp_path / "b", pretrained=pretrained, resume=True, progress=False)

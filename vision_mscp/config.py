@@ -377,6 +377,12 @@ class OnlineConfig:
     and every step trains only pi_l and V_f, two small MLPs, on batches of those cached rows. Needs
     policy_goal_rep_grad=false, and policy_encoder=value on pixels (policy_encoder=own caches each state vector, so
     pi_l keeps the whole state); online_only and oracle_hiql need "full"."""
+    latent_goals: int = 0
+    """online.update=latent: goals a transition is cached with. 0: one row, toward the episode's last frame. K >= 1: K
+    rows, each toward a frame drawn uniformly from the transition's future in its episode (the paper's goal for a
+    replayed transition, drawn once here instead of at every step), with the subgoal s_{min(t+h, j)} of that goal j
+    (the goal itself for the final-goal presets). Each row counts against replay_capacity, so K multiplies it. The full
+    update ignores it: it draws its goals at every step."""
     max_seconds: float = 0.0
     """Stop collecting and updating after this much wall-clock time (then evaluate and save as at the end); 0: no
     limit. Gives methods the same time budget rather than the same step count."""
@@ -436,7 +442,7 @@ class OnlineConfig:
             if getattr(self, name) < 1:
                 raise ValueError(f"online.{name} must be >= 1, got {getattr(self, name)}")
         for name in ("num_levels", "start_level", "frame_size", "max_episode_steps", "warmup_steps", "eval_every",
-                     "eval_seed"):
+                     "eval_seed", "latent_goals"):
             if getattr(self, name) < 0:
                 raise ValueError(f"online.{name} must be >= 0, got {getattr(self, name)}")
         if self.update_ratio < 0.0:

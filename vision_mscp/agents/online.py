@@ -486,49 +486,58 @@ class OnlineMSCP(GuardedOptimizers, nn.Module):
     # ------------------------------------------------------------------ frozen-trunk updates (online.update: latent)
 
     @torch.no_grad()
-    def episode_latents(self, frames: np.ndarray, chunk: int = 256) -> dict[str, np.ndarray]:
+    def episode_latents(self, frames: np.ndarray, goal_index: np.ndarray | None = None,
+                        chunk: int = 256) -> dict[str, np.ndarray]:
         """What Eqs. 11 and 12 need of each transition of one recorded episode, from the frozen V, phi and fast SCP.
 
-        ``frames``: the episode's T + 1 observations. For t < T, with the hindsight goal g = s_T (the episode's
-        last frame) and the subgoal frame x_t = s_{min(t+h, T)} (g itself for the final-goal preset):
+        ``frames``: the episode's T + 1 observations. ``goal_index``: the goal frame j of each row, (T,) or (K, T)
+        with t < j <= T for transition t (K rows a transition, k-major: row k * T + t); None is j = T, the
+        episode's last frame, one row a transition. For the row of transition t and goal s_j, with the subgoal
+        frame x = s_{min(t+h, j)} (s_j itself for the final-goal presets):
 
-        * ``features``: enc_v(s_t), V_f's state input and pi_l's with ``online.policy_encoder: value``, (T, D);
+        * ``features``: enc_v(s_t), V_f's state input and pi_l's with ``online.policy_encoder: value``, (K T, D);
         * ``observations``: s_t itself, pi_l's input with its own encoder (``online.policy_encoder: own``, state
-          vectors only: a frame per row would not fit a replay of latents), (T, obs_dim);
-        * ``goal_latent``: w_t = phi([x_t ; s_t]), (T, d);
-        * ``slow_advantage``: A_l = V(s_{t+1}, phi([x_t ; s_{t+1}])) - V(s_t, w_t) (Eq. 12), (T,);
+          vectors only: a frame per row would not fit a replay of latents), (K T, obs_dim);
+        * ``goal_latent``: w = phi([x ; s_t]), (K T, d);
+        * ``slow_advantage``: A_l = V(s_{t+1}, phi([x ; s_{t+1}])) - V(s_t, w) (Eq. 12), (K T,);
         * ``fast_reward``: r_f = -|| phi([s_{t+1} ; s_t]) - s~_{t+1} || with s~_{t+1} the fast SCP's mean for
-          (s_t, g) (Eq. 11), (T,).
+          (s_t, s_j) (Eq. 11), (K T,).
 
-        These are the full update's quantities for a batch whose planner goal is the episode's last frame.
+        These are the full update's quantities for a batch whose planner goal is s_j.
         """
         base = self.base
         obs = base.as_tensor(frames, "frames")
         n = len(obs) - 1
         if n < 1:
             raise ValueError("an episode needs two or more frames to hold a transition")
-        t = torch.arange(n, device=obs.device)
-        sub = obs[n].expand(n, *obs.shape[1:]) if self.spec.policy_goal == "goal" else \
-            obs[torch.clamp(t + self.cfg.slow_horizon, max=n)]
-        goal = obs[n].expand(n, *obs.shape[1:])
+        if goal_index is None:
+            goal_index = np.full((1, n), n)
+        j = np.asarray(goal_index, np.int64).reshape(-1, n) if np.size(goal_index) else np.zeros((0, n), np.int64)
+        t_np = np.broadcast_to(np.arange(n), j.shape)
+        if j.shape[0] < 1 or np.any(j <= t_np) or np.any(j > n):
+            raise ValueError(f"goal_index must hold, for each transition t of the {n}, goals j with t < j <= {n}")
+        t = torch.as_tensor(t_np.reshape(-1).copy(), device=obs.device)
+        j_t = torch.as_tensor(j.reshape(-1), device=obs.device)
+        sub_idx = j_t if self.spec.policy_goal == "goal" else torch.minimum(t + self.cfg.slow_horizon, j_t)
+        rows = len(t)
         out: dict[str, list[torch.Tensor]] = {"features": [], "goal_latent": [], "slow_advantage": [],
                                               "fast_reward": []}
         if self.policy_encoder is not None:
             self._check_latent_policy_input()
-            out["observations"] = [obs[:n].float()]
+            out["observations"] = [obs[t].float()]
         with base.autocast():
             enc_all = torch.cat([base.value_net.state_encoder(base.obs_input(obs[a : a + chunk])).float()
                                  for a in range(0, n + 1, chunk)])
-            for a in range(0, n, chunk):
-                b = min(a + chunk, n)
-                s, s1, x, g = obs[a:b], obs[a + 1 : b + 1], sub[a:b], goal[a:b]
+            for a in range(0, rows, chunk):
+                tt = t[a : a + chunk]
+                s, s1, x, g = obs[tt], obs[tt + 1], obs[sub_idx[a : a + chunk]], obs[j_t[a : a + chunk]]
                 m = len(s)
                 z = base.value_net.goal_rep(base.pair_input(torch.cat([x, x, s1]), torch.cat([s, s1, s]))).float()
                 w, z_next, z1 = z[:m], z[m : 2 * m], z[2 * m :]
                 fast_mean = base.fast_scp(base.pair_input(g, s))[0].float()
-                out["features"].append(enc_all[a:b])
+                out["features"].append(enc_all[tt])
                 out["goal_latent"].append(w)
-                out["slow_advantage"].append(self.slow_advantage(enc_all[a:b], enc_all[a + 1 : b + 1], w, z_next))
+                out["slow_advantage"].append(self.slow_advantage(enc_all[tt], enc_all[tt + 1], w, z_next))
                 out["fast_reward"].append(fast_scp_reward(z1, fast_mean))
         return {k: torch.cat(v).cpu().numpy() for k, v in out.items()}
 

@@ -257,8 +257,13 @@ class OnlineRun:
 
     def cache_latents(self, frames: np.ndarray, actions: np.ndarray) -> None:
         """online.update=latent: a finished episode's inputs of Eqs. 11-12 enter the latent replay."""
-        rows = self.agent.episode_latents(frames)
-        rows["actions"] = actions[:-1]
+        n, k = len(frames) - 1, self.o.latent_goals
+        goal_index = None  # online.latent_goals=0: the episode's last frame
+        if k > 0:  # K goals a transition, uniform over its future: t < j <= T (drawn with the replay's saved RNG)
+            t = np.arange(n)
+            goal_index = t + 1 + np.floor(self.latent.rng.random((k, n)) * (n - t)).astype(np.int64)
+        rows = self.agent.episode_latents(frames, goal_index)
+        rows["actions"] = np.tile(actions[:-1], (max(k, 1),) + (1,) * (np.ndim(actions) - 1))
         self.latent.add_episode(rows)
 
     def restore(self, ckpt_path: Path) -> None:
