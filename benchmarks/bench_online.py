@@ -9,7 +9,8 @@ On a collected small-maze dataset (30x30 frames, the CPU recipe's; ``--size``) a
   (V and both SCPs fine-tuned, V_f and pi_l: what ``online.update: full`` runs);
 * **latent**: ``OnlineMSCP.latent_update`` on ``--latent-batch`` cached rows (pi_l and V_f only);
 * **caching**: ``OnlineMSCP.episode_latents`` on 101-frame episodes, the one-off cost of a transition
-  entering the latent replay;
+  entering the latent replay, toward its episode's last frame and toward the config's ``online.latent_goals``
+  goals from its future (at least 1);
 * **acting**: ``OnlineMSCP.act`` on 8 workers' frames (slow SCP + policy), the cost of an env step
   besides the env itself;
 * the whole loop: ``vision-mscp online`` in each mode for ``--loop-steps`` env steps with the config's
@@ -37,7 +38,7 @@ from vision_mscp.agents.presets import method_spec
 from vision_mscp.config import config_to_dict, deep_merge, load_config
 from vision_mscp.config_files import read_yaml
 from vision_mscp.data import GoalSampler, open_dataset
-from vision_mscp.data.latent_replay import LatentReplay
+from vision_mscp.data.latent_replay import LatentReplay, future_goal_index
 from vision_mscp.runtime import cpu_has_native_bf16
 from vision_mscp.training.online import build_online_config, online
 from vision_mscp.training.pretrain import pretrain
@@ -107,6 +108,13 @@ def main() -> None:
             rows["actions"] = rng.integers(0, 15, size=len(ep) - 1)
             lr.add_episode(rows)
         caching = lr.num_transitions / (time.perf_counter() - t0)
+        goals = max(cfg.online.latent_goals, 1)
+        t0, done = time.perf_counter(), 0
+        for e in range(min(10, len(ds.episodes.starts))):
+            ep = np.asarray(ds.frames[ds.episodes.starts[e] : ds.episodes.stops[e]])
+            agent.episode_latents(ep, future_goal_index(len(ep) - 1, goals, rng))
+            done += len(ep) - 1
+        caching_k = done / (time.perf_counter() - t0)
         latent = timed(lambda: agent.latent_update(lr.sample(args.latent_batch)), args.seconds)
         obs = np.asarray(ds.frames[:8])
         acting = 8 * timed(lambda: agent.act(obs, obs[::-1].copy(), temperature=1.0), args.seconds / 2)
@@ -117,6 +125,8 @@ def main() -> None:
         print(f"{'latent update (batch ' + str(args.latent_batch) + ')':<44}{latent:>10.2f}"
               f"{latent * args.latent_batch:>12.0f}{latent / full:>8.2f}x")
         print(f"{'caching: transitions entering the latent replay':<44}{caching:>10.1f}")
+        print(f"{'  the same, ' + str(goals) + ' future goals a transition':<44}{caching_k:>10.1f}"
+              f"{'':>12}{caching_k / caching:>8.2f}x of one goal")
         print(f"{'acting: env steps (8 workers, SCP + policy)':<44}{acting:>10.1f}")
         if args.loop_steps:
             pretrain(load_config(ROOT / args.pretrain_config, [f"data.path={tmp / 'data'}", "train.device=cpu",

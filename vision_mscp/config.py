@@ -373,16 +373,17 @@ class OnlineConfig:
     """What a gradient step trains. "full": Algorithm 2, V, both SCPs, V_f and pi_l on online + offline batches of
     frames (~1,000 CNN passes a step). "latent" (not the paper's; a CPU mode): V, phi and the SCPs stay frozen at
     their pretrained values, each finished episode's inputs of Eqs. 11-12 are computed once (the value's state
-    features, the hindsight subgoal phi([s_{min(t+h, T)} ; s_t]), A_l, and r_f toward the episode's last frame),
-    and every step trains only pi_l and V_f, two small MLPs, on batches of those cached rows. Needs
-    policy_goal_rep_grad=false, and policy_encoder=value on pixels (policy_encoder=own caches each state vector, so
-    pi_l keeps the whole state); online_only and oracle_hiql need "full"."""
+    features, the hindsight subgoal phi([s_{min(t+h, j)} ; s_t]), A_l, and r_f toward a goal s_j of the transition's
+    future or the episode's last frame: latent_goals), and every step trains only pi_l and V_f, two small MLPs, on
+    batches of those cached rows. Needs policy_goal_rep_grad=false, and policy_encoder=value on pixels
+    (policy_encoder=own caches each state vector, so pi_l keeps the whole state); online_only and oracle_hiql need
+    "full"."""
     latent_goals: int = 0
     """online.update=latent: goals a transition is cached with. 0: one row, toward the episode's last frame. K >= 1: K
     rows, each toward a frame drawn uniformly from the transition's future in its episode (the paper's goal for a
     replayed transition, drawn once here instead of at every step), with the subgoal s_{min(t+h, j)} of that goal j
-    (the goal itself for the final-goal presets). Each row counts against replay_capacity, so K multiplies it. The full
-    update ignores it: it draws its goals at every step."""
+    (the goal itself for the final-goal presets). The latent replay then holds replay_capacity transitions of K rows
+    each. The full update ignores it: it draws its goals at every step."""
     max_seconds: float = 0.0
     """Stop collecting and updating after this much wall-clock time (then evaluate and save as at the end); 0: no
     limit. Gives methods the same time budget rather than the same step count."""

@@ -12,8 +12,8 @@
 # - pi_l sees the value's frozen state features (policy_encoder: value); the paper gives it an encoder of its own.
 # - online.greedy_revisit_temperature: 1.0. Evaluation's greedy policy samples pi_l (the slow SCP's subgoal still its
 #   mean) at a frame the episode already stood on; the paper always takes the policy's mode.
-# - the hindsight subgoal of a transition is s_{min(t+h, T)} and r_f's goal the episode's last frame T (the paper
-#   draws the goal uniformly from the future of t at every step).
+# - online.latent_goals: 8. Each transition is cached with 8 goals s_j drawn once, uniformly from its future in its
+#   episode (subgoal s_{min(t+h, j)}, r_f toward s_j); the paper draws one such goal afresh at every step.
 
 agent:
   lr: 3.0e-4                      # Adam, pi_l and V_f (Table 6)
@@ -35,7 +35,10 @@ online:
   num_envs: 8                     # rollout workers (Table 6)
   env_steps: 24000                # online env steps over all workers (paper: 3M)
   warmup_steps: 500               # random actions per worker before the policy acts, as the references
-  replay_capacity: 100000         # cached transitions (paper: 300K frames); a row is ~1.2 KB
+  replay_capacity: 100000         # cached transitions (paper: 300K frames); a row is ~1.2 KB, latent_goals rows a transition
+  latent_goals: 8                 # goals a cached transition is relabelled with, from its future (0: its episode's last
+                                  # frame only). On Table 2's data, 2 seeds: MSCP 57.0%/41.5% against 53.5%/34.0% with 0
+                                  # (docs/benchmarks.md); caching costs ~50 s more of a 5-minute run
   update_ratio: 8                 # gradient steps per round of 8 env steps (paper: 2, on 256 frames each). 4 reached the
                                   # same within noise in half the time (greedy 43%/28% against 45%/24%, docs/benchmarks.md)
   batch_size: 256                 # cached rows per step (the references' Procgen batch)

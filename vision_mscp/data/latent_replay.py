@@ -29,6 +29,16 @@ META_FILE = "latent_replay.json"
 _FORMAT = 1
 
 
+def future_goal_index(num_transitions: int, goals: int, rng: np.random.Generator) -> np.ndarray | None:
+    """Goal frames for an episode's latent rows, (goals, T): for transition t, ``goals`` indices j drawn
+    uniformly with t < j <= T (the paper's goal of a replayed transition, from its future). ``goals`` 0 is None,
+    one row a transition toward the episode's last frame (``online.latent_goals``)."""
+    if goals < 1:
+        return None
+    t = np.arange(num_transitions)
+    return t + 1 + np.floor(rng.random((goals, num_transitions)) * (num_transitions - t)).astype(np.int64)
+
+
 class LatentReplay:
     """Rows of cached transition latents in a ring of ``capacity`` rows, evicted a whole episode at a time.
 

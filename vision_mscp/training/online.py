@@ -49,7 +49,7 @@ from vision_mscp.atomic import atomic_output_file, atomic_write_json
 from vision_mscp.config import RunConfig, config_from_dict, config_to_dict, deep_merge, save_config
 from vision_mscp.config_files import read_yaml
 from vision_mscp.data import GoalSampler, open_dataset
-from vision_mscp.data.latent_replay import LatentReplay
+from vision_mscp.data.latent_replay import LatentReplay, future_goal_index
 from vision_mscp.data.replay import ReplayBuffer
 from vision_mscp.data.sampler import passive_goal_sampler
 from vision_mscp.errors import UserError
@@ -257,12 +257,8 @@ class OnlineRun:
 
     def cache_latents(self, frames: np.ndarray, actions: np.ndarray) -> None:
         """online.update=latent: a finished episode's inputs of Eqs. 11-12 enter the latent replay."""
-        n, k = len(frames) - 1, self.o.latent_goals
-        goal_index = None  # online.latent_goals=0: the episode's last frame
-        if k > 0:  # K goals a transition, uniform over its future: t < j <= T (drawn with the replay's saved RNG)
-            t = np.arange(n)
-            goal_index = t + 1 + np.floor(self.latent.rng.random((k, n)) * (n - t)).astype(np.int64)
-        rows = self.agent.episode_latents(frames, goal_index)
+        k = self.o.latent_goals  # K goals a transition from its future, drawn with the replay's saved RNG
+        rows = self.agent.episode_latents(frames, future_goal_index(len(frames) - 1, k, self.latent.rng))
         rows["actions"] = np.tile(actions[:-1], (max(k, 1),) + (1,) * (np.ndim(actions) - 1))
         self.latent.add_episode(rows)
 
@@ -529,7 +525,7 @@ def build_online_run(cfg: RunConfig, run_dir: Path, pretrained: str | os.PathLik
     if latent_mode and (blob is None or not spec.use_pretrained or not spec.collect_online):
         raise UserError(f"online.update=latent trains on a frozen pretrained trunk: online.method={o.method} "
                         "needs online.update=full" + ("" if blob is not None else " (or give --run RUN)"))
-    latent = LatentReplay(o.replay_capacity, seed=seed * 1000 + 31) if latent_mode else None
+    latent = LatentReplay(o.replay_capacity * max(o.latent_goals, 1), seed=seed * 1000 + 31) if latent_mode else None
     replay = ReplayBuffer(
         (o.max_episode_steps + 1 if latent_mode and o.max_episode_steps else o.replay_capacity), obs_shape,
         o.num_envs, obs_dtype=np.uint8 if len(obs_shape) == 3 else np.float32,
