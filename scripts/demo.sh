@@ -7,7 +7,11 @@
 # after the set-up on 2 CPU cores, docs/benchmarks.md). The demo is small: 10 maze levels, 6,000
 # pretraining steps of the CPU recipe (configs/procgen_maze_cpu.yaml) on 30x30 frames and 8,000 online env
 # steps of the latent update (configs/online_procgen_maze_cpu.yaml); docs/benchmarks.md has what it reached
-# and the results of the 50-level experiment.
+# and the results of the 50-level experiment. On 10 levels the recipe's value ranks pairs but walks to few
+# goals, so the demo's pretraining adds two settings (docs/algorithm.md, "The frame graph"): the frame
+# graph, with random value goals from the state's own component, for the value; and SCPs held back to the
+# last 3,000 steps, each step (the recipe's: every 2nd step from the first), so that they fit a value that
+# has spread out. The cost is the recipe's: 6,000 value updates and 3,000 SCP updates.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
@@ -29,9 +33,11 @@ $PY/data-tools check "$OUT/dataset"
 $PY/data-tools inspect "$OUT/dataset"
 $PY/data-tools preview "$OUT/dataset" --out "$OUT/dataset_preview.png"
 
-echo; echo "== 3. pretrain MSCP on the frames ($STEPS steps of the CPU recipe, configs/procgen_maze_cpu.yaml)"
+echo; echo "== 3. pretrain MSCP on the frames ($STEPS steps of the CPU recipe, configs/procgen_maze_cpu.yaml, with the frame graph; SCPs from step $(( STEPS / 2 )))"
 $PY/vision-mscp pretrain --config configs/procgen_maze_cpu.yaml --dataset "$OUT/dataset" --out "$OUT/pretrain" \
-  --set train.steps="$STEPS" --set train.log_every=250 --set train.checkpoint_every=1000
+  --set train.steps="$STEPS" --set train.log_every=250 --set train.checkpoint_every=1000 \
+  --set data.frame_graph=true --set data.random_goals=component \
+  --set agent.scp_start_step=$(( STEPS / 2 )) --set agent.scp_update_every=1
 
 echo; echo "== 4. score pretraining with maze ground truth the training never saw"
 $PY/vision-mscp eval-pretrain --run "$OUT/pretrain" --test-levels 10 --pairs 1000 --scp-pairs 100 --episodes 20

@@ -20,6 +20,9 @@ online:
                                   # inputs of Eqs. 11-12 are cached once, and a gradient step trains pi_l and V_f
                                   # only, two small MLPs (online_only runs the full update, its preset's: give it
                                   # --set online.update_ratio=1, as the experiments do)
+  latent_goals: 8                 # each cached transition with 8 goals drawn from its future (the paper: one, drawn
+                                  # afresh at every step). Medium, 3 seeds: MSCP 63.3% greedy against 53.3% with 0
+                                  # (docs/benchmarks.md)
   update_ratio: 8.0               # gradient steps per round of 8 env steps (paper: 2): cheap steps, so many
   policy_encoder: own             # pi_l's own MLP over the whole state (x, y, vx, vy); V sees x, y only
   warmup_steps: 100               # random actions per worker first
