@@ -37,7 +37,7 @@ online:
   warmup_steps: 500               # random actions per worker before the policy acts, as the references
   replay_capacity: 100000         # cached transitions (paper: 300K frames); a row is ~1.2 KB, latent_goals rows a transition
   latent_goals: 8                 # goals a cached transition is relabelled with, from its future (0: its episode's last
-                                  # frame only). On Table 2's data, 2 seeds: MSCP 57.0%/41.5% against 53.5%/34.0% with 0
+                                  # frame only). On Table 2's data, 3 seeds: MSCP 55.3%/40.0% against 51.3%/34.3% with 0
                                   # (docs/benchmarks.md); caching costs ~50 s more of a 5-minute run
   update_ratio: 8                 # gradient steps per round of 8 env steps (paper: 2, on 256 frames each). 4 reached the
                                   # same within noise in half the time (greedy 43%/28% against 45%/24%, docs/benchmarks.md)
