@@ -57,7 +57,11 @@ def timed(fn, seconds: float) -> float:
 
 
 def loop_rates(cfg_path: Path, pre: Path, tmp: Path, update: str, steps: int) -> tuple[float, float]:
-    sets = [f"online.env_steps={steps}", "online.eval_every=0", "online.eval_episodes=2", "online.log_every=100000000",
+    # 10 random steps a worker, not the config's hundreds, and episodes of 25 steps (the latent replay fills as
+    # episodes end): a short loop then measures updates, not the warm-up
+    sets = [f"online.env_steps={steps}", "online.warmup_steps=10", "online.max_episode_steps=25",
+            "online.eval_every=0", "online.eval_episodes=2",
+            "online.log_every=100000000",
             "online.checkpoint_every=100000000", f"online.update={update}", "online.save_replay=false"]
     if update == "latent":
         sets.append("online.policy_goal_rep_grad=false")
@@ -73,7 +77,9 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=20.0, help="timing window per measurement")
     ap.add_argument("--full-batch", type=int, default=32, help="each of the full update's two batches")
     ap.add_argument("--latent-batch", type=int, default=256)
-    ap.add_argument("--loop-steps", type=int, default=0, help="env steps of each whole-loop run (0: skip)")
+    ap.add_argument("--loop-steps", type=int, default=0,
+                    help="env steps of each whole-loop run, with 10 random steps a worker and 25-step episodes (0: skip); "
+                         "the full update runs at the config's batch and update ratio, a few gradient steps/s")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--size", type=int, default=30, help="frame size of the collected data (the CPU recipe's: 30)")
     args = ap.parse_args()
