@@ -106,21 +106,23 @@ def main() -> None:
         acts = rng.integers(0, 15, size=args.full_batch)
         full = timed(lambda: agent.online_update(on, off, acts), args.seconds)
 
+        starts, stops = ds.episodes.starts[:10], ds.episodes.stops[:10]
+        episodes = [np.asarray(ds.frames[a:b]) for a, b in zip(starts, stops, strict=True)]
+        transitions = sum(len(ep) - 1 for ep in episodes)
+
+        def caching_rate(goal_index_of) -> tuple[float, list[dict[str, np.ndarray]]]:
+            """Transitions cached a second over ``episodes``, each toward ``goal_index_of(T)``'s goals, and the rows."""
+            t0 = time.perf_counter()
+            rows = [agent.episode_latents(ep, goal_index_of(len(ep) - 1)) for ep in episodes]
+            return transitions / (time.perf_counter() - t0), rows
+
+        caching, cached = caching_rate(lambda n: None)
         lr = LatentReplay(100_000, seed=0)
-        t0 = time.perf_counter()
-        for e in range(min(10, len(ds.episodes.starts))):
-            ep = np.asarray(ds.frames[ds.episodes.starts[e] : ds.episodes.stops[e]])
-            rows = agent.episode_latents(ep)
-            rows["actions"] = rng.integers(0, 15, size=len(ep) - 1)
+        for rows in cached:
+            rows["actions"] = rng.integers(0, 15, size=len(rows["features"]))
             lr.add_episode(rows)
-        caching = lr.num_transitions / (time.perf_counter() - t0)
         goals = max(cfg.online.latent_goals, 1)
-        t0, done = time.perf_counter(), 0
-        for e in range(min(10, len(ds.episodes.starts))):
-            ep = np.asarray(ds.frames[ds.episodes.starts[e] : ds.episodes.stops[e]])
-            agent.episode_latents(ep, future_goal_index(len(ep) - 1, goals, rng))
-            done += len(ep) - 1
-        caching_k = done / (time.perf_counter() - t0)
+        caching_k, _ = caching_rate(lambda n: future_goal_index(n, goals, rng))
         latent = timed(lambda: agent.latent_update(lr.sample(args.latent_batch)), args.seconds)
         obs = np.asarray(ds.frames[:8])
         acting = 8 * timed(lambda: agent.act(obs, obs[::-1].copy(), temperature=1.0), args.seconds / 2)

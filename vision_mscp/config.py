@@ -134,9 +134,8 @@ class NetworkConfig:
     input-independent pattern that outweighs what varies with (g, s): the LayerNorm after it then divides that
     variation, and its gradient, by the pattern's size, and the planner predicts one latent everywhere
     (``slow_feature_std`` near 0; docs/benchmarks.md, "Why a planner's encoder goes constant, and batch statistics").
-    The batch statistics
-    subtract any such pattern; ``*_feature_std`` then stays near 1 by construction. With several processes each keeps
-    its own running statistics, and rank 0's are saved. False is the references' network; on the demo's data, fresh
+    The batch statistics subtract any such pattern; ``*_feature_std`` then stays near 1 by construction. With several
+    processes each keeps its own running statistics, and rank 0's are saved. False is the references' network; on the demo's data, fresh
     planners with it led a walker to fewer goals than without it, so no config sets it."""
     policy_hidden_dims: tuple[int, ...] = (512, 512, 512)
     """Hidden sizes of the low-level policy MLP (online phase)."""

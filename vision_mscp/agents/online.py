@@ -513,12 +513,11 @@ class OnlineMSCP(GuardedOptimizers, nn.Module):
         if goal_index is None:
             goal_index = np.full((1, n), n)
         j = np.asarray(goal_index, np.int64)
-        t_np = np.broadcast_to(np.arange(n), (max(j.size // n, 1), n))
-        if j.size == 0 or j.size % n or np.any(j.reshape(-1, n) <= t_np) or np.any(j > n):
-            raise ValueError(f"goal_index {j.shape} must hold, for each transition t of the {n}, the same number of "
-                             f"goals j with t < j <= {n}")
-        j = j.reshape(-1, n)
-        t = torch.as_tensor(t_np.reshape(-1).copy(), device=obs.device)
+        j = j.reshape(-1, n) if j.size and j.size % n == 0 else None
+        if j is None or np.any(j <= np.arange(n)) or np.any(j > n):
+            raise ValueError(f"goal_index {np.shape(goal_index)} must hold, for each transition t of the {n}, the same "
+                             f"number of goals j with t < j <= {n}")
+        t = torch.arange(n, device=obs.device).repeat(len(j))
         j_t = torch.as_tensor(j.reshape(-1), device=obs.device)
         sub_idx = j_t if self.spec.policy_goal == "goal" else torch.minimum(t + self.cfg.slow_horizon, j_t)
         rows = len(t)
