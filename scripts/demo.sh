@@ -11,7 +11,9 @@
 # goals, so the demo's pretraining adds two settings (docs/algorithm.md, "The frame graph"): the frame
 # graph, with random value goals from the state's own component, for the value; and SCPs held back to the
 # last 3,000 steps, each step (the recipe's: every 2nd step from the first), so that they fit a value that
-# has spread out. The cost is the recipe's: 6,000 value updates and 3,000 SCP updates.
+# has spread out. The cost is the recipe's: 6,000 value updates and 3,000 SCP updates. The online phase adds
+# online.passive_actions=inverse_dynamics (docs/algorithm.md): the recordings have no actions, so a small model
+# fit to the online transitions names the move of each recorded one, and the policy learns from those too.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
@@ -42,11 +44,12 @@ $PY/vision-mscp pretrain --config configs/procgen_maze_cpu.yaml --dataset "$OUT/
 echo; echo "== 4. score pretraining with maze ground truth the training never saw"
 $PY/vision-mscp eval-pretrain --run "$OUT/pretrain" --test-levels 10 --pairs 1000 --scp-pairs 100 --episodes 20
 
-echo; echo "== 5. online phase (Eq. 11-12): $ONLINE_STEPS env steps in 8 workers, the policy on the frozen pretrained trunk"
+echo; echo "== 5. online phase (Eq. 11-12): $ONLINE_STEPS env steps in 8 workers, the policy on the frozen pretrained trunk,"
+echo "   also learning from the recordings, their actions inferred by an inverse-dynamics model fit online"
 $PY/vision-mscp online --config configs/online_procgen_maze_cpu.yaml --run "$OUT/pretrain" \
   --out "$OUT/online" --set online.num_levels="$LEVELS" --set online.env_steps="$ONLINE_STEPS" \
   --set online.warmup_steps=100 --set online.eval_every=0 --set online.eval_episodes="$EVAL" \
-  --set online.log_every=2000 --set online.checkpoint_every=4000 -q
+  --set online.log_every=2000 --set online.checkpoint_every=4000 --set online.passive_actions=inverse_dynamics -q
 
 echo; echo "== 6. evaluate the policy: $EVAL dead-end goals on training levels and $EVAL on held-out ones"
 $PY/vision-mscp evaluate --run "$OUT/online" --episodes "$EVAL" --out "$OUT/online/evaluation.json"

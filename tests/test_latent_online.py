@@ -127,7 +127,7 @@ def test_a_latent_update_hands_the_losses_actions_in_the_policys_dtype(monkeypat
     rows["actions"] = (np.arange(len(actions)) % 2).astype(given) if kind == "discrete" else actions.astype(given)
     seen = {}
 
-    def spy(tb):
+    def spy(tb, passive=None):
         seen["actions"] = tb["actions"]
         return {"policy_loss": sum(p.sum() for p in agent.policy_head.parameters()) * 0.0}, {}
 

@@ -383,6 +383,26 @@ class OnlineConfig:
     replayed transition, drawn once here instead of at every step), with the subgoal s_{min(t+h, j)} of that goal j
     (the goal itself for the final-goal presets). The latent replay then holds replay_capacity transitions of K rows
     each. The full update ignores it: it draws its goals at every step."""
+    passive_actions: Literal["none", "inverse_dynamics"] = "none"
+    """online.update=latent: what pi_l learns from the passive dataset. "none": nothing (the paper: pi_l trains on
+    online transitions only, since the recordings have no actions). "inverse_dynamics" (not in the paper): an
+    inverse-dynamics model q(a | s_t, s_{t+1}), pi_l's head form on a fresh encoder of the change s_{t+1} - s_t (frames:
+    a CNN pooled over positions; states: the MLP encoder over [s_{t+1} - s_t ; s_t]), fits the online transitions'
+    actions by maximum likelihood (one step a round on the moving ones of inverse_dynamics_batch transitions). The
+    passive dataset's transitions that change the observation (a pixel by more than data.frame_graph_tolerance) are cached
+    once as latent rows (passive_goals goals each) and labelled with q's mode every passive_relabel_every env steps,
+    the first time once q has trained that many env steps' rounds; from then on every gradient step adds batch_size
+    of those rows to V_f's and pi_l's losses (Eqs. 11-12). A transition that changes nothing shows no action."""
+    passive_goals: int = 2
+    """passive_actions=inverse_dynamics: goals each passive transition is cached with, drawn uniformly from its future
+    in its episode (as latent_goals for the online rows; 0: one row toward the episode's last frame)."""
+    passive_relabel_every: int = 1000
+    """passive_actions=inverse_dynamics: env steps between two labellings of the passive transitions by q."""
+    inverse_dynamics_batch: int = 128
+    """passive_actions=inverse_dynamics: online transitions in each of q's gradient steps (one a round)."""
+    inverse_dynamics_capacity: int = 20_000
+    """passive_actions=inverse_dynamics: the latest online transitions kept as frame pairs for q to train on (saved
+    with the replays); 20,000 pairs of 30x30 frames take 108 MB."""
     max_seconds: float = 0.0
     """Stop collecting and updating after this much wall-clock time (then evaluate and save as at the end); 0: no
     limit. Gives methods the same time budget rather than the same step count."""
@@ -438,11 +458,12 @@ class OnlineConfig:
 
     def validate(self) -> None:
         for name in ("num_envs", "env_steps", "replay_capacity", "batch_size", "eval_episodes", "eval_num_envs",
-                     "log_every", "checkpoint_every"):
+                     "log_every", "checkpoint_every", "passive_relabel_every", "inverse_dynamics_batch",
+                     "inverse_dynamics_capacity"):
             if getattr(self, name) < 1:
                 raise ValueError(f"online.{name} must be >= 1, got {getattr(self, name)}")
         for name in ("num_levels", "start_level", "frame_size", "max_episode_steps", "warmup_steps", "eval_every",
-                     "eval_seed", "latent_goals"):
+                     "eval_seed", "latent_goals", "passive_goals"):
             if getattr(self, name) < 0:
                 raise ValueError(f"online.{name} must be >= 0, got {getattr(self, name)}")
         if self.update_ratio < 0.0:
@@ -452,12 +473,18 @@ class OnlineConfig:
         from vision_mscp.agents.presets import method_spec, update_mode  # agents import this module
 
         latent = update_mode(method_spec(self.method), self.update) == "latent"  # a preset may force the full update
+        if self.passive_actions != "none" and not latent:
+            raise ValueError(f"online.passive_actions={self.passive_actions} labels cached passive rows: it needs "
+                             "online.update=latent (and a method that runs it)")
         if latent and self.policy_goal_rep_grad:
             raise ValueError("online.update=latent keeps phi frozen: set online.policy_goal_rep_grad=false")
         if self.greedy_revisit_temperature < 0.0:
             raise ValueError(f"online.greedy_revisit_temperature must be >= 0, got {self.greedy_revisit_temperature}")
         if not 0.0 <= self.eval_random_action_prob <= 1.0:
             raise ValueError(f"online.eval_random_action_prob must be in [0, 1], got {self.eval_random_action_prob}")
+        if self.passive_actions != "none" and self.inverse_dynamics_capacity < self.max_episode_steps:
+            raise ValueError(f"online.inverse_dynamics_capacity ({self.inverse_dynamics_capacity}) must hold one whole "
+                             f"episode (online.max_episode_steps = {self.max_episode_steps} transitions)")
         if self.max_episode_steps and self.replay_capacity < self.max_episode_steps + 1:
             raise ValueError(
                 f"online.replay_capacity ({self.replay_capacity}) must hold one whole episode "

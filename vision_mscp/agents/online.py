@@ -52,6 +52,7 @@ from vision_mscp.agents.mscp import MSCPAgent, TorchBatch, gradient_norm
 from vision_mscp.agents.presets import MethodSpec, update_mode
 from vision_mscp.config import OnlineConfig
 from vision_mscp.errors import UserError
+from vision_mscp.nets.encoders import MotionCNN
 from vision_mscp.nets.heads import CategoricalPolicy, TanhGaussianPolicy, ValueEnsemble, length_normalize
 
 
@@ -163,19 +164,34 @@ class OnlineMSCP(GuardedOptimizers, nn.Module):
                     in_dim, actions.n, net.policy_hidden_dims, net.log_std_min, net.log_std_max
                 )
             self.fast_value = ValueEnsemble(state_dim + net.latent_dim, net.value_hidden_dims, num_heads=1)
+            # online.passive_actions=inverse_dynamics: q(a | s_t, s_{t+1}) under pi_l's head form, on a fresh encoder of
+            # the change s_{t+1} - s_t (frames: a position-pooled CNN; states: the network's MLP over [s_{t+1} - s_t ; s_t])
+            self.inverse_dynamics: nn.Module | None = None
+            if self.online_cfg.passive_actions == "inverse_dynamics":
+                q_enc = (MotionCNN(base.obs_shape[-1]) if base.pixels else
+                         base.role_encoder(2, net.encoder_proj_dim, net.mlp_encoder_dims, full_state=True))
+                q_head = (
+                    CategoricalPolicy(q_enc.out_dim, actions.n, net.policy_hidden_dims) if actions.kind == "discrete"
+                    else TanhGaussianPolicy(q_enc.out_dim, actions.n, net.policy_hidden_dims, net.log_std_min,
+                                            net.log_std_max))
+                self.inverse_dynamics = nn.ModuleDict({"encoder": q_enc, "head": q_head})
         if self.update_mode == "latent" and self.policy_encoder is not None:
             self._check_latent_policy_input()  # before any env step: a pixel run would fail at its first episode
-        for m in (self.policy_encoder, self.policy_head, self.fast_value):
+        for m in (self.policy_encoder, self.policy_head, self.fast_value, self.inverse_dynamics):
             if m is not None:
                 m.to(base.device)
         if base.channels_last and self.policy_encoder is not None:
             self.policy_encoder.to(memory_format=torch.channels_last)
+        if base.channels_last and self.inverse_dynamics is not None:
+            self.inverse_dynamics.to(memory_format=torch.channels_last)
 
         policy_encoder_params = list(self.policy_encoder.parameters()) if self.policy_encoder is not None else []
         self._own_groups: dict[str, list[nn.Parameter]] = {
             "policy": [*policy_encoder_params, *self.policy_head.parameters()],
             "fast_value": list(self.fast_value.parameters()),
         }
+        if self.inverse_dynamics is not None:
+            self._own_groups["inverse_dynamics"] = list(self.inverse_dynamics.parameters())
         self.optimizers: dict[str, torch.optim.Optimizer] = {
             **base.optimizers,
             **{k: torch.optim.Adam(p, lr=self.cfg.lr) for k, p in self._own_groups.items()},
@@ -548,27 +564,77 @@ class OnlineMSCP(GuardedOptimizers, nn.Module):
             raise UserError("online.update=latent caches one latent row per transition, not frames: with pixel "
                             "observations set online.policy_encoder=value (pi_l over the value's frozen features)")
 
-    def latent_losses(self, batch: dict[str, torch.Tensor]) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
-        """V_f's loss (Eq. 11) and pi_l's (Eq. 12) on cached transitions (:meth:`episode_latents` rows + actions)."""
-        enc, w = batch["features"], batch["goal_latent"]
-        r_f = batch["fast_reward"]
+    def _inverse_dynamics_features(self, obs: torch.Tensor, next_obs: torch.Tensor) -> torch.Tensor:
+        """q's encoder on the change: the frame difference (pixels; the static scene cancels, so a move is seen alike
+        wherever it happens) or [s_{t+1} - s_t ; s_t] (state vectors)."""
+        base, enc = self.base, self.inverse_dynamics["encoder"]
+        if base.pixels:
+            return enc(base.obs_input(next_obs) - base.obs_input(obs)).float()
+        s, s1 = obs.float(), next_obs.float()
+        return enc(torch.cat([s1 - s, s], dim=-1)).float()
+
+    def inverse_dynamics_update(self, obs: np.ndarray, next_obs: np.ndarray, actions: np.ndarray) -> dict[str, float]:
+        """One Adam step of q(a | s_t, s_{t+1}) by maximum likelihood on online transitions
+        (``online.passive_actions``; not in the paper). Returns its loss, -mean log q(a_t | s_t, s_{t+1})."""
+        base, q = self.base, self.inverse_dynamics
+        s, s1 = base.as_tensor(obs, "obs"), base.as_tensor(next_obs, "obs")
+        a = self._actions_to_torch(actions)
+        q.train()
+        opt = self.optimizers["inverse_dynamics"]
+        opt.zero_grad(set_to_none=True)
+        with base.autocast():
+            loss = -q["head"].log_prob(self._inverse_dynamics_features(s, s1), a).float().mean()
+        if not torch.isfinite(loss):  # a non-finite batch is skipped; the next one steps
+            return {"inverse_dynamics_loss": float("nan")}
+        loss.backward()
+        opt.step()
+        return {"inverse_dynamics_loss": float(loss.detach())}
+
+    @torch.no_grad()
+    def label_actions(self, obs: np.ndarray, next_obs: np.ndarray, chunk: int = 512) -> np.ndarray:
+        """q's mode for transitions (s_t, s_{t+1}): the actions the passive rows are trained with."""
+        base, q = self.base, self.inverse_dynamics
+        q.eval()
+        out = []
+        for a in range(0, len(obs), chunk):
+            s, s1 = base.as_tensor(obs[a : a + chunk], "obs"), base.as_tensor(next_obs[a : a + chunk], "obs")
+            with base.autocast():
+                out.append(q["head"].act(self._inverse_dynamics_features(s, s1), 0.0).float().cpu().numpy())
+        acts = np.concatenate(out) if out else np.zeros((0,), np.float32)
+        return acts.astype(np.int64) if self.action_spec.kind == "discrete" else acts.astype(np.float32)
+
+    def latent_losses(
+        self, batch: dict[str, torch.Tensor], passive: dict[str, torch.Tensor] | None = None,
+    ) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
+        """V_f's loss (Eq. 11) and pi_l's (Eq. 12) on cached transitions (:meth:`episode_latents` rows + actions).
+
+        ``passive``: rows of the passive dataset with the inverse-dynamics model's actions
+        (``online.passive_actions: inverse_dynamics``); V_f's and pi_l's losses are then means over both sets of rows.
+        """
         losses: dict[str, torch.Tensor] = {}
-        losses["fast_value_loss"], adv_fast = self.fast_value_loss_and_advantage(enc, w, r_f)
-        adv_low = batch["slow_advantage"] if self.spec.slow_guidance else torch.zeros_like(adv_fast)
+        rows = batch if passive is None else {k: torch.cat([v, passive[k].to(v.dtype)]) for k, v in batch.items()}
+        actions = rows["actions"]
+        enc, w = rows["features"], rows["goal_latent"]
+        r_f = rows["fast_reward"]
+        # V_f's warm start reads the online rows only (the first ones)
+        losses["fast_value_loss"], adv_fast = self.fast_value_loss_and_advantage(enc, w, r_f, len(batch["actions"]))
+        adv_low = rows["slow_advantage"] if self.spec.slow_guidance else torch.zeros_like(adv_fast)
         if self.policy_encoder is None:
             state = enc
-        elif "observations" in batch:  # pi_l's own encoder over the cached s_t
-            state = self.policy_encoder(self.base.obs_input(batch["observations"])).float()
+        elif "observations" in rows:  # pi_l's own encoder over the cached s_t
+            state = self.policy_encoder(self.base.obs_input(rows["observations"])).float()
         else:
             raise ValueError("pi_l has an encoder of its own: the latent rows need s_t (\"observations\")")
         features = torch.cat([state, w], dim=-1)
-        losses["policy_loss"], metrics = self.policy_loss_on_features(features, batch["actions"], adv_low, adv_fast)
+        losses["policy_loss"], metrics = self.policy_loss_on_features(features, actions, adv_low, adv_fast)
         metrics.update({"adv_low_mean": adv_low.mean(), "adv_fast_mean": adv_fast.mean(),
                         "fast_reward_mean": r_f.mean()})
         return losses, metrics
 
-    def latent_update(self, batch: dict[str, np.ndarray]) -> dict[str, float]:
-        """One gradient step of pi_l and V_f on cached transitions; V, phi and the SCPs stay frozen.
+    def latent_update(self, batch: dict[str, np.ndarray], passive: dict[str, np.ndarray] | None = None
+                      ) -> dict[str, float]:
+        """One gradient step of pi_l and V_f on cached transitions (and ``passive`` rows with inferred actions, see
+        :meth:`latent_losses`); V, phi and the SCPs stay frozen.
 
         Not the paper's Algorithm 2, which fine-tunes V and the SCPs at every step: a CPU mode whose
         gradient steps cost two small MLPs instead of ~1,000 CNN passes (``online.update: latent``).
@@ -578,14 +644,15 @@ class OnlineMSCP(GuardedOptimizers, nn.Module):
         dev = self.device
         tb = {k: torch.as_tensor(np.asarray(v)).to(dev) for k, v in batch.items()}
         tb["actions"] = tb["actions"].to(torch.int64 if self.action_spec.kind == "discrete" else torch.float32)
-        self.policy_head.train()  # only the two heads step (walking the frozen CNNs' modules costs more than the MLPs)
-        self.fast_value.train()
-        if self.policy_encoder is not None:
-            self.policy_encoder.train()
+        pb = None if passive is None else {k: torch.as_tensor(np.asarray(passive[k])).to(dev) for k in batch}
         names = ["policy", "fast_value"]
+        # only the heads step (walking the frozen CNNs' modules costs more than the MLPs)
+        for m in (self.policy_head, self.fast_value, self.policy_encoder):
+            if m is not None:
+                m.train()
         for k in names:
             self.optimizers[k].zero_grad(set_to_none=True)
-        losses, metrics = self.latent_losses(tb)
+        losses, metrics = self.latent_losses(tb, pb)
         torch.stack(list(losses.values())).sum().backward()
         groups = {k: self._own_groups[k] for k in names}
         grad_norms = {f"grad_norm_{k}": gradient_norm(p).to(dev) for k, p in groups.items()}

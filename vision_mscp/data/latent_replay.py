@@ -100,6 +100,13 @@ class LatentReplay:
         where = (self._head + self.rng.integers(0, self._size, size=batch_size)) % self.capacity
         return {k: v[where] for k, v in self._data.items()}
 
+    def set_field(self, name: str, values: np.ndarray) -> None:
+        """Overwrite field ``name`` of every row held, oldest first (``values``: one entry a row)."""
+        if name not in self._data or len(values) != self._size:
+            raise ValueError(f"set_field: {name!r} with {len(values)} values; the buffer has fields {sorted(self._data)} "
+                             f"and {self._size} rows")
+        self._data[name][(self._head + np.arange(self._size)) % self.capacity] = values
+
     def rows(self) -> dict[str, np.ndarray]:
         """Every row held, oldest first (a copy)."""
         where = (self._head + np.arange(self._size)) % self.capacity

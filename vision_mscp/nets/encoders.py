@@ -189,6 +189,32 @@ class MLPEncoder(nn.Module):
         return self.net(self.features(x))
 
 
+class MotionCNN(nn.Module):
+    """Features of a frame difference s_{t+1} - s_t that do not depend on where in the frame something moved:
+    three 3x3 convolutions (the last two of stride 2), then the global max and mean of each channel.
+
+    The inverse-dynamics model of ``online.passive_actions`` reads the difference with it. On the pair [s_{t+1} ;
+    s_t] through a flatten (as the IMPALA CNN's), the model learned each position and maze apart: it named 99.7% of
+    the moves it had seen online and 61% of the recordings' (docs/benchmarks.md). The static scene cancels in the
+    difference, and pooled over positions, a move learned in one place is recognised in every other.
+    """
+
+    def __init__(self, in_channels: int, channels: Sequence[int] = (16, 32, 32)):
+        super().__init__()
+        layers: list[nn.Module] = []
+        c_in = in_channels
+        for i, c in enumerate(channels):
+            layers += [nn.Conv2d(c_in, c, 3, stride=1 if i == 0 else 2, padding=1), nn.ReLU()]
+            c_in = c
+        self.convs = nn.Sequential(*layers)
+        self.out_dim = 2 * c_in
+        init_weights(self)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        h = self.convs(x)
+        return torch.cat([h.amax(dim=(2, 3)), h.mean(dim=(2, 3))], dim=1)
+
+
 class ProjectedEncoder(nn.Module):
     """A trunk (CNN) followed by Linear -> GELU -> LayerNorm to ``proj_dim`` features.
 

@@ -84,6 +84,7 @@ MODEL_FILE = "model.pt"
 SUMMARY_FILE = "summary.json"
 REPLAY_PREFIX = "replay_"
 LATENT_PREFIX = "latents_"
+PAIRS_PREFIX = "inverse_pairs_"  # online.passive_actions: q's online training pairs
 BAR_KEYS = ["policy_loss", "value_loss", "adv_low_mean", "adv_fast_mean"]
 
 
@@ -216,6 +217,10 @@ class OnlineLoopState:
     """Seconds spent in evaluations, which online.max_seconds leaves out."""
     out_of_time: bool = False
     """True once online.max_seconds ended the run."""
+    passive_labelled_at: int = -1
+    """online.passive_actions: env steps at the last labelling of the passive rows (-1: not labelled yet)."""
+    inverse_dynamics_steps: int = 0
+    """online.passive_actions: gradient steps of the inverse-dynamics model q so far."""
 
     def to_dict(self, elapsed: float) -> dict[str, Any]:
         """The checkpoint's ``loop`` entry, with the run's seconds so far."""
@@ -237,9 +242,12 @@ class OnlineRun:
 
     def __init__(self, cfg: RunConfig, run_dir: Path, agent: OnlineMSCP, action_space: Any,
                  env: VectorRollout | None, replay: ReplayBuffer, latent: LatentReplay | None,
-                 offline_sampler: GoalSampler | None, offline_actions: np.ndarray | None) -> None:
+                 offline_sampler: GoalSampler | None, offline_actions: np.ndarray | None,
+                 passive: PassiveRows | None = None) -> None:
         self.cfg, self.o, self.run_dir, self.agent = cfg, cfg.online, run_dir, agent
         self.action_space, self.env, self.replay, self.latent = action_space, env, replay, latent
+        self.passive = passive  # online.passive_actions: the passive dataset's latent rows and q's training pairs
+        self.metrics_q: dict[str, float] = {}  # q's last step, logged beside the latent update's figures
         self.offline_sampler, self.offline_actions = offline_sampler, offline_actions
         self.spec = method_spec(cfg.online.method)
         self.ks = agent.base.target_offsets
@@ -248,6 +256,8 @@ class OnlineRun:
         self.named_rngs = {"warmup_actions": self.act_rng}
         if offline_sampler is not None:
             self.named_rngs["offline_sampler"] = offline_sampler.rng
+        if passive is not None:
+            self.named_rngs.update(passive_rows=passive.rows.rng, inverse_dynamics_pairs=passive.pairs.rng)
         self.st = OnlineLoopState()
         self.env_restored = False  # a checkpoint restored the workers' running episodes
         self.metrics: dict[str, float] = {}  # the last log row's figures
@@ -261,6 +271,8 @@ class OnlineRun:
         rows = self.agent.episode_latents(frames, future_goal_index(len(frames) - 1, k, self.latent.rng))
         rows["actions"] = np.tile(actions[:-1], (max(k, 1),) + (1,) * (np.ndim(actions) - 1))
         self.latent.add_episode(rows)
+        if self.passive is not None:  # q's training pairs
+            self.passive.pairs.add_episode({"obs": frames[:-1], "next_obs": frames[1:], "actions": actions[:-1]})
 
     def restore(self, ckpt_path: Path) -> None:
         """Networks, optimisers, RNGs, counters, replay and the maze env's state from a checkpoint."""
@@ -277,6 +289,11 @@ class OnlineRun:
             if self.latent is not None:
                 self.replay.on_commit = self.cache_latents
                 self.latent = LatentReplay.load(run_dir / CHECKPOINT_DIR / ckpt["latent_dir"])
+            if self.passive is not None and ckpt.get("pairs_dir"):
+                self.passive.pairs = LatentReplay.load(run_dir / CHECKPOINT_DIR / ckpt["pairs_dir"])
+                self.named_rngs["inverse_dynamics_pairs"] = self.passive.pairs.rng
+        if self.passive is not None and ckpt.get("passive_labels") is not None:
+            self.passive.set_labels(torch.as_tensor(ckpt["passive_labels"]).numpy())
         if self.env is not None and ckpt.get("env_state") is not None:
             self.env.set_state(ckpt["env_state"], source=ckpt_path)
             self.env_restored = True
@@ -323,12 +340,36 @@ class OnlineRun:
                 self._accumulate(self._update())
                 st.grad_due -= 1.0
                 st.grad_steps += 1
+            if self.passive is not None:
+                self._inverse_dynamics_round()
+
+    def _inverse_dynamics_round(self) -> None:
+        """online.passive_actions: one step of q on online pairs, and the passive rows' labels when they are due."""
+        o, st, passive = self.o, self.st, self.passive
+        if passive.pairs.num_transitions == 0:
+            return
+        pairs = passive.pairs.sample(o.inverse_dynamics_batch)
+        moved = changed(pairs["obs"], pairs["next_obs"], passive.tolerance)  # q learns moves: a still pair shows none
+        if not moved.any():
+            return
+        pairs = {k: v[moved] for k, v in pairs.items()}
+        self.metrics_q = self.agent.inverse_dynamics_update(pairs["obs"], pairs["next_obs"], pairs["actions"])
+        st.inverse_dynamics_steps += 1
+        # the first labelling once q has trained for a relabelling period's rounds, then one every period
+        trained = st.inverse_dynamics_steps * o.num_envs >= o.passive_relabel_every
+        if trained and (st.passive_labelled_at < 0 or st.env_steps - st.passive_labelled_at >= o.passive_relabel_every):
+            passive.set_labels(self.agent.label_actions(passive.frames[passive.starts], passive.frames[passive.starts + 1]))
+            st.passive_labelled_at = st.env_steps
 
     def _update(self) -> dict[str, float]:
         """One gradient step: MLP-only on cached latents (frozen trunk), or Algorithm 2's full update."""
         o = self.o
         if self.latent is not None:
-            return self.agent.latent_update(self.latent.sample(o.batch_size))
+            passive = None
+            if self.passive is not None and self.st.passive_labelled_at >= 0:
+                passive = self.passive.rows.sample(o.batch_size)
+            out = self.agent.latent_update(self.latent.sample(o.batch_size), passive)
+            return out if self.passive is None else {**out, **self.metrics_q}
         on_batch = on_actions = off_batch = off_actions = None
         if self.env is not None:
             on_batch, on_actions = self.replay.sample(o.batch_size, self.ks)  # line 8
@@ -384,21 +425,26 @@ class OnlineRun:
     def checkpoint(self, elapsed: float) -> None:
         """Networks, optimisers, RNGs, counters, env state and (online.save_replay) the replays."""
         o, st, run_dir, agent, env = self.o, self.st, self.run_dir, self.agent, self.env
-        name = latent_name = None
+        name = latent_name = pairs_name = None
         if o.save_replay and self.spec.collect_online:
             name = f"{REPLAY_PREFIX}{st.env_steps:012d}"
             self.replay.save(run_dir / CHECKPOINT_DIR / name)
             if self.latent is not None:
                 latent_name = f"{LATENT_PREFIX}{st.env_steps:012d}"
                 self.latent.save(run_dir / CHECKPOINT_DIR / latent_name)
+            if self.passive is not None:
+                pairs_name = f"{PAIRS_PREFIX}{st.env_steps:012d}"
+                self.passive.pairs.save(run_dir / CHECKPOINT_DIR / pairs_name)
         save_checkpoint(run_dir, st.env_steps, {
             "agent": agent.state_dict(), "optimizers": agent.optimizer_state_dict(),
             "num_updates": agent.num_updates, "rng": rng_state(self.named_rngs), "loop": st.to_dict(elapsed),
             "replay_dir": name, "latent_dir": latent_name, "env_state": env.get_state() if env is not None else None,
+            "pairs_dir": pairs_name, "passive_labels": None if self.passive is None or self.passive.labels is None
+            else torch.as_tensor(self.passive.labels),
             "config": config_to_dict(self.cfg), "obs_shape": list(agent.base.obs_shape),
             "action_spec": agent.action_spec.to_dict(),
         }, keep=1)
-        for prefix, keep in ((REPLAY_PREFIX, name), (LATENT_PREFIX, latent_name)):
+        for prefix, keep in ((REPLAY_PREFIX, name), (LATENT_PREFIX, latent_name), (PAIRS_PREFIX, pairs_name)):
             for old in (run_dir / CHECKPOINT_DIR).glob(f"{prefix}*"):
                 if old.name != keep:
                     shutil.rmtree(old, ignore_errors=True)
@@ -494,6 +540,76 @@ def online(
     return run.finish(result, pretrained)
 
 
+def changed(obs: np.ndarray, next_obs: np.ndarray, tolerance: float) -> np.ndarray:
+    """(n,) bool: transitions whose observation changed. Frames: some pixel differs by more than ``tolerance`` (0-255;
+    ``data.frame_graph_tolerance``, which lets lossy video's noise through); state vectors: any entry differs."""
+    a, b = np.asarray(obs), np.asarray(next_obs)
+    if a.ndim == 4:
+        return (np.abs(b.astype(np.int16) - a.astype(np.int16)) > tolerance).reshape(len(a), -1).any(axis=1)
+    return np.any(b != a, axis=1)
+
+
+class PassiveRows:
+    """online.passive_actions: the passive dataset's transitions as latent rows, their actions inferred by q.
+
+    ``rows``: every passive transition where the observation changes (:func:`changed`; a still one shows no action)
+    cached once by
+    :meth:`~vision_mscp.agents.online.OnlineMSCP.episode_latents` with ``online.passive_goals`` goals from its
+    future, plus ``actions`` (q's labels; ``row_transition``: each row's place in ``starts``); ``frames`` and
+    ``starts``: the dataset's observations and the frame index of each transition's s_t; ``pairs``: the latest
+    online transitions as (s_t, s_{t+1}, a_t), q's training data. The rows depend only on the frozen networks and
+    the seed, so a resumed run computes the same ones; their labels and ``pairs`` are saved with the checkpoint.
+    """
+
+    def __init__(self, agent: OnlineMSCP, cfg: RunConfig, obs_shape: tuple[int, ...], seed: int) -> None:
+        o = cfg.online
+        if not cfg.data.path:
+            raise UserError(f"online.passive_actions={o.passive_actions} reads the passive dataset: give "
+                            "--set data.path=DIR")
+        dataset = open_dataset(cfg.data.path)
+        self.frames = training_observations(dataset, cfg.data.observations)
+        if tuple(self.frames.shape[1:]) != obs_shape:
+            raise UserError(f"{dataset.root}: observations {self.frames.shape[1:]} differ from the agent's {obs_shape}")
+        spans = [(int(a), int(b)) for a, b in zip(dataset.episodes.starts, dataset.episodes.stops, strict=True)
+                 if b - a > 1]
+        if not spans:
+            raise UserError(f"{dataset.root}: no episode of two or more frames for online.passive_actions to label")
+        starts = np.concatenate([np.arange(a, b - 1) for a, b in spans])
+        tol = cfg.data.frame_graph_tolerance
+        self.tolerance = tol
+        self.starts = starts[np.concatenate([changed(self.frames[t], self.frames[t + 1], tol)
+                                             for t in np.array_split(starts, max(1, len(starts) // 4096))])]
+        if len(self.starts) == 0:
+            raise UserError(f"{dataset.root}: no transition of the passive dataset changes the observation (beyond "
+                            f"data.frame_graph_tolerance={tol}); online.passive_actions has nothing to label")
+        place = np.full(len(self.frames), -1, np.int64)
+        place[self.starts] = np.arange(len(self.starts))
+        k, rng = o.passive_goals, np.random.default_rng([seed, 103])
+        action_shape = () if agent.action_spec.kind == "discrete" else (agent.action_spec.n,)
+        action_dtype = np.int64 if agent.action_spec.kind == "discrete" else np.float32
+        self.rows = LatentReplay(len(self.starts) * max(k, 1), seed=seed * 1000 + 37)
+        transition = []
+        for a, b in spans:
+            n = b - a - 1
+            rows = agent.episode_latents(np.array(self.frames[a:b]), future_goal_index(n, k, rng))
+            where = np.tile(place[a : b - 1], max(k, 1))  # each row's transition, -1 where still
+            keep = where >= 0
+            if not keep.any():
+                continue
+            rows = {key: v[keep] for key, v in rows.items()}
+            rows["actions"] = np.zeros((int(keep.sum()), *action_shape), action_dtype)
+            transition.append(where[keep])
+            self.rows.add_episode(rows)
+        self.row_transition = np.concatenate(transition)  # rows are never evicted: insertion order
+        self.labels: np.ndarray | None = None
+        self.pairs = LatentReplay(o.inverse_dynamics_capacity, seed=seed * 1000 + 41)
+
+    def set_labels(self, labels: np.ndarray) -> None:
+        """q's action for each transition (``starts`` order) onto every row of it."""
+        self.labels = labels
+        self.rows.set_field("actions", labels[self.row_transition])
+
+
 def build_online_run(cfg: RunConfig, run_dir: Path, pretrained: str | os.PathLike | None) -> OnlineRun:
     """The agent of the run's method, the passive data it uses, the vector env and the replays."""
     o = cfg.online
@@ -532,7 +648,8 @@ def build_online_run(cfg: RunConfig, run_dir: Path, pretrained: str | os.PathLik
         action_shape=action_shape, action_dtype=np.int64 if not action_shape else np.float32,
         **cfg.goal_sampler_kwargs(), seed=seed * 1000 + 29,
     )
-    run = OnlineRun(cfg, run_dir, agent, action_space, env, replay, latent, offline_sampler, offline_actions)
+    passive = PassiveRows(agent, cfg, obs_shape, seed) if latent_mode and o.passive_actions != "none" else None
+    run = OnlineRun(cfg, run_dir, agent, action_space, env, replay, latent, offline_sampler, offline_actions, passive)
     if latent_mode:
         replay.on_commit = run.cache_latents
     return run
