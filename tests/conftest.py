@@ -39,3 +39,22 @@ def one_torch_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(before)
+
+
+def tiny_maze_pretraining(root: Path, frame_size: int = 16) -> Path:
+    """A 4-step pretraining of tiny networks on 4 recorded episodes of 2 small maze levels (``root/ds``): its run folder.
+
+    At 16 px some neighbouring cells render alike, so a move may leave the frame unchanged; 32 px shows every move."""
+    from data_tools.collect import CollectConfig, collect
+    from vision_mscp.config import load_config
+    from vision_mscp.training.pretrain import pretrain
+
+    collect(CollectConfig(env="vision_mscp/ProcgenMaze-v0", levels=2, episodes=4, max_steps=30, frame_size=frame_size,
+                          distribution="small"), root / "ds", fmt="dataset", progress=False)
+    tiny = ["network.pixel_encoder=impala_small", "network.encoder_proj_dim=16", "network.value_hidden_dims=[16]",
+            "network.scp_hidden_dims=[16]", "network.goal_rep_mlp_dims=[16]", "network.policy_hidden_dims=[16]",
+            "train.batch_size=8", "train.device=cpu", "train.log_every=2", "train.checkpoint_every=4"]
+    root_dir = Path(__file__).resolve().parents[1]
+    pretrain(load_config(root_dir / "configs/tiny_cpu.yaml", [*tiny, f"data.path={root / 'ds'}", "train.steps=4"]),
+             root / "pre", progress=False)
+    return root / "pre"

@@ -8,17 +8,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from conftest import tiny_maze_pretraining
 
 import vision_mscp.agents.online as online_module
-from data_tools.collect import CollectConfig, collect
 from vision_mscp.agents.mscp import MSCPAgent
 from vision_mscp.agents.presets import method_spec
-from vision_mscp.config import config_from_dict, load_config
+from vision_mscp.config import config_from_dict
 from vision_mscp.data.latent_replay import LatentReplay
 from vision_mscp.data.replay import ReplayBuffer
 from vision_mscp.errors import UserError
 from vision_mscp.training.online import build_online_config, load_online, online
-from vision_mscp.training.pretrain import pretrain
 
 ROOT = Path(__file__).resolve().parents[1]
 H = 3
@@ -192,15 +191,7 @@ MAZE_ONLINE = [
 
 @pytest.fixture(scope="module")
 def pretrained(tmp_path_factory):
-    root = tmp_path_factory.mktemp("latent")
-    collect(CollectConfig(env="vision_mscp/ProcgenMaze-v0", levels=2, episodes=4, max_steps=30, frame_size=16,
-                          distribution="small"), root / "ds", fmt="dataset", progress=False)
-    tiny = ["network.pixel_encoder=impala_small", "network.encoder_proj_dim=16", "network.value_hidden_dims=[16]",
-            "network.scp_hidden_dims=[16]", "network.goal_rep_mlp_dims=[16]", "network.policy_hidden_dims=[16]",
-            "train.batch_size=8", "train.device=cpu", "train.log_every=2", "train.checkpoint_every=4"]
-    pretrain(load_config(ROOT / "configs/tiny_cpu.yaml", [*tiny, f"data.path={root / 'ds'}", "train.steps=4"]),
-             root / "pre", progress=False)
-    return root / "pre"
+    return tiny_maze_pretraining(tmp_path_factory.mktemp("latent"))
 
 
 def test_the_latent_loop_trains_the_policy_and_keeps_the_pretrained_networks(pretrained, tmp_path):

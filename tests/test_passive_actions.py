@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from conftest import load_benchmark, tiny_maze_pretraining
 
 import vision_mscp.agents.online as online_module
 from vision_mscp.agents.mscp import MSCPAgent
@@ -97,19 +98,7 @@ MAZE_ONLINE = [
 
 @pytest.fixture(scope="module")
 def pretrained(tmp_path_factory):
-    from data_tools.collect import CollectConfig, collect
-    from vision_mscp.config import load_config
-    from vision_mscp.training.pretrain import pretrain
-
-    root = tmp_path_factory.mktemp("passive")
-    collect(CollectConfig(env="vision_mscp/ProcgenMaze-v0", levels=2, episodes=4, max_steps=30, frame_size=32,
-                          distribution="small"), root / "ds", fmt="dataset", progress=False)
-    tiny = ["network.pixel_encoder=impala_small", "network.encoder_proj_dim=16", "network.value_hidden_dims=[16]",
-            "network.scp_hidden_dims=[16]", "network.goal_rep_mlp_dims=[16]", "network.policy_hidden_dims=[16]",
-            "train.batch_size=8", "train.device=cpu", "train.log_every=2", "train.checkpoint_every=4"]
-    pretrain(load_config(ROOT / "configs/tiny_cpu.yaml", [*tiny, f"data.path={root / 'ds'}", "train.steps=4"]),
-             root / "pre", progress=False)
-    return root / "pre"
+    return tiny_maze_pretraining(tmp_path_factory.mktemp("passive"), frame_size=32)
 
 
 def test_every_passive_transition_is_cached_with_its_goals(pretrained, tmp_path):
@@ -149,6 +138,11 @@ def test_a_run_labels_the_passive_rows_with_q_and_resumes_to_the_uninterrupted_o
         rows = list(csv.DictReader(f))
     q_losses = [float(r["inverse_dynamics_loss"]) for r in rows if r.get("inverse_dynamics_loss")]
     assert q_losses and all(np.isfinite(q_losses))
+    probe = load_benchmark("policy_moves")  # the docs' probe of pi_l's moves and q's labels runs on such a run
+    shares = probe.subgoal_moves(a, cfg, 1)
+    assert shares["pairs"] > 0 and abs(shares["closer"] + shares["wall"] + shares["away"] - 1) < 1e-9
+    named = probe.labelled_moves(a, cfg, cfg.data.path)
+    assert named["moves"] > 0 and 0.0 <= named["named"] <= 1.0
 
 
 def test_passive_actions_without_a_dataset_say_which_key_to_set(pretrained, tmp_path):
@@ -176,3 +170,16 @@ def test_the_motion_cnn_sees_the_same_move_alike_wherever_it_happens():
         other = cnn(pair(8, 8, (3, 0)))
     torch.testing.assert_close(here, there)
     assert not torch.allclose(here, other)
+
+
+def test_passive_rows_feed_a_policy_with_its_own_state_encoder():
+    """State mazes give pi_l its own encoder over the whole state: the passive rows carry s_t for it."""
+    agent = _agent(policy_encoder="own")
+    online_rows, passive = _rows(agent, 0), _rows(agent, 1)
+    assert "observations" in passive
+    both, _ = agent.latent_losses(online_rows, passive)
+    alone, _ = agent.latent_losses(online_rows)
+    labelled, _ = agent.latent_losses(passive)
+    torch.testing.assert_close(both["policy_loss"], (alone["policy_loss"] + labelled["policy_loss"]) / 2)
+    s, s1, _ = _moves(np.random.default_rng(0), 8)
+    assert agent.label_actions(s, s1).shape == (8, 2)  # continuous actions: q's mode, in [-1, 1]

@@ -38,7 +38,7 @@ online:
   replay_capacity: 100000         # cached transitions (paper: 300K frames); a row is ~1.2 KB, latent_goals rows a transition
   passive_actions: none           # inverse_dynamics (not in the paper): pi_l also learns from the recordings, each
                                   # transition's action named by a model fit to the online ones. On the demo's data, at
-                                  # 8,000 env steps: greedy 42% / 16% against 8% / 8% (docs/benchmarks.md); the demo sets it
+                                  # 8,000 env steps: greedy 42% / 16% against 14% / 20% (docs/benchmarks.md); the demo sets it
   latent_goals: 8                 # goals a cached transition is relabelled with, from its future (0: its episode's last
                                   # frame only). On Table 2's data, 3 seeds: MSCP 55.3%/40.0% against 51.3%/34.3% with 0
                                   # (docs/benchmarks.md); caching costs ~50 s more of a 5-minute run

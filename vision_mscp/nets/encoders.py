@@ -193,10 +193,10 @@ class MotionCNN(nn.Module):
     """Features of a frame difference s_{t+1} - s_t that do not depend on where in the frame something moved:
     three 3x3 convolutions (the last two of stride 2), then the global max and mean of each channel.
 
-    The inverse-dynamics model of ``online.passive_actions`` reads the difference with it. On the pair [s_{t+1} ;
-    s_t] through a flatten (as the IMPALA CNN's), the model learned each position and maze apart: it named 99.7% of
-    the moves it had seen online and 61% of the recordings' (docs/benchmarks.md). The static scene cancels in the
-    difference, and pooled over positions, a move learned in one place is recognised in every other.
+    The inverse-dynamics model of ``online.passive_actions`` reads the difference with it. Through a flatten (as the
+    IMPALA CNN's), a model learns each position and maze apart and names the moves it saw online far better than
+    the recordings'. The static scene cancels in the difference, and pooled over positions, a move learned in one
+    place is recognised in every other.
     """
 
     def __init__(self, in_channels: int, channels: Sequence[int] = (16, 32, 32)):
