@@ -358,7 +358,7 @@ class OnlineRun:
         # the first labelling once q has trained for a relabelling period's rounds, then one every period
         trained = st.inverse_dynamics_steps * o.num_envs >= o.passive_relabel_every
         if trained and (st.passive_labelled_at < 0 or st.env_steps - st.passive_labelled_at >= o.passive_relabel_every):
-            passive.set_labels(self.agent.label_actions(passive.frames[passive.starts], passive.frames[passive.starts + 1]))
+            passive.relabel(self.agent)
             st.passive_labelled_at = st.env_steps
 
     def _update(self) -> dict[str, float]:
@@ -552,10 +552,10 @@ def changed(obs: np.ndarray, next_obs: np.ndarray, tolerance: float) -> np.ndarr
 class PassiveRows:
     """online.passive_actions: the passive dataset's transitions as latent rows, their actions inferred by q.
 
-    ``rows``: every passive transition where the observation changes (:func:`changed`; a still one shows no action)
-    cached once by
-    :meth:`~vision_mscp.agents.online.OnlineMSCP.episode_latents` with ``online.passive_goals`` goals from its
-    future, plus ``actions`` (q's labels; ``row_transition``: each row's place in ``starts``); ``frames`` and
+    ``rows``: every passive transition where the observation changes (:func:`changed`; a still one shows no
+    action) cached once by :meth:`~vision_mscp.agents.online.OnlineMSCP.episode_latents` with
+    ``online.passive_goals`` goals from its future, plus ``actions`` (q's labels; ``row_transition``: each row's
+    place in ``starts``); ``frames`` and
     ``starts``: the dataset's observations and the frame index of each transition's s_t; ``pairs``: the latest
     online transitions as (s_t, s_{t+1}, a_t), q's training data. The rows depend only on the frozen networks and
     the seed, so a resumed run computes the same ones; their labels and ``pairs`` are saved with the checkpoint.
@@ -578,7 +578,7 @@ class PassiveRows:
         tol = cfg.data.frame_graph_tolerance
         self.tolerance = tol
         self.starts = starts[np.concatenate([changed(self.frames[t], self.frames[t + 1], tol)
-                                             for t in np.array_split(starts, max(1, len(starts) // 4096))])]
+                                             for t in np.array_split(starts, max(1, -(-len(starts) // 4096)))])]
         if len(self.starts) == 0:
             raise UserError(f"{dataset.root}: no transition of the passive dataset changes the observation (beyond "
                             f"data.frame_graph_tolerance={tol}); online.passive_actions has nothing to label")
@@ -603,6 +603,11 @@ class PassiveRows:
         self.row_transition = np.concatenate(transition)  # rows are never evicted: insertion order
         self.labels: np.ndarray | None = None
         self.pairs = LatentReplay(o.inverse_dynamics_capacity, seed=seed * 1000 + 41)
+
+    def relabel(self, agent: OnlineMSCP, chunk: int = 4096) -> None:
+        """Label every transition with q's mode (``agent.label_actions``), reading the frames a chunk at a time."""
+        self.set_labels(np.concatenate([agent.label_actions(np.asarray(self.frames[t]), np.asarray(self.frames[t + 1]))
+                                        for t in np.array_split(self.starts, max(1, -(-len(self.starts) // chunk)))]))
 
     def set_labels(self, labels: np.ndarray) -> None:
         """q's action for each transition (``starts`` order) onto every row of it."""
