@@ -58,3 +58,13 @@ def tiny_maze_pretraining(root: Path, frame_size: int = 16) -> Path:
     pretrain(load_config(root_dir / "configs/tiny_cpu.yaml", [*tiny, f"data.path={root / 'ds'}", "train.steps=4"]),
              root / "pre", progress=False)
     return root / "pre"
+
+
+#: The tiny maze online phase of the latent-update tests: 2 workers, 6-step episodes, 40 env steps, a checkpoint at 16.
+TINY_MAZE_ONLINE = [
+    "online.num_envs=2", "online.num_levels=2", "online.distribution_mode=small", "online.max_episode_steps=6",
+    "online.env_steps=40", "online.warmup_steps=2", "online.batch_size=6", "online.replay_capacity=100",
+    "online.eval_every=0", "online.eval_episodes=2", "online.log_every=8", "online.checkpoint_every=16",
+    "online.update=latent", "online.policy_goal_rep_grad=false", "online.update_ratio=4",
+    "train.device=cpu", "train.cpu_bf16=false",
+]

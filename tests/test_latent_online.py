@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from conftest import tiny_maze_pretraining
+from conftest import TINY_MAZE_ONLINE, tiny_maze_pretraining
 
 import vision_mscp.agents.online as online_module
 from vision_mscp.agents.mscp import MSCPAgent
@@ -180,13 +180,7 @@ def test_the_replay_hands_every_committed_episode_to_its_listener():
 # ----------------------------------------------------------------------------- the loop
 
 
-MAZE_ONLINE = [
-    "online.num_envs=2", "online.num_levels=2", "online.distribution_mode=small", "online.max_episode_steps=6",
-    "online.env_steps=40", "online.warmup_steps=2", "online.batch_size=6", "online.replay_capacity=100",
-    "online.eval_every=0", "online.eval_episodes=2", "online.log_every=8", "online.checkpoint_every=16",
-    "online.update=latent", "online.policy_goal_rep_grad=false", "online.update_ratio=4",
-    "train.device=cpu", "train.cpu_bf16=false",
-]
+MAZE_ONLINE = TINY_MAZE_ONLINE
 
 
 @pytest.fixture(scope="module")

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from conftest import load_benchmark, tiny_maze_pretraining
+from conftest import TINY_MAZE_ONLINE, load_benchmark, tiny_maze_pretraining
 
 import vision_mscp.agents.online as online_module
 from vision_mscp.agents.mscp import MSCPAgent
@@ -87,13 +87,7 @@ def test_passive_actions_are_refused_off_the_latent_update_naming_the_key():
                               "online.policy_encoder=value", "online.inverse_dynamics_capacity=10"])
 
 
-MAZE_ONLINE = [
-    "online.num_envs=2", "online.num_levels=2", "online.distribution_mode=small", "online.max_episode_steps=6",
-    "online.env_steps=40", "online.warmup_steps=2", "online.batch_size=6", "online.replay_capacity=100",
-    "online.eval_every=0", "online.eval_episodes=2", "online.log_every=8", "online.checkpoint_every=16",
-    "online.update=latent", "online.policy_goal_rep_grad=false", "online.update_ratio=4",
-    "online.passive_actions=inverse_dynamics", "online.passive_goals=3", "train.device=cpu", "train.cpu_bf16=false",
-]
+MAZE_ONLINE = [*TINY_MAZE_ONLINE, "online.passive_actions=inverse_dynamics", "online.passive_goals=3"]
 
 
 @pytest.fixture(scope="module")

@@ -105,11 +105,15 @@ class LatentReplay:
         if name not in self._data or len(values) != self._size:
             raise ValueError(f"set_field: {name!r} with {len(values)} values; the buffer has fields {sorted(self._data)} "
                              f"and {self._size} rows")
-        self._data[name][(self._head + np.arange(self._size)) % self.capacity] = values
+        self._data[name][self._held()] = values
+
+    def _held(self) -> np.ndarray:
+        """Ring positions of the rows held, oldest first."""
+        return (self._head + np.arange(self._size)) % self.capacity
 
     def rows(self) -> dict[str, np.ndarray]:
         """Every row held, oldest first (a copy)."""
-        where = (self._head + np.arange(self._size)) % self.capacity
+        where = self._held()
         return {k: v[where] for k, v in self._data.items()}
 
     # ------------------------------------------------------------------ persistence

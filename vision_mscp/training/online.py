@@ -257,7 +257,7 @@ class OnlineRun:
         if offline_sampler is not None:
             self.named_rngs["offline_sampler"] = offline_sampler.rng
         if passive is not None:
-            self.named_rngs.update(passive_rows=passive.rows.rng, inverse_dynamics_pairs=passive.pairs.rng)
+            self.named_rngs["passive_rows"] = passive.rows.rng  # q's pairs keep their RNG with their own save
         self.st = OnlineLoopState()
         self.env_restored = False  # a checkpoint restored the workers' running episodes
         self.metrics: dict[str, float] = {}  # the last log row's figures
@@ -291,7 +291,6 @@ class OnlineRun:
                 self.latent = LatentReplay.load(run_dir / CHECKPOINT_DIR / ckpt["latent_dir"])
             if self.passive is not None and ckpt.get("pairs_dir"):
                 self.passive.pairs = LatentReplay.load(run_dir / CHECKPOINT_DIR / ckpt["pairs_dir"])
-                self.named_rngs["inverse_dynamics_pairs"] = self.passive.pairs.rng
         if self.passive is not None and ckpt.get("passive_labels") is not None:
             self.passive.set_labels(torch.as_tensor(ckpt["passive_labels"]).numpy())
         if self.env is not None and ckpt.get("env_state") is not None:
@@ -549,6 +548,11 @@ def changed(obs: np.ndarray, next_obs: np.ndarray, tolerance: float) -> np.ndarr
     return np.any(b != a, axis=1)
 
 
+def _chunks(idx: np.ndarray, size: int = 4096) -> list[np.ndarray]:
+    """``idx`` in consecutive pieces of at most ``size`` (frames are read a piece at a time)."""
+    return np.array_split(idx, max(1, -(-len(idx) // size)))
+
+
 class PassiveRows:
     """online.passive_actions: the passive dataset's transitions as latent rows, their actions inferred by q.
 
@@ -577,8 +581,7 @@ class PassiveRows:
         starts = np.concatenate([np.arange(a, b - 1) for a, b in spans])
         tol = cfg.data.frame_graph_tolerance
         self.tolerance = tol
-        self.starts = starts[np.concatenate([changed(self.frames[t], self.frames[t + 1], tol)
-                                             for t in np.array_split(starts, max(1, -(-len(starts) // 4096)))])]
+        self.starts = starts[np.concatenate([changed(self.frames[t], self.frames[t + 1], tol) for t in _chunks(starts)])]
         if len(self.starts) == 0:
             raise UserError(f"{dataset.root}: no transition of the passive dataset changes the observation (beyond "
                             f"data.frame_graph_tolerance={tol}); online.passive_actions has nothing to label")
@@ -607,7 +610,7 @@ class PassiveRows:
     def relabel(self, agent: OnlineMSCP, chunk: int = 4096) -> None:
         """Label every transition with q's mode (``agent.label_actions``), reading the frames a chunk at a time."""
         self.set_labels(np.concatenate([agent.label_actions(np.asarray(self.frames[t]), np.asarray(self.frames[t + 1]))
-                                        for t in np.array_split(self.starts, max(1, -(-len(self.starts) // chunk)))]))
+                                        for t in _chunks(self.starts, chunk)]))
 
     def set_labels(self, labels: np.ndarray) -> None:
         """q's action for each transition (``starts`` order) onto every row of it."""
