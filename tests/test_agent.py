@@ -500,6 +500,24 @@ def test_state_dict_and_optimizer_round_trip():
         other.load_optimizer_state_dict({"value": {}})
 
 
+def test_adam_is_fused_on_the_cpu_steps_as_the_plain_one_and_keeps_its_kernel_across_a_checkpoint():
+    batch, _, _ = chain_batch(one_hot)
+    agent, plain = state_agent(seed=0), state_agent(seed=0)
+    assert all(opt.param_groups[0]["fused"] for opt in agent.optimizers.values())
+    for name, params in plain.param_groups.items():  # the same networks under torch's default Adam
+        plain.optimizers[name] = torch.optim.Adam(params, lr=plain.learning_rate(name))
+    for _ in range(3):
+        agent.pretrain_update(batch)
+        plain.pretrain_update(batch)
+    for a, b in zip(agent.parameters(), plain.parameters(), strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+    # a checkpoint written by the default Adam (fused=None) restores the state but not the kernel
+    agent.load_optimizer_state_dict(plain.optimizer_state_dict())
+    assert all(opt.param_groups[0]["fused"] for opt in agent.optimizers.values())
+    m1, m2 = agent.pretrain_update(batch), plain.pretrain_update(batch)
+    assert m1["value_loss"] == pytest.approx(m2["value_loss"], rel=1e-4)
+
+
 def test_seed_controls_initialisation_without_touching_the_global_rng():
     torch.manual_seed(123)
     expected_next = torch.rand(1)

@@ -14,6 +14,19 @@ SCP_GROUPS = ("slow_scp", "fast_scp")
 """The optimiser groups of the slow and fast SCP: the groups ``agent.scp_lr`` and ``agent.scp_max_grad_norm`` apply to."""
 
 
+#: the devices whose fused Adam kernel torch has on every version this package supports
+FUSED_ADAM_DEVICES = ("cpu", "cuda")
+
+
+def make_adam(params: list[torch.nn.Parameter], lr: float) -> torch.optim.Adam:
+    """Adam over ``params`` (torch's defaults), with its fused kernel where the parameters' device has one: the
+    same update in one pass over the parameters instead of several tensor operations each (about 3x faster on
+    the CPU at pretraining's 1.1M parameters, benchmarks/bench_pretrain_step.py)."""
+    devices = {p.device.type for p in params}
+    fused = len(devices) == 1 and devices <= set(FUSED_ADAM_DEVICES) and all(p.is_floating_point() for p in params)
+    return torch.optim.Adam(params, lr=lr, fused=fused or None)
+
+
 class NonFiniteLossError(UserError):
     """Too many gradient steps in a row had a NaN or Inf loss or gradient."""
 
@@ -87,4 +100,7 @@ class GuardedOptimizers:
                 f"checkpoint: optimizer names {sorted(state)} do not match the agent's {sorted(self.optimizers)}"
             )
         for name, opt in self.optimizers.items():
+            kernel = {k: opt.param_groups[0].get(k) for k in ("fused", "foreach")}
             opt.load_state_dict(state[name])
+            for group in opt.param_groups:  # a checkpoint from another device keeps this one's Adam kernel
+                group.update(kernel)

@@ -29,7 +29,12 @@ import numpy as np
 import torch
 from torch import nn
 
-from vision_mscp.agents.guard import SCP_GROUPS, GuardedOptimizers, NonFiniteLossError  # noqa: F401 (re-exported)
+from vision_mscp.agents.guard import (  # noqa: F401 (NonFiniteLossError re-exported)
+    SCP_GROUPS,
+    GuardedOptimizers,
+    NonFiniteLossError,
+    make_adam,
+)
 from vision_mscp.agents.losses import next_frame_contrast_loss, polyak_update, scp_awr_loss, value_loss
 from vision_mscp.config import AgentConfig, NetworkConfig, RunConfig
 from vision_mscp.errors import UserError
@@ -203,7 +208,7 @@ class MSCPAgent(GuardedOptimizers, nn.Module):
             "fast_scp": list(self.fast_scp.parameters()),
         }
         self.optimizers: dict[str, torch.optim.Optimizer] = {
-            name: torch.optim.Adam(params, lr=self.learning_rate(name)) for name, params in self.param_groups.items()
+            name: make_adam(params, self.learning_rate(name)) for name, params in self.param_groups.items()
         }
 
     def learning_rate(self, group: str) -> float:

@@ -40,7 +40,12 @@ import numpy as np
 import torch
 from torch import nn
 
-from vision_mscp.agents.guard import SCP_GROUPS, GuardedOptimizers, NonFiniteLossError  # noqa: F401 (re-exported)
+from vision_mscp.agents.guard import (  # noqa: F401 (NonFiniteLossError re-exported)
+    SCP_GROUPS,
+    GuardedOptimizers,
+    NonFiniteLossError,
+    make_adam,
+)
 from vision_mscp.agents.losses import (
     fast_scp_reward,
     fast_value_loss,
@@ -194,7 +199,7 @@ class OnlineMSCP(GuardedOptimizers, nn.Module):
             self._own_groups["inverse_dynamics"] = list(self.inverse_dynamics.parameters())
         self.optimizers: dict[str, torch.optim.Optimizer] = {
             **base.optimizers,
-            **{k: torch.optim.Adam(p, lr=self.cfg.lr) for k, p in self._own_groups.items()},
+            **{k: make_adam(p, self.cfg.lr) for k, p in self._own_groups.items()},
         }
         self.active = ["policy", "fast_value"]
         if self.tune_value or self.online_cfg.policy_goal_rep_grad:
