@@ -151,7 +151,7 @@ def test_evaluate_can_override_the_runs_revisit_temperature(tmp_path, monkeypatc
 
 
 def test_the_cpu_config_samples_revisits_and_the_paper_scale_configs_do_not():
-    assert load_config(ROOT / "configs/online_procgen_maze_cpu.yaml").online.greedy_revisit_temperature == 1.0
+    assert load_config(ROOT / "configs/online_procgen_maze_cpu.yaml").online.greedy_revisit_temperature == 5.0
     assert load_config(ROOT / "configs/procgen_maze_500.yaml").online.greedy_revisit_temperature == 0.0
     with pytest.raises(UserError, match="online.greedy_revisit_temperature"):
         config_from_dict({"online": {"greedy_revisit_temperature": -0.5}})

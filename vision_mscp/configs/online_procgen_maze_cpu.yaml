@@ -10,8 +10,8 @@
 #   every transition is replayed hundreds of times instead of about once. The paper fine-tunes V and the SCPs
 #   on half online, half offline batches at every step (online.update: full).
 # - pi_l sees the value's frozen state features (policy_encoder: value); the paper gives it an encoder of its own.
-# - online.greedy_revisit_temperature: 1.0. Evaluation's greedy policy samples pi_l (the slow SCP's subgoal still its
-#   mean) at a frame the episode already stood on; the paper always takes the policy's mode.
+# - online.greedy_revisit_temperature: 5.0. Evaluation's greedy policy samples pi_l at temperature 5 (the slow SCP's
+#   subgoal still its mean) at a frame the episode already stood on; the paper always takes the policy's mode.
 # - online.latent_goals: 8. Each transition is cached with 8 goals s_j drawn once, uniformly from its future in its
 #   episode (subgoal s_{min(t+h, j)}, r_f toward s_j); the paper draws one such goal afresh at every step.
 
@@ -54,8 +54,9 @@ online:
   eval_every: 8000                # a learning-curve point every N env steps (eval.csv)
   eval_episodes: 100              # per split: training levels and held-out levels
   eval_random_action_prob: 0.05   # the references' 5% random moves
-  greedy_revisit_temperature: 1.0 # not in the paper: greedy acting samples pi_l where the episode returns to a frame it
-                                  # stood on (a deterministic policy would repeat that loop); the paper: always the mode
+  greedy_revisit_temperature: 5.0 # not in the paper: greedy acting samples pi_l where the episode returns to a frame it
+                                  # stood on (a deterministic policy would repeat that loop); the paper: always the mode.
+                                  # Over 11 runs' training goals: 54.2% at 1, 63.7% at 3, 65.9% at 5 (docs/benchmarks.md)
   eval_num_envs: 50               # evaluation episodes side by side
   eval_seed: 0                    # the same evaluation tasks for every method and seed
   log_every: 2000                 # metrics.csv row every N env steps
