@@ -18,6 +18,7 @@ from vision_mscp.runtime import (
     machine_summary,
     resolve_device,
     seed_everything,
+    set_cpu_threads,
 )
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
@@ -191,6 +192,20 @@ def test_resolve_device(monkeypatch):
         resolve_device("tpu")
     monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
     assert resolve_device("auto") == torch.device("cuda")
+
+
+def test_train_threads_sets_torchs_threads_and_0_leaves_them():
+    before = torch.get_num_threads()
+    try:
+        set_cpu_threads(0)
+        assert torch.get_num_threads() == before
+        set_cpu_threads(1)
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(before)
+    with pytest.raises(UserError, match=r"train\.threads must be >= 0"):
+        load_config(None, ["train.threads=-1"])
+    assert load_config(CONFIGS / "procgen_maze_cpu.yaml").train.threads == 1  # the CPU recipe's one thread
 
 
 def test_seed_everything_makes_torch_draws_repeat():

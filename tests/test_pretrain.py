@@ -122,8 +122,8 @@ def test_run_directory_rules(dataset, tmp_path):
         pretrain(tiny_cfg(dataset, "train.steps=4", "agent.lr=0.5"), tmp_path / "run", resume=True, progress=False)
     with pytest.raises(UserError, match="nothing to resume"):
         pretrain(tiny_cfg(dataset, "train.steps=2"), tmp_path / "new", resume=True, progress=False)
-    # train.steps may grow on resume
-    s = pretrain(tiny_cfg(dataset, "train.steps=4"), tmp_path / "run", resume=True, progress=False)
+    # train.steps may grow on resume, and train.threads change
+    s = pretrain(tiny_cfg(dataset, "train.steps=4", "train.threads=1"), tmp_path / "run", resume=True, progress=False)
     assert s["steps"] == 4
 
 

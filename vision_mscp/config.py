@@ -310,6 +310,9 @@ class TrainConfig:
     IMPALA forward+backward on the Zen 4 machines of this project; ignored on CPUs without it."""
     compile: bool = False
     """torch.compile the networks (first steps are slow while it compiles)."""
+    threads: int = 0
+    """torch's CPU threads (0: torch's default, one a core or ``OMP_NUM_THREADS``). Small networks at small batches
+    can run faster on one thread than on two: the CPU recipes set 1 (benchmarks/bench_threads.py)."""
     log_every: int = 1000
     """Write training metrics every this many steps."""
     checkpoint_every: int = 50_000
@@ -321,6 +324,8 @@ class TrainConfig:
                 raise ValueError(f"train.{name} must be >= 1, got {getattr(self, name)}")
         if self.seed < 0:
             raise ValueError(f"train.seed must be >= 0, got {self.seed}")
+        if self.threads < 0:
+            raise ValueError(f"train.threads must be >= 0 (0: torch's default), got {self.threads}")
         if not is_device_name(self.device):
             raise ValueError(f"train.device must be auto, cpu, cuda, cuda:N or mps, got {self.device!r}")
 

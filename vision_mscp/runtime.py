@@ -97,6 +97,15 @@ def machine_summary() -> str:
             f"Python {sys.version.split()[0]}")
 
 
+def set_cpu_threads(threads: int) -> None:
+    """torch's intra-op CPU threads for this process: ``threads`` > 0 sets them (``train.threads``); 0 leaves
+    torch's default (one a core, or ``OMP_NUM_THREADS``)."""
+    if threads > 0:
+        import torch
+
+        torch.set_num_threads(threads)
+
+
 def seed_everything(seed: int) -> None:
     """Seed Python's, NumPy's and torch's global generators (all devices)."""
     random.seed(seed)

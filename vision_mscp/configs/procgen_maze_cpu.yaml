@@ -60,5 +60,7 @@ train:
   device: auto                    # cpu here; a GPU if present
   amp: true                       # bf16 autocast on GPU
   cpu_bf16: true                  # bf16 autocast on CPUs with native bf16 (~1.6x); no-op elsewhere
+  threads: 1                      # one torch thread: these small convolutions run faster on one than split over two
+                                  # (benchmarks/bench_threads.py; docs/benchmarks.md, "Pretraining throughput")
   log_every: 100
   checkpoint_every: 1000

@@ -281,7 +281,7 @@ def check_run_dir(cfg: RunConfig, run_dir: Path, resume: bool, may_change: str,
     """Refuse a run directory that does not fit the request, with a one-line UserError.
 
     ``resume``: RUN must hold ``config_file``, equal to ``cfg`` except for the dotted key ``may_change``
-    (e.g. "train.steps", which may grow). A new run: RUN must not already hold a config or a checkpoint.
+    (e.g. "train.steps", which may grow) and ``train.threads``. A new run: RUN must not already hold a config or a checkpoint.
     """
     saved = run_dir / config_file
     if run_dir.exists() and not run_dir.is_dir():
@@ -290,8 +290,9 @@ def check_run_dir(cfg: RunConfig, run_dir: Path, resume: bool, may_change: str,
         if not saved.exists():
             raise UserError(f"{run_dir}: nothing to resume (no {config_file}); drop --resume to start a new run")
         a, b = config_to_dict(load_config(saved)), config_to_dict(cfg)
-        section, key = may_change.split(".")
-        a[section].pop(key), b[section].pop(key)  # may change on resume; anything else would change the run
+        # these may change on resume (the threads change the speed, not the run); anything else would change the run
+        for section, key in (may_change.split("."), ("train", "threads")):
+            a[section].pop(key, None), b[section].pop(key, None)
         if a != b:
             diffs = [f"{sec}.{k}" for sec in a for k in a[sec] if a[sec].get(k) != b.get(sec, {}).get(k)]
             raise UserError(f"{saved}: the resumed run was made with different settings ({', '.join(diffs[:5])}); "

@@ -53,7 +53,7 @@ from vision_mscp.data.latent_replay import LatentReplay, future_goal_index
 from vision_mscp.data.replay import ReplayBuffer
 from vision_mscp.data.sampler import passive_goal_sampler
 from vision_mscp.errors import UserError
-from vision_mscp.runtime import resolve_device, seed_everything
+from vision_mscp.runtime import resolve_device, seed_everything, set_cpu_threads
 from vision_mscp.training.checkpoint import (
     CHECKPOINT_DIR,
     check_run_dir,
@@ -623,6 +623,7 @@ def build_online_run(cfg: RunConfig, run_dir: Path, pretrained: str | os.PathLik
     o = cfg.online
     spec = method_spec(o.method)
     device = resolve_device(cfg.train.device)
+    set_cpu_threads(cfg.train.threads)
     seed = cfg.train.seed
     seed_everything(seed)
     blob = _pretrained_blob(pretrained, device) if pretrained is not None else None

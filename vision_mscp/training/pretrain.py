@@ -38,7 +38,7 @@ from vision_mscp.data import GoalSampler, open_dataset
 from vision_mscp.data.sampler import passive_goal_sampler
 from vision_mscp.errors import UserError
 from vision_mscp.nets.encoders import central_crop_origin
-from vision_mscp.runtime import resolve_device, seed_everything
+from vision_mscp.runtime import resolve_device, seed_everything, set_cpu_threads
 from vision_mscp.training.checkpoint import (
     check_run_dir,
     finished_run_summary,
@@ -167,6 +167,7 @@ def pretrain(
     if not cfg.data.path:
         raise UserError("no dataset: give --dataset DIR (or --set data.path=DIR)")
     device = resolve_device(cfg.train.device)
+    set_cpu_threads(cfg.train.threads)
     if device.type == "cuda" and "LOCAL_RANK" in os.environ:
         device = torch.device("cuda", int(os.environ["LOCAL_RANK"]))  # one GPU per torchrun rank
     # an absolute dataset path: the run's config (read again by eval-pretrain, online, viz) must not
