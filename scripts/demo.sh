@@ -3,7 +3,7 @@
 #   record frame-only maze videos -> ingest them into a passive dataset -> look at it ->
 #   pretrain MSCP (value + fast and slow SCPs) -> score it with ground truth -> online
 #   fine-tuning (Eq. 12) -> evaluate on training and held-out levels -> pictures -> theory.
-# Everything lands in demo_out/. Pass --quick for a smoke run of a few minutes (default: 17-20 minutes
+# Everything lands in demo_out/. Pass --quick for a smoke run of a few minutes (default: about 12 minutes
 # after the set-up on 2 CPU cores, docs/benchmarks.md). The demo is small: 10 maze levels, 6,000
 # pretraining steps of the CPU recipe (configs/procgen_maze_cpu.yaml) on 30x30 frames and 8,000 online env
 # steps of the latent update (configs/online_procgen_maze_cpu.yaml); docs/benchmarks.md has what it reached
