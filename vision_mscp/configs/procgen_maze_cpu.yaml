@@ -51,10 +51,10 @@ agent:
   fast_coef: 3.0                  # C_f (Table 6; online phase)
 
 train:
-  steps: 14000                    # 39-48 minutes at 5-6 steps/s (batch 64, 30x30 frames, 18x18 crop) on one core of an AMD
-                                  # EPYC in fp32 beside other jobs; 64x64 frames with crop 40 run 4.3x slower. Against 7,000
-                                  # steps, walking up V reached about twice the training goals, and MSCP 62% of them instead
-                                  # of 37% (docs/benchmarks.md, "Table 2 at CPU scale")
+  steps: 14000                    # 17-19 minutes at 12-13 steps/s (batch 64, 30x30 frames, 18x18 crop) on one core of an AMD
+                                  # EPYC with bf16 beside another job; 39-48 minutes in fp32. 64x64 frames with crop 40 run
+                                  # 4.3x slower. Against 7,000 steps, walking up V reached about twice the training goals
+                                  # (docs/benchmarks.md, "Table 2 at CPU scale")
   batch_size: 64                  # 64 frames a step: ~4x cheaper than the paper's 256 on 2 cores
   seed: 0
   device: auto                    # cpu here; a GPU if present

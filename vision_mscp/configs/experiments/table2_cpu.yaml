@@ -25,6 +25,7 @@ methods: [mscp, hiql, mscp_no_slow, mscp_no_Al, online_only]   # presets of visi
 
 method_set:                       # per-method overrides
   # online-only RL has no pretrained trunk, so it runs Algorithm 2's full update (its preset), and it gets the
-  # same wall-clock budget as mscp, not the same step count: far fewer steps fit in that time.
+  # same wall-clock budget as mscp, not the same step count: far fewer steps fit in that time. Its 420 s are more
+  # than mscp's online phase (about 250 s on one core with bf16), so the budget favours it.
   online_only: [online.max_seconds=420, online.env_steps=1000000, online.update_ratio=0.5, online.batch_size=32,
                 online.policy_goal_rep_grad=true]
