@@ -109,7 +109,8 @@ def register(subparsers) -> None:
     p.add_argument("--out", required=True, metavar="DIR", help="experiment directory (created; reused to resume)")
     p.add_argument("--seeds", metavar="S", help="a count (3 = seeds 0,1,2) or a list such as 0,2")
     p.add_argument("--jobs", type=int, metavar="N",
-                   help="subprocesses at once (default: the number of cores); each gets cores // N threads")
+                   help="subprocesses at once (default: the number of cores); each gets cores // N threads "
+                        "(OMP_NUM_THREADS; a config's train.threads, 1 in the CPU maze recipe, sets torch's own)")
     p.add_argument("--dry-run", action="store_true", help="print the jobs and their commands; run nothing")
     p.add_argument("--report-only", action="store_true", help="only rewrite the report from the finished runs")
     p.add_argument("--json", action="store_true",

@@ -8,7 +8,10 @@
 # - online.update: latent. V, phi and both SCPs stay at their pretrained values; each finished episode's inputs
 #   of Eqs. 11-12 are computed once and a gradient step trains only pi_l and V_f (two MLPs) on those rows, so
 #   every transition is replayed hundreds of times instead of about once. The paper fine-tunes V and the SCPs
-#   on half online, half offline batches at every step (online.update: full).
+#   on half online, half offline batches at every step (online.update: full). Given 420 s, 1.7x this phase's time,
+#   the full update reached more goals on Table 2's pretrainings (docs/benchmarks.md, "Table 8"): add
+#   --set online.update=full --set online.max_seconds=420 --set online.env_steps=1000000 --set online.update_ratio=0.5
+#   --set online.batch_size=32 --set online.policy_goal_rep_grad=true
 # - pi_l sees the value's frozen state features (policy_encoder: value); the paper gives it an encoder of its own.
 # - online.greedy_revisit_temperature: 5.0. Evaluation's greedy policy samples pi_l at temperature 5 (the slow SCP's
 #   subgoal still its mean) at a frame the episode already stood on; the paper always takes the policy's mode.
