@@ -3,7 +3,7 @@
 The agent's optimisers come from ``vision_mscp.agents.guard.make_adam``: fused where the device has the kernel
 (CPU and CUDA). torch's default on the CPU is a loop of tensor operations per parameter. Two agents of
 ``configs/procgen_maze_cpu.yaml`` (30x30 frames, the value and both SCPs, 1.1M parameters), one with the
-default Adam swapped in, run the same batch, their steps alternating so that a drifting load hits both. It
+default Adam swapped in, run the same batch in fp32 (``train.cpu_bf16`` off), their steps alternating so that a drifting load hits both. It
 prints, for each: the Adam steps alone (ms for all three optimisers) and the whole pretraining update with the
 SCPs (steps/s), and the fused / default ratios.
 

@@ -20,8 +20,8 @@ FUSED_ADAM_DEVICES = ("cpu", "cuda")
 
 def make_adam(params: list[torch.nn.Parameter], lr: float) -> torch.optim.Adam:
     """Adam over ``params`` (torch's defaults), with its fused kernel where the parameters' device has one: the
-    same update in one pass over the parameters instead of several tensor operations each (about 3x faster on
-    the CPU at pretraining's 1.1M parameters, benchmarks/bench_pretrain_step.py)."""
+    same update in one pass over the parameters instead of several tensor operations each (about 2.4x faster on
+    the CPU at pretraining's 1.1M parameters, benchmarks/bench_adam.py)."""
     devices = {p.device.type for p in params}
     fused = len(devices) == 1 and devices <= set(FUSED_ADAM_DEVICES) and all(p.is_floating_point() for p in params)
     return torch.optim.Adam(params, lr=lr, fused=fused or None)

@@ -276,12 +276,17 @@ def finished_run_summary(run_dir: str | os.PathLike, summary_file: str, model_fi
     return summary if isinstance(count, int) and count >= target else None
 
 
+#: dotted config keys that change a run's speed, not the run: any resume may change them
+SPEED_ONLY_KEYS = ("train.threads",)
+
+
 def check_run_dir(cfg: RunConfig, run_dir: Path, resume: bool, may_change: str,
                   config_file: str = "config.yaml") -> None:
     """Refuse a run directory that does not fit the request, with a one-line UserError.
 
     ``resume``: RUN must hold ``config_file``, equal to ``cfg`` except for the dotted key ``may_change``
-    (e.g. "train.steps", which may grow) and ``train.threads``. A new run: RUN must not already hold a config or a checkpoint.
+    (e.g. "train.steps", which may grow) and :data:`SPEED_ONLY_KEYS`. A new run: RUN must not already hold a
+    config or a checkpoint.
     """
     saved = run_dir / config_file
     if run_dir.exists() and not run_dir.is_dir():
@@ -290,13 +295,13 @@ def check_run_dir(cfg: RunConfig, run_dir: Path, resume: bool, may_change: str,
         if not saved.exists():
             raise UserError(f"{run_dir}: nothing to resume (no {config_file}); drop --resume to start a new run")
         a, b = config_to_dict(load_config(saved)), config_to_dict(cfg)
-        # these may change on resume (the threads change the speed, not the run); anything else would change the run
-        for section, key in (may_change.split("."), ("train", "threads")):
+        free = (may_change, *SPEED_ONLY_KEYS)
+        for section, key in (k.split(".") for k in free):  # may change on resume; anything else would change the run
             a[section].pop(key, None), b[section].pop(key, None)
         if a != b:
             diffs = [f"{sec}.{k}" for sec in a for k in a[sec] if a[sec].get(k) != b.get(sec, {}).get(k)]
             raise UserError(f"{saved}: the resumed run was made with different settings ({', '.join(diffs[:5])}); "
-                            f"resume with the same config (only {may_change} may change)")
+                            f"resume with the same config (only {' and '.join(free)} may change)")
         return
     if run_dir.exists() and (saved.exists() or latest_checkpoint(run_dir) is not None):
         raise UserError(f"{run_dir}: already holds a run; pass --resume to continue it or choose another --out")
