@@ -98,3 +98,26 @@ def test_the_pretraining_table_shows_the_mujoco_mazes_scores_and_only_columns_wi
     assert "wall-aware Spearman" in header and "wall separation" in header and "V-greedy tasks (%)" in header
     assert "value Spearman train" not in header and "V-greedy train (%)" not in header  # the Procgen maze's
     assert "| 0 | yes | 20000 | 10.0 | 0.967 | 0.474 | 0.998 | 76 |" in table
+
+
+def test_the_ablation_table_compares_mscp_with_each_ablation_it_has():
+    from vision_mscp.experiments.report import ABLATION_PAIRS, differences_table
+
+    rows = _rows({"mscp": [0.85, 0.88, 0.82], "mscp_no_slow": [0.51, 0.62, 0.55], "mscp_no_Al": [0.84, 0.86, 0.83]})
+    lines = differences_table(rows, ("train",), ABLATION_PAIRS).splitlines()
+    assert len(lines) == 4  # header, rule, and the two ablations present (no mscp_no_scp_tuning row)
+    assert lines[2].startswith("| `mscp` − `mscp_no_Al` | train | 3 | +0.7 |") and lines[2].endswith("not separated |")
+    assert lines[3].startswith("| `mscp` − `mscp_no_slow` | train | 3 | +29.0 |") and lines[3].endswith("higher |")
+
+
+def test_the_curve_table_gives_each_methods_mean_and_std_at_its_own_steps():
+    from vision_mscp.experiments.report import aggregate_curves, curve_table
+
+    s = np.array([8000, 16000])
+    fast = aggregate_curves([(s, np.array([0.2, 0.7])), (s, np.array([0.4, 0.9]))])
+    slow = aggregate_curves([(np.array([8000, 16000, 24000]), np.array([0.1, 0.2, 0.5]))])
+    lines = curve_table({"mscp": {"train": (*fast, 2)}, "mscp_no_Al": {"train": (*slow, 1)}}).splitlines()
+    assert lines[0] == "| method | split | seeds | 8,000 | 16,000 | 24,000 |"
+    assert lines[2] == "| MSCP (ours) (`mscp`) | train | 2 | 30.0 ± 14.1 | 80.0 ± 14.1 | – |"
+    assert lines[3] == "| w/o Ã^l (`mscp_no_Al`) | train | 1 | 10.0 | 20.0 | 50.0 |"
+    assert curve_table({}) == ""

@@ -9,7 +9,8 @@
 #   of Eqs. 11-12 are computed once and a gradient step trains only pi_l and V_f (two MLPs) on those rows, so
 #   every transition is replayed hundreds of times instead of about once. The paper fine-tunes V and the SCPs
 #   on half online, half offline batches at every step (online.update: full). Given 420 s, 1.7x this phase's time,
-#   the full update reached more goals on Table 2's pretrainings (docs/benchmarks.md, "Table 8"): add
+#   the full update reached more goals on Table 2's pretrainings (85.3/66.0% against 72.7/56.3%, docs/benchmarks.md,
+#   "Table 2 at CPU scale"; configs/experiments/table2_cpu.yaml runs it): add
 #   --set online.update=full --set online.max_seconds=420 --set online.env_steps=1000000 --set online.update_ratio=0.5
 #   --set online.batch_size=32 --set online.policy_goal_rep_grad=true
 # - pi_l sees the value's frozen state features (policy_encoder: value); the paper gives it an encoder of its own.

@@ -377,6 +377,8 @@ def _task_table(rows: Sequence[dict[str, Any]]) -> str:
 
 #: Method pairs whose success difference the report gives with a 95% interval (the paper's ordering).
 ORDERING_PAIRS = (("mscp", "hiql"), ("hiql", "online_only"), ("mscp", "online_only"))
+#: MSCP against each of its ablations (Tables 3 and 8): what the left-out part is worth.
+ABLATION_PAIRS = (("mscp", "mscp_no_Al"), ("mscp", "mscp_no_slow"), ("mscp", "mscp_no_scp_tuning"))
 
 
 def difference_intervals(rows: Sequence[dict[str, Any]], pairs: Sequence[tuple[str, str]] = ORDERING_PAIRS,
@@ -408,9 +410,10 @@ def difference_intervals(rows: Sequence[dict[str, Any]], pairs: Sequence[tuple[s
     return out
 
 
-def differences_table(rows: Sequence[dict[str, Any]], splits: Sequence[str] = ("train", "test")) -> str:
+def differences_table(rows: Sequence[dict[str, Any]], splits: Sequence[str] = ("train", "test"),
+                      pairs: Sequence[tuple[str, str]] = ORDERING_PAIRS) -> str:
     """The markdown table of :func:`difference_intervals` (empty when no pair shares a seed)."""
-    found = difference_intervals(rows, splits=splits)
+    found = difference_intervals(rows, pairs=pairs, splits=splits)
     if not found:
         return ""
     body = []
@@ -419,6 +422,29 @@ def differences_table(rows: Sequence[dict[str, Any]], splits: Sequence[str] = ("
         body.append([f"`{d['a']}` − `{d['b']}`", d["split"], str(d["seeds"]), f"{100 * d['difference']:+.1f}",
                      f"[{100 * d['lo']:+.1f}, {100 * d['hi']:+.1f}]", verdict])
     return _table(["difference", "split", "seeds", "points", "95% interval", "first method"], body)
+
+
+def curve_table(curves: dict[str, dict[str, tuple[np.ndarray, np.ndarray, np.ndarray, int]]]) -> str:
+    """The learning curves as numbers: mean ± std success (%) over seeds at each env step every seed evaluated at.
+
+    One row a method and split, one column an env step (those of any method, "–" where a method has none), so
+    how fast each method learns reads off beside ``curves.png``. Empty when no curve has a point.
+    """
+    splits = _sort_splits(s for c in curves.values() for s in c)
+    steps = sorted({int(x) for c in curves.values() for (st, *_rest) in c.values() for x in st})
+    if not steps:
+        return ""
+    body = []
+    for method, by_split in sorted(curves.items(), key=lambda kv: method_sort_key(kv[0])):
+        for split in splits:
+            if split not in by_split or len(by_split[split][0]) == 0:
+                continue
+            st, mean, std, n = by_split[split]
+            at = {int(x): (m, d) for x, m, d in zip(st, mean, std, strict=True)}
+            cells = [(f"{100 * at[x][0]:.1f} ± {100 * at[x][1]:.1f}" if n > 1 else f"{100 * at[x][0]:.1f}")
+                     if x in at else "–" for x in steps]
+            body.append([f"{METHOD_LABELS.get(method, method)} (`{method}`)", split, str(n)] + cells)
+    return _table(["method", "split", "seeds"] + [f"{x:,}" for x in steps], body)
 
 
 def _timing_text(out: Path) -> str:
@@ -460,6 +486,11 @@ def write_report(exp: Experiment, out: Path, expected: Sequence[Job] = ()) -> li
                "Success differences in percentage points, mean over the seeds both methods finished, with a 95% "
                "interval from a bootstrap over seeds and evaluation episodes. \"higher\": the interval lies above 0.",
                "", diffs, ""]
+    ablations = differences_table(rows, splits, ABLATION_PAIRS)
+    if ablations:
+        md += ["## The ablations against MSCP", "",
+               "What each left-out part is worth: MSCP's success minus the ablation's, in percentage points, with the "
+               "same 95% interval. \"higher\": MSCP is ahead beyond the noise.", "", ablations, ""]
     per_task = _task_table(rows)
     if per_task:
         md += ["## The fixed tasks one by one", "",
@@ -482,8 +513,15 @@ def write_report(exp: Experiment, out: Path, expected: Sequence[Job] = ()) -> li
         md += ["## Not finished", ""]
         md += [f"- `{j.name}`: {rec.get(j.name, {}).get('state', 'pending')}" for j in missing]
         md.append("")
+    curves = collect_curves(out, rows)
+    by_step = curve_table(curves)
+    if by_step:
+        md += ["## Learning curves", "",
+               "Success (%) of the learning-curve evaluations during the online phase (`eval.csv`), mean ± sample std "
+               "over seeds at each env step every seed of the method evaluated at; `curves.png` draws them.", "",
+               by_step, ""]
     md += ["Learning curves: `curves.png` (mean over seeds, shaded ± sample std). Per-seed numbers: `results.csv`.", ""]
     atomic_write_text(out / REPORT_MD, "\n".join(md))
     atomic_write_text(out / REPORT_CSV, results_csv(rows))
-    plot_curves(collect_curves(out, rows), out / REPORT_PNG, title=exp.name)
+    plot_curves(curves, out / REPORT_PNG, title=exp.name)
     return [out / REPORT_MD, out / REPORT_CSV, out / REPORT_PNG]

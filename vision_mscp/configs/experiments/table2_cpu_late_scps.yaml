@@ -1,6 +1,7 @@
 # Table 2 at CPU scale with the SCPs held back to step 1,000 of pretraining (agent.scp_start_step; their
 # Adam warm-up then runs from that step) and a slower Adam rate for the fast SCP (agent.fast_scp_lr), MSCP
-# against passive HIQL; the rest is table2_cpu.yaml's (its dataset, configs and online phase):
+# against passive HIQL; its dataset and configs are table2_cpu.yaml's, its online phase the online file's latent
+# update (table2_cpu.yaml now runs the full update for 420 s):
 #   vision-mscp experiment configs/experiments/table2_cpu_late_scps.yaml --seeds 3 --out runs/table2_late_scps
 # Compare with the mscp and hiql rows of table2_cpu.yaml on the same seeds and machine
 # (docs/benchmarks.md, "Planners held back"). Rerun the same command to resume.
