@@ -480,46 +480,43 @@ def write_report(exp: Experiment, out: Path, expected: Sequence[Job] = ()) -> li
     if timing:
         md += [timing, ""]
     md.append(markdown_tables(agg, exp.name, splits) if rows else "No online run has finished yet.\n")
-    diffs = differences_table(rows, splits)
-    if diffs:
-        md += ["## The paper's ordering", "",
-               "Success differences in percentage points, mean over the seeds both methods finished, with a 95% "
-               "interval from a bootstrap over seeds and evaluation episodes. \"higher\": the interval lies above 0.",
-               "", diffs, ""]
-    ablations = differences_table(rows, splits, ABLATION_PAIRS)
-    if ablations:
-        md += ["## The ablations against MSCP", "",
-               "What each left-out part is worth: MSCP's success minus the ablation's, in percentage points, with the "
-               "same 95% interval. \"higher\": MSCP is ahead beyond the noise.", "", ablations, ""]
-    per_task = _task_table(rows)
-    if per_task:
-        md += ["## The fixed tasks one by one", "",
-               "Success on each of the layout's five fixed tasks (10 episodes a task and seed at the default 50 "
-               "episodes), averaged over the seeds: which tasks a method reaches and which it never does.", "",
-               per_task, ""]
-    pre = _pretrain_table(out)
-    if pre:
-        md += ["## Pretraining runs (Algorithm 3, shared by the methods of a seed) and their ceilings", "",
-               f"Value Spearman and ceilings from `{PRETRAIN_EVAL_FILE}` (`vision-mscp eval-pretrain`). The ceilings "
-               "are success rates of agents that know the maze's one-step dynamics and walk up V, toward the slow "
-               "SCP's decoded subgoal, or along the fast SCP's prediction, under the evaluation protocol: what the "
-               "pretrained parts allow before any policy is learned. On the MuJoCo mazes the Spearman scores are "
-               "against the cell geodesic distance (wall-aware: within bins of equal Euclidean distance), the wall "
-               "separation ranks pairs with a clear straight line against pairs a wall makes longer, within the same "
-               "bins (0 wall-blind, 1 exact), and V-greedy walks cell by cell to the neighbour of highest V on the "
-               "fixed tasks.", "", pre, ""]
+
+    def section(title: str, intro: str, table: str) -> None:  # a titled table, left out when it has no rows
+        if table:
+            md.extend([f"## {title}", "", intro, "", table, ""])
+
+    section("The paper's ordering",
+            "Success differences in percentage points, mean over the seeds both methods finished, with a 95% "
+            "interval from a bootstrap over seeds and evaluation episodes. \"higher\": the interval lies above 0.",
+            differences_table(rows, splits))
+    section("The ablations against MSCP",
+            "What each left-out part is worth: MSCP's success minus the ablation's, in percentage points, with the "
+            "same 95% interval. \"higher\": MSCP is ahead beyond the noise.",
+            differences_table(rows, splits, ABLATION_PAIRS))
+    section("The fixed tasks one by one",
+            "Success on each of the layout's five fixed tasks (10 episodes a task and seed at the default 50 "
+            "episodes), averaged over the seeds: which tasks a method reaches and which it never does.",
+            _task_table(rows))
+    section("Pretraining runs (Algorithm 3, shared by the methods of a seed) and their ceilings",
+            f"Value Spearman and ceilings from `{PRETRAIN_EVAL_FILE}` (`vision-mscp eval-pretrain`). The ceilings "
+            "are success rates of agents that know the maze's one-step dynamics and walk up V, toward the slow "
+            "SCP's decoded subgoal, or along the fast SCP's prediction, under the evaluation protocol: what the "
+            "pretrained parts allow before any policy is learned. On the MuJoCo mazes the Spearman scores are "
+            "against the cell geodesic distance (wall-aware: within bins of equal Euclidean distance), the wall "
+            "separation ranks pairs with a clear straight line against pairs a wall makes longer, within the same "
+            "bins (0 wall-blind, 1 exact), and V-greedy walks cell by cell to the neighbour of highest V on the "
+            "fixed tasks.",
+            _pretrain_table(out))
     if missing:
         rec = _load_records(out)["jobs"]
         md += ["## Not finished", ""]
         md += [f"- `{j.name}`: {rec.get(j.name, {}).get('state', 'pending')}" for j in missing]
         md.append("")
     curves = collect_curves(out, rows)
-    by_step = curve_table(curves)
-    if by_step:
-        md += ["## Learning curves", "",
-               "Success (%) of the learning-curve evaluations during the online phase (`eval.csv`), mean ± sample std "
-               "over seeds at each env step every seed of the method evaluated at; `curves.png` draws them.", "",
-               by_step, ""]
+    section("Learning curves",
+            "Success (%) of the learning-curve evaluations during the online phase (`eval.csv`), mean ± sample std "
+            "over seeds at each env step every seed of the method evaluated at; `curves.png` draws them.",
+            curve_table(curves))
     md += ["Learning curves: `curves.png` (mean over seeds, shaded ± sample std). Per-seed numbers: `results.csv`.", ""]
     atomic_write_text(out / REPORT_MD, "\n".join(md))
     atomic_write_text(out / REPORT_CSV, results_csv(rows))
