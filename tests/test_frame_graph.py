@@ -104,6 +104,29 @@ def test_component_goals_need_the_graph_and_the_config_says_which_key():
         load_config(None, ["data.random_goals=component"])
 
 
+def test_a_component_goal_share_sends_the_rest_of_the_random_goals_anywhere():
+    frames = frames_of(CROSSING)
+    graph = FrameGraph.build(frames, CROSSING_EPISODES)
+    kwargs = dict(gamma=GAMMA, p_current=0.0, p_future=0.0, p_random=1.0, frame_graph=graph, random_goals="component")
+    from_c = lambda share: GoalSampler(frames, CROSSING_EPISODES, seed=0, component_goal_share=share,  # noqa: E731
+                                       **kwargs).sample_indices(8000)
+    b = from_c(0.25)
+    outside = graph.component_of[graph.state_of[b.value_goal_idx]] != graph.component_of[graph.state_of[b.idx]]
+    # a goal drawn anywhere leaves the state's component 3/8 or 5/8 of the time (C has 2 of the 8 frames, A + B 6)
+    in_c = graph.component_of[graph.state_of[b.idx]] == graph.component_of[graph.state_of[6]]
+    expect = 0.75 * np.where(in_c, 6 / 8, 2 / 8)
+    assert outside.mean() == pytest.approx(expect.mean(), abs=0.02)
+    b1 = from_c(1.0)  # the whole share: every goal in the component, the draws as without the key
+    assert not (graph.component_of[graph.state_of[b1.value_goal_idx]]
+                != graph.component_of[graph.state_of[b1.idx]]).any()
+    np.testing.assert_array_equal(b1.value_goal_idx, GoalSampler(frames, CROSSING_EPISODES, seed=0, **kwargs)
+                                  .sample_indices(8000).value_goal_idx)
+    with pytest.raises(ValueError, match="component_goal_share"):
+        GoalSampler(frames, CROSSING_EPISODES, component_goal_share=1.5, **kwargs)
+    with pytest.raises(UserError, match="data.component_goal_share"):
+        load_config(None, ["data.component_goal_share=-0.1"])
+
+
 @pytest.fixture(scope="module")
 def maze_data(tmp_path_factory):
     out = tmp_path_factory.mktemp("graph") / "data"

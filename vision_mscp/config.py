@@ -62,6 +62,10 @@ class DataConfig:
     """Value goals: where the random ones come from. "dataset" (the references'): any frame; "component" (not the
     references', needs ``data.frame_graph``): a frame joined to the state's by recorded paths, so far pairs of one scene
     are trained as often as the scene holds them."""
+    component_goal_share: float = 1.0
+    """With ``random_goals: component``: the share of the random value goals drawn from the state's component; the
+    rest are any frame, as "dataset" draws them. Frames of other scenes are the easiest goals to tell apart, and
+    without them phi can start collapsed (every (g, s) one latent) and stay so (docs/benchmarks.md)."""
     augment: Literal["none", "d4"] = "none"
     """Pretraining only, not in the paper: "d4" turns every sample's frames (s_t, its successor and predecessor,
     both goals, the SCP targets) by one of the square's 8 symmetries (quarter turns, mirror), the same one for all
@@ -85,6 +89,8 @@ class DataConfig:
         if self.augment != "none" and self.observations != "frames":
             raise ValueError(f"data.augment={self.augment} turns frames: it needs data.observations=frames, "
                              f"got {self.observations!r}")
+        if not 0.0 <= self.component_goal_share <= 1.0:
+            raise ValueError(f"data.component_goal_share must be in [0, 1], got {self.component_goal_share}")
         if self.random_goals == "component" and not self.frame_graph:
             raise ValueError("data.random_goals=component draws goals from the frame graph: set data.frame_graph=true")
 

@@ -128,6 +128,7 @@ class GoalSampler:
             recorded path, and success where the goal's frame equals the state's.
         random_goals: "dataset" (the references': any frame) or "component" (a frame of s_t's component
             of ``frame_graph``).
+        component_goal_share: with "component", the share of random goals from the component (the rest: any frame).
         augment: "none", or "d4": every sample's frames turned by one random symmetry of the square.
     """
 
@@ -146,6 +147,7 @@ class GoalSampler:
         frame_graph: FrameGraph | None = None,
         random_goals: str = "dataset",
         augment: str = "none",
+        component_goal_share: float = 1.0,
     ):
         if augment not in AUGMENTATIONS:
             raise ValueError(f"augment must be one of {AUGMENTATIONS}, got {augment!r}")
@@ -164,7 +166,10 @@ class GoalSampler:
         if value_n_step < 1:
             raise ValueError(f"value_n_step must be >= 1, got {value_n_step}")
         self.frames = frames
+        if not 0.0 <= component_goal_share <= 1.0:
+            raise ValueError(f"component_goal_share must be in [0, 1], got {component_goal_share}")
         self.frame_graph, self.random_goals = frame_graph, random_goals
+        self.component_goal_share = float(component_goal_share)
         self.value_n_step = int(value_n_step)
         self.future_offset = future_offset
         self.augment = augment
@@ -211,6 +216,9 @@ class GoalSampler:
         future_goal = np.minimum(idx + offset, last)
         if self.random_goals == "component":
             random_goal = self.frame_graph.same_component_frames(rng, idx)
+            if self.component_goal_share < 1.0:  # the rest: any frame (at 1, the draws of component goals alone)
+                anywhere = rng.random(batch_size) >= self.component_goal_share
+                random_goal = np.where(anywhere, rng.integers(0, self.num_frames, size=batch_size), random_goal)
         else:
             random_goal = rng.integers(0, self.num_frames, size=batch_size)
         value_goal = np.where(
@@ -313,4 +321,4 @@ def passive_goal_sampler(frames, episodes: EpisodeIndex, cfg, seed: int | None,
     graph = FrameGraph.build(frames, episodes, cfg.data.frame_graph_tolerance) if cfg.data.frame_graph else None
     return GoalSampler(frames, episodes, **cfg.goal_sampler_kwargs(), seed=seed, with_previous=with_previous,
                        frame_graph=graph, random_goals=cfg.data.random_goals if graph is not None else "dataset",
-                       augment=augment)
+                       component_goal_share=cfg.data.component_goal_share, augment=augment)
