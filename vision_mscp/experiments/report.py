@@ -1,7 +1,7 @@
 """The report of an experiment: aggregation over seeds, the paper-shaped tables, the CSV, the curves.
 
 Pure functions on results rows (:func:`aggregate_results`, :func:`markdown_tables`, :func:`results_csv`,
-:func:`aggregate_curves`, :func:`difference_intervals`), the readers of the run folders
+:func:`aggregate_curves`, :func:`curve_table`, :func:`difference_intervals`), the readers of the run folders
 (:func:`collect_rows`, :func:`collect_curves`) and :func:`write_report`, which writes ``results.md``,
 ``results.csv`` and ``curves.png``. Never imports the runner.
 """
