@@ -107,6 +107,15 @@ def test_every_preset_runs_the_same_loop(maze, tmp_path, method):
     assert a.shape == (3,) and a.dtype == np.int64 and (0 <= a).all() and (a < 15).all()
 
 
+def test_a_run_whose_value_goes_stale_says_so_and_a_sound_one_does_not(maze, tmp_path, capsys):
+    ds, pre = maze
+    for tune_value in (False, True):
+        cfg = maze_cfg(pre, f"online.tune_value={str(tune_value).lower()}", "online.env_steps=8")
+        online(cfg, tmp_path / f"tv_{tune_value}", pretrained=pre, progress=False)
+        warned = "warning: online.policy_goal_rep_grad=true moves phi" in capsys.readouterr().err
+        assert warned == (not tune_value)
+
+
 def test_online_only_starts_from_fresh_networks_and_others_from_pretrained(maze):
     ds, pre = maze
     pre_sd = state(pre / "model.pt")
@@ -277,6 +286,14 @@ def test_policy_gradient_reaches_the_goal_representation_only_when_asked(state_a
         reached = any(g is not None and g.abs().sum() > 0 for g in grads)
         assert reached == flag
         assert ("value" in agent.active) == (agent.tune_value or flag)
+
+
+def test_a_frozen_value_under_a_moving_phi_is_flagged(state_agent):
+    make, _, _ = state_agent
+    assert make("mscp", update="full", tune_value=False, policy_goal_rep_grad=True).value_goes_stale
+    assert not make("mscp", update="full", tune_value=True, policy_goal_rep_grad=True).value_goes_stale
+    assert not make("mscp", update="full", tune_value=False, policy_goal_rep_grad=False).value_goes_stale
+    assert not make("online_only", update="full", tune_value=False, policy_goal_rep_grad=True).value_goes_stale
 
 
 def test_policy_on_the_value_encoder_trains_no_encoder_of_its_own(state_agent):

@@ -424,7 +424,9 @@ class OnlineConfig:
     """online.update=full: V_f (Eq. 11) regresses r_f on the offline batch as well as the online one, as the references
     do (r_f needs no actions); false: the online batch only."""
     tune_value: bool = True
-    """Fine-tune V online (Algorithm 2, line 10): expectile online_expectile on replay, expectile offline."""
+    """Fine-tune V online (Algorithm 2, line 10): expectile online_expectile on replay, expectile offline. Off with
+    policy_goal_rep_grad on, phi moves under a frozen V (a warning says so; on the CPU maze V's test Spearman fell
+    from 0.96 to 0.14)."""
     tune_scps: bool = True
     """Fine-tune both SCPs online (Algorithm 2, lines 14-16; Table 6: true on Procgen, needed on pixels)."""
     policy_subgoal: Literal["hindsight", "planner"] = "hindsight"

@@ -208,6 +208,13 @@ class OnlineMSCP(GuardedOptimizers, nn.Module):
             self.active += list(SCP_GROUPS)
 
     @property
+    def value_goes_stale(self) -> bool:
+        """The policy's gradient moves phi (``online.policy_goal_rep_grad``), which V reads, while V is not
+        fine-tuned to follow it. On the CPU maze's full update this took V's test Spearman from 0.96 to 0.14 and
+        the agent from 79% to 26% of training goals (docs/benchmarks.md)."""
+        return self.update_mode == "full" and self.online_cfg.policy_goal_rep_grad and not self.tune_value
+
+    @property
     def device(self) -> torch.device:
         return self.base.device
 

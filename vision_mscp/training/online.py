@@ -33,6 +33,7 @@ import math
 import os
 import shutil
 import signal
+import sys
 import time
 from collections import deque
 from dataclasses import dataclass, field, fields
@@ -526,6 +527,10 @@ def online(
                         "(only online_only and oracle_hiql start without one)")
 
     run = build_online_run(cfg, run_dir, pretrained)  # agent, data, env, replay; every input checked
+    if run.agent.value_goes_stale:
+        print("warning: online.policy_goal_rep_grad=true moves phi, which V reads, and online.tune_value=false keeps V "
+              "from following it, so V and the advantages drift from what was pretrained; set online.tune_value=true "
+              "or online.policy_goal_rep_grad=false", file=sys.stderr)
     # only now is RUN2 written
     run_dir.mkdir(parents=True, exist_ok=True)
     save_config(cfg, run_dir / CONFIG_FILE)
