@@ -157,6 +157,8 @@ class GoalSampler:
             raise ValueError(f"random_goals must be one of {RANDOM_GOALS}, got {random_goals!r}")
         if random_goals == "component" and frame_graph is None:
             raise ValueError("random_goals='component' needs a frame_graph")
+        if not 0.0 <= component_goal_share <= 1.0:
+            raise ValueError(f"component_goal_share must be in [0, 1], got {component_goal_share}")
         if future_offset not in FUTURE_OFFSETS:
             raise ValueError(f"future_offset must be one of {FUTURE_OFFSETS}, got {future_offset!r}")
         if not np.isclose(p_current + p_future + p_random, 1.0):
@@ -166,8 +168,6 @@ class GoalSampler:
         if value_n_step < 1:
             raise ValueError(f"value_n_step must be >= 1, got {value_n_step}")
         self.frames = frames
-        if not 0.0 <= component_goal_share <= 1.0:
-            raise ValueError(f"component_goal_share must be in [0, 1], got {component_goal_share}")
         self.frame_graph, self.random_goals = frame_graph, random_goals
         self.component_goal_share = float(component_goal_share)
         self.value_n_step = int(value_n_step)
