@@ -219,6 +219,32 @@ def test_pretraining_trains_on_the_graphs_bounds_and_goals(maze_data, tmp_path, 
     np.testing.assert_allclose(batch.value_bounds[d >= 0], -(1 - gamma ** d[d >= 0]) / (1 - gamma), rtol=1e-5)
 
 
+def test_the_graph_target_waits_for_its_start_step(maze_data, tmp_path, monkeypatch):
+    from test_pretrain import ROOT, TINY
+
+    import vision_mscp.agents.mscp as mscp_module
+    from vision_mscp.training.pretrain import pretrain
+
+    targets_given = []
+    original_loss = mscp_module.value_loss
+
+    def loss_spy(*args):
+        targets_given.append(args[8] if len(args) > 8 else None)
+        return original_loss(*args)
+
+    monkeypatch.setattr(mscp_module, "value_loss", loss_spy)
+    cfg = load_config(ROOT / "configs/tiny_cpu.yaml", [*TINY, f"data.path={maze_data.root}", "train.steps=5",
+                                                        "data.frame_graph=true", "agent.trajectory_value_bound=true",
+                                                        "agent.graph_value_target=true",
+                                                        "agent.graph_value_target_start_step=3"])
+    pretrain(cfg, tmp_path / "run", progress=False)
+    assert len(targets_given) == 5
+    assert targets_given[:3] == [None, None, None]  # Eq. 5 with the bound on updates 0, 1 and 2
+    assert all(t is not None and t.dtype == torch.bool for t in targets_given[3:])
+    with pytest.raises(UserError, match="agent.graph_value_target_start_step must be >= 0"):
+        load_config(None, ["agent.graph_value_target_start_step=-1"])
+
+
 def test_the_graph_target_replaces_an_optimistic_bootstrap_where_the_graph_knows_the_distance():
     from vision_mscp.agents.losses import value_loss
 

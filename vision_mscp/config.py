@@ -226,6 +226,10 @@ class AgentConfig:
     the shortest recorded path d(s, g), V(s, g) regresses onto -(1 - gamma^d) / (1 - gamma) instead of Eq. 5's
     bootstrapped target. On deterministic data that is the in-sample value Eq. 5's expectile tends to as tau -> 1,
     reached without waiting for the Polyak-delayed bootstrap to carry it across the maze."""
+    graph_value_target_start_step: int = 0
+    """Not in the paper: with ``graph_value_target``, Eq. 5's target (with the bound) until this gradient step, the
+    graph's value from it on (0: from the first step). On 200 levels the graph's target from the first step left phi
+    one vector for good (``goal_rep_std`` near 0), where Eq. 5 first spreads it."""
     trajectory_value_bound: bool = False
     """Not in the paper: Eq. 5's target becomes max(r + gamma * mask * V'(s', g), -(1 - gamma^k) / (1 - gamma)) where
     the goal lies k >= 0 frames ahead in the same episode. The recorded path reached g in k steps, so under
@@ -287,6 +291,9 @@ class AgentConfig:
             raise ValueError(f"agent.scp_update_every must be >= 1, got {self.scp_update_every}")
         if self.scp_start_step < 0:
             raise ValueError(f"agent.scp_start_step must be >= 0 (0: from the first step), got {self.scp_start_step}")
+        if self.graph_value_target_start_step < 0:
+            raise ValueError("agent.graph_value_target_start_step must be >= 0 (0: from the first step), "
+                             f"got {self.graph_value_target_start_step}")
         if self.max_grad_norm < 0:
             raise ValueError(f"agent.max_grad_norm must be >= 0, got {self.max_grad_norm}")
         if self.value_n_step < 1:

@@ -469,8 +469,11 @@ class MSCPAgent(GuardedOptimizers, nn.Module):
         return tb.value_bounds
 
     def value_graph_targets(self, tb: TorchBatch) -> torch.Tensor | None:
-        """Where ``agent.graph_value_target`` replaces Eq. 5's target by the frame graph's value (a mask), else None."""
+        """Where ``agent.graph_value_target`` replaces Eq. 5's target by the frame graph's value (a mask), else None
+        (also before ``agent.graph_value_target_start_step``)."""
         if not self.cfg.graph_value_target or tb.graph_known is None:
+            return None
+        if self.num_updates < self.cfg.graph_value_target_start_step:
             return None
         return tb.graph_known
 
