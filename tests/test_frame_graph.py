@@ -178,6 +178,21 @@ def test_too_many_distinct_states_fall_back_to_identical_bytes_only():
     assert n == 5
 
 
+def record_graph_targets(monkeypatch) -> list:
+    """Wraps the agent's value_loss: the list gets each call's bound_is_target mask (None where none was given)."""
+    import vision_mscp.agents.mscp as mscp_module
+
+    targets_given = []
+    original_loss = mscp_module.value_loss
+
+    def loss_spy(*args):
+        targets_given.append(args[8] if len(args) > 8 else None)
+        return original_loss(*args)
+
+    monkeypatch.setattr(mscp_module, "value_loss", loss_spy)
+    return targets_given
+
+
 def test_pretraining_trains_on_the_graphs_bounds_and_goals(maze_data, tmp_path, monkeypatch):
     from test_pretrain import ROOT, TINY
 
@@ -191,17 +206,8 @@ def test_pretraining_trains_on_the_graphs_bounds_and_goals(maze_data, tmp_path, 
         seen.append((self.frame_graph, b))
         return b
 
-    import vision_mscp.agents.mscp as mscp_module
-
-    targets_given = []
-    original_loss = mscp_module.value_loss
-
-    def loss_spy(*args):
-        targets_given.append(args[8] if len(args) > 8 else None)
-        return original_loss(*args)
-
     monkeypatch.setattr(GoalSampler, "sample_indices", spy)
-    monkeypatch.setattr(mscp_module, "value_loss", loss_spy)
+    targets_given = record_graph_targets(monkeypatch)
     cfg = load_config(ROOT / "configs/tiny_cpu.yaml", [*TINY, f"data.path={maze_data.root}", "train.steps=3",
                                                         "data.frame_graph=true", "data.random_goals=component",
                                                         "agent.trajectory_value_bound=true",
@@ -222,17 +228,9 @@ def test_pretraining_trains_on_the_graphs_bounds_and_goals(maze_data, tmp_path, 
 def test_the_graph_target_waits_for_its_start_step(maze_data, tmp_path, monkeypatch):
     from test_pretrain import ROOT, TINY
 
-    import vision_mscp.agents.mscp as mscp_module
     from vision_mscp.training.pretrain import pretrain
 
-    targets_given = []
-    original_loss = mscp_module.value_loss
-
-    def loss_spy(*args):
-        targets_given.append(args[8] if len(args) > 8 else None)
-        return original_loss(*args)
-
-    monkeypatch.setattr(mscp_module, "value_loss", loss_spy)
+    targets_given = record_graph_targets(monkeypatch)
     cfg = load_config(ROOT / "configs/tiny_cpu.yaml", [*TINY, f"data.path={maze_data.root}", "train.steps=5",
                                                         "data.frame_graph=true", "agent.trajectory_value_bound=true",
                                                         "agent.graph_value_target=true",
